@@ -11,7 +11,31 @@ from typing import Any
 
 from robustseg.errors import RobustSegError
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text"]
+__all__ = [
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "make_dirs",
+]
+
+
+def make_dirs(path: str | os.PathLike[str]) -> Path:
+    """Create the directory ``path`` (and its parents) if needed.
+
+    Raises:
+        RobustSegError: it cannot be created (read-only file system, no permission, a file
+            in the way, disk full), naming ``path``.
+    """
+    target = Path(path)
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RobustSegError(
+            f"Cannot write {target}: {exc.strerror or exc}",
+            hint="check that the output directory is writable and has free space",
+        ) from exc
+    return target
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:

@@ -51,6 +51,10 @@ class AttackError(RobustSegError):
     """An attack could not run meaningfully (for example, the model outputs NaN)."""
 
 
+class NumericalError(RobustSegError, ArithmeticError):
+    """A model output or a training loss is NaN or infinite, so a score would be meaningless."""
+
+
 class MissingDependencyError(RobustSegError, ImportError):
     """An optional dependency is needed for the requested feature but not installed."""
 
@@ -62,6 +66,7 @@ __all__ = [
     "DataError",
     "DuplicateNameError",
     "MissingDependencyError",
+    "NumericalError",
     "PluginError",
     "RobustSegError",
     "UnknownNameError",

@@ -308,8 +308,9 @@ class Registry(Generic[T]):
             if self._discovered:
                 return
             self._discovered = True
-            if plugins_disabled():
-                return
+            # With autoload off every entry point is recorded as disabled (never imported),
+            # so `robustseg plugins` still shows what is installed and would otherwise run.
+            all_off = plugins_disabled()
             disabled = _disabled_entry_points()
             for ep in metadata.entry_points(group=self.group):
                 dist = getattr(ep, "dist", None)
@@ -321,7 +322,7 @@ class Registry(Generic[T]):
                     version=dist.version if dist is not None else "?",
                     status="pending",
                 )
-                if ep.name in disabled or f"{self.group}:{ep.name}" in disabled:
+                if all_off or ep.name in disabled or f"{self.group}:{ep.name}" in disabled:
                     self._plugins[ep.name] = dataclasses.replace(status, status="disabled")
                     continue
                 if ep.name in self._plugins:

@@ -206,7 +206,12 @@ def test_plugins_can_be_turned_off(with_plugins: Path, monkeypatch: pytest.Monke
     monkeypatch.setenv("ROBUSTSEG_NO_PLUGINS", "1")
     attacks = fresh("attacks")
     assert "fixture-ok" not in attacks.list()
-    assert attacks.plugins() == []
+    # Still listed (so `robustseg plugins` shows what is installed), all disabled, none imported.
+    assert {p.name: p.status for p in attacks.plugins()} == {
+        "fixture-ok": "disabled",
+        "fixture-broken": "disabled",
+    }
+    assert not [m for m in sys.modules if m.startswith("robustseg_broken_plugin")]
 
 
 def test_single_plugin_can_be_disabled(with_plugins: Path, monkeypatch: pytest.MonkeyPatch) -> None:

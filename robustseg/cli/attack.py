@@ -15,6 +15,7 @@ and prints the scores as a table.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -27,6 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from robustseg._atomic import atomic_write_bytes, atomic_write_text, make_dirs
 from robustseg.errors import ConfigError
 
 __all__ = ["attack_command", "register"]
@@ -257,7 +259,7 @@ def attack_command(
     run_device = resolve_device(device)
     net = net.to(run_device).eval()
     for folder in ("adversarial", "perturbation", "panels"):
-        (out / folder).mkdir(parents=True, exist_ok=True)
+        make_dirs(out / folder)
     indices = list(range(min(num_images, len(data))))
     clean_cm = ConfusionMatrix(num_classes, ignore_index)
     adv_cm = ConfusionMatrix(num_classes, ignore_index)
@@ -323,8 +325,8 @@ def attack_command(
         "seconds": seconds,
         "device": str(run_device),
     }
-    (out / "summary.json").write_text(
-        json.dumps(_clean_json(summary), indent=2, allow_nan=False) + "\n"
+    atomic_write_text(
+        out / "summary.json", json.dumps(_clean_json(summary), indent=2, allow_nan=False) + "\n"
     )
     _print_table(console, clean_scores, adv_scores, title=f"{attack} on {len(indices)} images")
     console.print(
@@ -350,11 +352,11 @@ def _write_outputs(
     from PIL import Image
 
     name = f"{index:05d}.png"
-    Image.fromarray(_to_uint8_image(adv)).save(out / "adversarial" / name)
+    _save_png(Image.fromarray(_to_uint8_image(adv)), out / "adversarial" / name)
     delta = adv - image
     peak = float(delta.abs().max())
     amplified = 0.5 + delta / (2 * peak) if peak > 0 else delta + 0.5
-    Image.fromarray(_to_uint8_image(amplified)).save(out / "perturbation" / name)
+    _save_png(Image.fromarray(_to_uint8_image(amplified)), out / "perturbation" / name)
     tiles = [
         _to_uint8_image(image),
         _mask_rgb(mask, num_classes, ignore_index),
@@ -371,7 +373,14 @@ def _write_outputs(
         f"#{index}  {title}  clean mIoU {_fmt(clean_miou, 3)} -> adversarial "
         f"{_fmt(adv_miou, 3)}  (max|delta| {peak:.4f})"
     )
-    _panel(tiles, titles, strip).save(out / "panels" / name)
+    _save_png(_panel(tiles, titles, strip), out / "panels" / name)
+
+
+def _save_png(image: Any, path: Path) -> None:
+    """Write a PIL image as PNG atomically (a clear error when the disk is full)."""
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def _print_table(console: Console, clean: Any, adv: Any, *, title: str) -> None:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from robustseg.registry import REGISTRIES, plugins_disabled
+from robustseg.registry import DISABLE_PLUGINS_ENV, REGISTRIES, plugins_disabled
 
 _STYLE = {"loaded": "green", "broken": "red", "disabled": "yellow", "pending": "dim"}
 
@@ -18,11 +19,19 @@ def show_plugins(
         bool, typer.Option("--traceback", help="Show the full traceback of broken plugins.")
     ] = False,
 ) -> None:
-    """Show each plugin entry point: group, name, distribution, version, status, error."""
+    """Show each plugin entry point: group, name, distribution, version, status, error.
+
+    Status ``loaded`` runs; ``disabled`` (``ROBUSTSEG_NO_PLUGINS``, ``ROBUSTSEG_DISABLE_PLUGINS``)
+    and ``broken`` never run. Plugins come only from installed entry points (groups
+    ``robustseg.*``); disabled ones are never imported.
+    """
     console = Console()
     if plugins_disabled():
-        console.print("Plugin autoload is off (ROBUSTSEG_NO_PLUGINS is set).")
-        return
+        console.print(
+            "Plugin autoload is off (ROBUSTSEG_NO_PLUGINS is set): none of these is imported."
+        )
+    elif os.environ.get(DISABLE_PLUGINS_ENV, "").strip():
+        console.print(f"Disabled by {DISABLE_PLUGINS_ENV}: {os.environ[DISABLE_PLUGINS_ENV]}")
     table = Table(show_edge=False)
     for column in ("group", "name", "distribution", "version", "status", "error"):
         table.add_column(column)

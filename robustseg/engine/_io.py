@@ -79,6 +79,22 @@ def write_safetensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata:
     atomic_write_bytes(path, data)
 
 
+_PICKLE_HINT = (
+    "this looks like a torch.save / pickle file; robustseg never unpickles checkpoints (that "
+    "can run arbitrary code): convert trusted weights with safetensors.torch.save_file"
+)
+
+
+def _looks_pickled(path: Path) -> bool:
+    """Whether ``path`` starts like a pickle (protocol 2+) or a torch.save zip archive."""
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4)
+    except OSError:
+        return False
+    return head[:1] == b"\x80" or head == b"PK\x03\x04"
+
+
 def read_safetensors(
     path: Path, *, device: str = "cpu", load_tensors: bool = True
 ) -> tuple[dict[str, torch.Tensor], dict[str, Any] | None]:
@@ -104,7 +120,8 @@ def read_safetensors(
     except Exception as exc:  # safetensors raises several unrelated types
         raise CheckpointError(
             f"Checkpoint file '{path}' is corrupt or not a safetensors file: "
-            f"{type(exc).__name__}: {exc}"
+            f"{type(exc).__name__}: {exc}",
+            hint=_PICKLE_HINT if _looks_pickled(path) else None,
         ) from None
     raw = header.get(METADATA_KEY)
     if raw is None:

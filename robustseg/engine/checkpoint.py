@@ -117,6 +117,12 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
             f"Checkpoint file '{path}' has no robustseg metadata",
             hint="a plain safetensors state_dict can be loaded with load_state(model, path)",
         )
+    if not isinstance(metadata, dict) or not isinstance(metadata.get("model", {}), dict):
+        raise CheckpointError(
+            f"Checkpoint file '{path}' has corrupt metadata: expected a JSON object with a "
+            f"`model` object, but got {type(metadata).__name__}"
+            + ("" if not isinstance(metadata, dict) else f" with `model` = {metadata['model']!r}")
+        )
     return metadata
 
 
@@ -154,6 +160,13 @@ def load_state(
         f"{k}: checkpoint {list(tensors[k].shape)} vs model {list(v.shape)}"
         for k, v in expected.items()
         if k in tensors and tensors[k].shape != v.shape
+    ]
+    # Float precision may differ (the tensor is cast, as load_state_dict does); a float
+    # parameter stored as integers (or the reverse) is not the same checkpoint.
+    shapes += [
+        f"{k}: checkpoint dtype {tensors[k].dtype} vs model {v.dtype}"
+        for k, v in expected.items()
+        if k in tensors and tensors[k].is_floating_point() != v.is_floating_point()
     ]
     if missing or unexpected or shapes:
         problems = []

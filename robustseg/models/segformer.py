@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, cast
@@ -176,6 +177,14 @@ def _is_pathlike(text: str) -> bool:
     return len(parts) > 2 or any(not part for part in parts)
 
 
+def _unpickler_reason(exc: Exception) -> str:
+    """The line of torch's weights-only error that says what was refused."""
+    for line in str(exc).splitlines():
+        if "WeightsUnpickler error:" in line:
+            return line.split("WeightsUnpickler error:", 1)[1].strip()
+    return type(exc).__name__
+
+
 def _load_pretrained(pretrained: str, num_classes: int, overrides: Mapping[str, Any]) -> nn.Module:
     from transformers import SegformerForSemanticSegmentation
 
@@ -206,6 +215,15 @@ def _load_pretrained(pretrained: str, num_classes: int, overrides: Mapping[str, 
         net = SegformerForSemanticSegmentation.from_pretrained(
             source, num_labels=num_classes, ignore_mismatched_sizes=True, **dict(overrides)
         )
+    except pickle.UnpicklingError as exc:
+        # torch.load(weights_only=True) refused a pickle that needs arbitrary code to load.
+        raise CheckpointError(
+            f"Refusing to load SegFormer weights from `pretrained`='{pretrained}': a pickle "
+            "weights file (.bin) there needs code execution to load "
+            f"({_unpickler_reason(exc)})",
+            hint="only load checkpoints you trust; prefer model.safetensors "
+            "(save_pretrained writes it)",
+        ) from None
     except (OSError, ValueError, KeyError, RuntimeError) as exc:
         where = "directory" if is_dir else "hub id"
         offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() not in ("", "0", "false")
