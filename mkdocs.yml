@@ -28,6 +28,8 @@ nav:
   - Your own data and models: own-data.md
   - Writing a plugin: plugins.md
   - Library use: library.md
+  - Reliability and security: reliability.md
+  - Distributed and workers: distributed.md
   - Reference:
       - CLI: cli.md
       - Bench config: bench.md

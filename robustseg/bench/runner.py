@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -31,11 +32,12 @@ from robustseg.bench.results import WORST_CASE, BenchResults, CellResult, Traini
 from robustseg.bench.sanity import run_sanity_checks
 from robustseg.bench.store import BenchStore
 from robustseg.datasets.base import SegDataset
+from robustseg.engine import distributed as _dist
 from robustseg.engine.training import BEST
 from robustseg.metrics import scores_from_confusion
-from robustseg.registry import ATTACKS, DATASETS, DEFENSES
+from robustseg.registry import ATTACKS, DATASETS, DEFENSES, MODELS, check_arguments
 
-__all__ = ["run_bench"]
+__all__ = ["Prepared", "eval_cell", "prepare", "run_bench", "train_block"]
 
 logger = logging.getLogger(__name__)
 
@@ -96,46 +98,50 @@ class _Grid:
         )
 
 
-def run_bench(
-    config: BenchConfig,
-    *,
-    overwrite: bool = False,
-    progress: bool = True,
-    console: Console | None = None,
-) -> BenchResults:
-    """Run (or resume) a bench grid and write its reports to ``config.out``.
+@dataclass
+class Prepared:
+    """What every worker of one bench config builds first: data, hashes, device."""
 
-    Args:
-        config: the grid (see :class:`~robustseg.bench.config.BenchConfig`).
-        overwrite: replace reports of a different config in ``config.out`` (the cache is
-            kept and reused where identical).
-        progress: show progress bars and print the matrices.
-        console: where to print (default: a new rich console).
+    config: BenchConfig
+    train_set: SegDataset
+    val_set: SegDataset | None
+    test_set: SegDataset
+    grid: _Grid
+    config_hash: str
+    device: torch.device
 
-    Returns:
-        The :class:`~robustseg.bench.results.BenchResults`, also written to results.json.
+    def blocks(self) -> list[tuple[ComponentSpec, ComponentSpec]]:
+        """The (model, defense) trainings in grid order."""
+        return [(m, d) for m in self.config.models for d in self.config.defenses]
+
+    def cell_plan(self) -> list[tuple[ComponentSpec | None, float]]:
+        """The cells of one training: clean first, then every (attack, eps > 0)."""
+        return [(None, 0.0)] + [
+            (a, e) for a in self.config.attacks for e in self.config.eps if e > 0
+        ]
+
+
+def prepare(config: BenchConfig) -> Prepared:
+    """Check names, build the datasets and the hashes of a bench config.
 
     Raises:
-        ConfigError: unknown names, bad arguments, or an output directory of another config.
+        ConfigError: unknown names or bad arguments.
         DataError: unreadable data.
     """
-    from robustseg.engine import (
-        TrainConfig,
-        build_model,
-        evaluate,
-        load_model,
-        resolve_device,
-        train,
-    )
+    from robustseg.engine import resolve_device
 
-    console = console or Console(quiet=not progress)
-    started = time.perf_counter()
-    device = resolve_device(config.device)
-    # Fail on unknown names before any work starts.
+    _dist.init()
+    device = _dist.resolve_device(resolve_device(config.device))
+    # Fail on unknown names and bad arguments (steps=0, lam=-1, ...) before any work starts,
+    # not hours later when the first cell needs the attack.
+    for spec in config.models:
+        kwargs = {"num_classes": 2, **spec.args}  # the dataset's num_classes comes later
+        check_arguments(MODELS.get(spec.name), kwargs, what=f"model '{spec.name}'")
     for spec in config.defenses:
-        DEFENSES.entry(spec.name)
+        DEFENSES.create(spec.name, **spec.args)
     for spec in config.attacks:
-        ATTACKS.entry(spec.name)
+        for eps in (e for e in config.eps if e > 0):
+            ATTACKS.create(spec.name, **{"seed": config.seed, **spec.args, "eps": eps})
 
     train_set = build_split(config, config.train_split, train=True)
     val_set = None
@@ -150,113 +156,248 @@ def run_bench(
     test_set = InMemoryDataset.from_dataset(build_split(config, config.test_split, train=False))
     grid = _Grid(config, train_set, val_set, test_set)
     config_hash = stable_hash({"config": config.to_dict(), "versions": grid.versions})
+    return Prepared(config, train_set, val_set, test_set, grid, config_hash, device)
 
+
+def train_block(
+    prep: Prepared,
+    store: BenchStore,
+    model_spec: ComponentSpec,
+    defense_spec: ComponentSpec,
+    *,
+    progress: bool,
+    console: Console,
+    worker: str | None = None,
+) -> dict[str, Any]:
+    """Train one (model, defense) into the cache and mark it done (rank 0 writes).
+
+    Under torch.distributed every rank calls this (DDP training).
+
+    Returns:
+        The training record (as stored in ``done.json``).
+    """
+    from robustseg.engine import TrainConfig, build_model, train
+
+    config = prep.config
+    train_hash = prep.grid.train_hash(model_spec, defense_spec)
+    console.print(f"[bold]train[/bold] {model_spec.display} / {defense_spec.display}")
+    t0 = time.perf_counter()
+    # Seeded initialisation: the same training in any process gives the same model.
+    model = build_model(
+        model_spec.name,
+        num_classes=prep.train_set.num_classes,
+        seed=config.seed,
+        **model_spec.args,
+    )
+    defense = DEFENSES.create(defense_spec.name, **defense_spec.args)
+    train_config = TrainConfig(
+        **{
+            "epochs": config.epochs,
+            "seed": config.seed,
+            "device": str(prep.device),
+            **config.train,
+        }
+    )
+    outcome = train(
+        model,
+        defense,
+        prep.train_set,
+        val_set=prep.val_set,
+        config=replace(train_config, progress=progress),
+        out_dir=store.train_dir(train_hash),
+    )
+    record = {
+        "model": model_spec.display,
+        "defense": defense_spec.display,
+        "train_hash": train_hash,
+        "seconds": time.perf_counter() - t0,
+        "epochs": outcome.epochs_completed,
+        "best_val_miou": outcome.best_metric,
+        "checkpoint": str(store.train_dir(train_hash).relative_to(config.out) / BEST),
+    }
+    if _dist.is_main():
+        store.finish_training(
+            train_hash, record if worker is None else {**record, "worker": worker}
+        )
+    _dist.barrier()
+    return record
+
+
+def eval_cell(
+    prep: Prepared,
+    store: BenchStore,
+    record: dict[str, Any],
+    model: torch.nn.Module | None,
+    attack_spec: ComponentSpec | None,
+    eps: float,
+    *,
+    progress: bool,
+    console: Console,
+    worker: str | None = None,
+) -> tuple[tuple[dict[str, Any], np.ndarray], torch.nn.Module]:
+    """Evaluate one cell with the training's best checkpoint and cache it (rank 0 writes).
+
+    Under torch.distributed every rank calls this (sharded evaluation).
+
+    Args:
+        prep: the prepared config.
+        store: the cache.
+        record: the training record.
+        model: the loaded checkpoint, or ``None`` to load it.
+        attack_spec: the attack (``None`` for the clean cell).
+        eps: its eps.
+        progress: show a progress bar.
+        console: where to print.
+        worker: recorded in the cell record as the worker that computed it.
+
+    Returns:
+        ``((record, per-image matrices), model)``.
+    """
+    from robustseg.engine import evaluate, load_model
+
+    config = prep.config
+    if model is None:
+        model, _ = load_model(config.out / record["checkpoint"], map_location=prep.device)
+    attack = (
+        None
+        if attack_spec is None
+        else ATTACKS.create(
+            attack_spec.name,
+            **{"seed": config.seed, **attack_spec.args, "eps": eps},
+        )
+    )
+    what = "clean" if attack_spec is None else f"{attack_spec.display} eps={eps:g}"
+    console.print(f"  eval {record['model']} / {record['defense']}: {what}")
+    t0 = time.perf_counter()
+    evaluation = evaluate(
+        model,
+        prep.test_set,
+        attack=attack,
+        batch_size=config.eval_batch_size,
+        device=prep.device,
+        progress=progress,
+    )
+    seconds = time.perf_counter() - t0
+    matrices = evaluation.per_image_confusion.cpu().numpy().astype(np.int64)
+    info: dict[str, Any] = {"seconds": seconds, "num_images": int(matrices.shape[0])}
+    if worker is not None:
+        info["worker"] = worker
+    if _dist.is_main():
+        cell_hash = prep.grid.cell_hash(record["train_hash"], attack_spec, eps)
+        store.write_cell(cell_hash, info, matrices)
+    _dist.barrier()
+    return (info, matrices), model
+
+
+def run_bench(
+    config: BenchConfig,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
+    console: Console | None = None,
+    merge: bool = False,
+) -> BenchResults:
+    """Run (or resume) a bench grid and write its reports to ``config.out``.
+
+    Under ``torchrun`` every rank calls this: trainings use DDP, evaluations are sharded,
+    rank 0 alone reads the cache (its answers are broadcast) and writes. Several
+    independent workers on one output directory are :mod:`robustseg.bench.workers`.
+
+    Args:
+        config: the grid (see :class:`~robustseg.bench.config.BenchConfig`).
+        overwrite: replace reports of a different config in ``config.out`` (the cache is
+            kept and reused where identical).
+        progress: show progress bars and print the matrices.
+        console: where to print (default: a new rich console).
+        merge: only assemble the reports from the cache (after ``--shard`` runs): nothing
+            is trained or evaluated; what is not cached is listed in ``results.missing``.
+
+    Returns:
+        The :class:`~robustseg.bench.results.BenchResults`, also written to results.json.
+
+    Raises:
+        ConfigError: unknown names, bad arguments, or an output directory of another config.
+        DataError: unreadable data.
+    """
+    started = time.perf_counter()
+    prep = prepare(config)
+    main = _dist.is_main()
+    progress = progress and main
+    console = console or Console(quiet=not progress)
+    grid = prep.grid
     store = BenchStore(config.out)
-    store.claim(config.to_dict(), config_hash, overwrite=overwrite)
+    _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=overwrite))
     results = BenchResults(
         config=config.to_dict(),
-        config_hash=config_hash,
+        config_hash=prep.config_hash,
         versions=library_versions(),
         machine=machine_info(),
     )
     timing = {"train": 0.0, "eval": 0.0}
 
-    cell_plan = [(a, e) for a in config.attacks for e in config.eps if e > 0]
-    for model_spec in config.models:
-        for defense_spec in config.defenses:
-            train_hash = grid.train_hash(model_spec, defense_spec)
-            record = store.training_record(train_hash)
-            model = None
-            if record is None:
-                console.print(f"[bold]train[/bold] {model_spec.display} / {defense_spec.display}")
-                t0 = time.perf_counter()
-                # Seeded initialisation: the same training in any process gives the same model.
-                model = build_model(
-                    model_spec.name,
-                    num_classes=train_set.num_classes,
-                    seed=config.seed,
-                    **model_spec.args,
-                )
-                defense = DEFENSES.create(defense_spec.name, **defense_spec.args)
-                train_config = TrainConfig(
-                    **{
-                        "epochs": config.epochs,
-                        "seed": config.seed,
-                        "device": str(device),
-                        **config.train,
-                    }
-                )
-                outcome = train(
-                    model,
-                    defense,
-                    train_set,
-                    val_set=val_set,
-                    config=replace(train_config, progress=progress),
-                    out_dir=store.train_dir(train_hash),
-                )
-                seconds = time.perf_counter() - t0
-                record = {
-                    "model": model_spec.display,
-                    "defense": defense_spec.display,
-                    "train_hash": train_hash,
-                    "seconds": seconds,
-                    "epochs": outcome.epochs_completed,
-                    "best_val_miou": outcome.best_metric,
-                    "checkpoint": str(store.train_dir(train_hash).relative_to(config.out) / BEST),
-                }
-                store.finish_training(train_hash, record)
-                # Cells are scored with the recorded (best) checkpoint, fresh run or resumed.
-                model = None
-                timing["train"] += seconds
-            results.trainings.append(TrainingRecord(**record))
-
-            cells: dict[tuple[str, float], tuple[dict[str, Any], np.ndarray]] = {}
-            plan: list[tuple[ComponentSpec | None, float]] = [(None, 0.0), *cell_plan]
-            for attack_spec, eps in plan:
-                cell_hash = grid.cell_hash(train_hash, attack_spec, eps)
-                cached = store.cell(cell_hash)
-                if cached is None:
-                    if model is None:
-                        model, _ = load_model(
-                            config.out / record["checkpoint"], map_location=device
-                        )
-                    attack = (
-                        None
-                        if attack_spec is None
-                        else ATTACKS.create(
-                            attack_spec.name,
-                            **{"seed": config.seed, **attack_spec.args, "eps": eps},
-                        )
-                    )
-                    what = "clean" if attack_spec is None else f"{attack_spec.display} eps={eps:g}"
-                    console.print(f"  eval {model_spec.display} / {defense_spec.display}: {what}")
-                    t0 = time.perf_counter()
-                    evaluation = evaluate(
-                        model,
-                        test_set,
-                        attack=attack,
-                        batch_size=config.eval_batch_size,
-                        device=device,
-                        progress=progress,
-                    )
-                    seconds = time.perf_counter() - t0
-                    timing["eval"] += seconds
-                    matrices = evaluation.per_image_confusion.cpu().numpy().astype(np.int64)
-                    cached = ({"seconds": seconds, "num_images": int(matrices.shape[0])}, matrices)
-                    store.write_cell(cell_hash, cached[0], matrices)
-                key = ("clean" if attack_spec is None else attack_spec.display, eps)
-                cells[key] = cached
-                results_cells = _cell_results(
-                    key, cached, model_spec, defense_spec, config, train_hash, cell_hash, test_set
-                )
-                results.cells.extend(results_cells)
-            results.cells.extend(
-                _worst_case(cells, model_spec, defense_spec, config, train_hash, test_set)
+    for model_spec, defense_spec in prep.blocks():
+        train_hash = grid.train_hash(model_spec, defense_spec)
+        record = _dist.run_on_main(partial(store.training_record, train_hash))
+        if record is None and merge:
+            continue
+        if record is None:
+            record = train_block(
+                prep, store, model_spec, defense_spec, progress=progress, console=console
             )
+            timing["train"] += record["seconds"]
+        results.trainings.append(TrainingRecord(**_training_fields(record)))
+
+        # Cells are scored with the recorded (best) checkpoint, fresh run or resumed.
+        model = None
+        cells: dict[tuple[str, float], tuple[dict[str, Any], np.ndarray]] = {}
+        for attack_spec, eps in prep.cell_plan():
+            cell_hash = grid.cell_hash(train_hash, attack_spec, eps)
+            cached = _dist.run_on_main(partial(store.cell, cell_hash))
+            if cached is None and merge:
+                continue
+            if cached is None:
+                cached, model = eval_cell(
+                    prep,
+                    store,
+                    record,
+                    model,
+                    attack_spec,
+                    eps,
+                    progress=progress,
+                    console=console,
+                )
+                timing["eval"] += cached[0]["seconds"]
+            key = ("clean" if attack_spec is None else attack_spec.display, eps)
+            cells[key] = cached
+            results.cells.extend(
+                _cell_results(
+                    key,
+                    cached,
+                    model_spec,
+                    defense_spec,
+                    config,
+                    train_hash,
+                    cell_hash,
+                    prep.test_set,
+                )
+            )
+        results.cells.extend(
+            _worst_case(cells, model_spec, defense_spec, config, train_hash, prep.test_set)
+        )
+        if main:
             _write(results, store, config, timing, started, final=False)
-    results = _write(results, store, config, timing, started, final=True)
-    write_html_report(store.root)
+    if main:
+        results = _write(results, store, config, timing, started, final=True)
+        write_html_report(store.root)
+    else:
+        results = _write(results, store, config, timing, started, final=False, save=False)
+    _dist.barrier()
     return results
+
+
+def _training_fields(record: dict[str, Any]) -> dict[str, Any]:
+    names = {f.name for f in fields(TrainingRecord)}
+    return {k: v for k, v in record.items() if k in names}
 
 
 def _scores_record(matrix: np.ndarray, test_set: SegDataset) -> dict[str, Any]:
@@ -320,10 +461,10 @@ def _worst_case(
 
     out = []
     for eps in config.eps:
-        if eps == 0:
-            stacked = [cells[("clean", 0.0)][1]]
-        else:
-            stacked = [cells[(a.display, eps)][1] for a in config.attacks]
+        keys = [("clean", 0.0)] if eps == 0 else [(a.display, eps) for a in config.attacks]
+        if any(key not in cells for key in keys):
+            continue  # a merge of an incomplete cache: the missing cells are reported
+        stacked = [cells[key][1] for key in keys]
         per_attack = np.stack(stacked)  # [A, N, C, C]
         scores = per_image_miou(torch.from_numpy(per_attack)).numpy()  # [A, N]
         scores = np.nan_to_num(scores, nan=np.inf)
@@ -355,6 +496,7 @@ def _write(
     started: float,
     *,
     final: bool,
+    save: bool = True,
 ) -> BenchResults:
     present = {c.key for c in results.cells}
     expected = [
@@ -367,6 +509,8 @@ def _write(
     results.missing = [k for k in expected if k not in present]
     results.seconds = {"total": time.perf_counter() - started, **timing}
     results.sanity = run_sanity_checks(results)
+    if not save:
+        return results
     if final:
         write_reports(results, store.root)
     else:

@@ -67,6 +67,11 @@ def _root(
         level=logging.INFO if verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    if os.environ.get("WORLD_SIZE", "").strip() not in ("", "1"):
+        # Started by torchrun: join the process group before any command runs.
+        from robustseg.engine import distributed
+
+        distributed.init()
 
 
 for _module in _COMMANDS:

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 import typer
 
 from robustseg.bench.config import BenchConfig, from_mapping, load_config, quick_config
+from robustseg.errors import ConfigError
 
 
 def bench(
@@ -39,10 +40,32 @@ def bench(
         typer.Option("--overwrite", help="Replace reports of a different config in --out."),
     ] = False,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bars.")] = False,
+    workers: Annotated[
+        int,
+        typer.Option(
+            help="Local worker processes sharing --out (trainings and cells claimed "
+            "atomically); reports are written when all are done."
+        ),
+    ] = 1,
+    shard: Annotated[
+        str | None,
+        typer.Option(
+            help="INDEX/COUNT: compute only trainings k with k % COUNT == INDEX and their "
+            "cells (one per machine / SLURM array task), then run --merge.",
+        ),
+    ] = None,
+    merge: Annotated[
+        bool,
+        typer.Option(
+            "--merge", help="Only assemble the reports from the cache (after --shard runs)."
+        ),
+    ] = False,
 ) -> None:
     """Train each defense, attack it at every eps, and report the mIoU matrix."""
     from robustseg.bench.report import print_matrices
     from robustseg.bench.runner import run_bench
+    from robustseg.bench.workers import parse_shard, run_worker, run_workers
+    from robustseg.engine import distributed
 
     flags: dict[str, Any] = {
         "out": out,
@@ -62,8 +85,26 @@ def bench(
     if quick:
         base = quick_config(base if config is not None else None)
     settings = from_mapping(given, base=base)
-    results = run_bench(settings, overwrite=overwrite, progress=not no_progress)
+    shard_of = parse_shard(shard)
+    if merge and (shard_of is not None or workers != 1):
+        raise ConfigError("Expected --merge alone, without --shard or --workers")
+    if workers != 1:
+        run_workers(settings, workers, shard=shard_of)
+    elif shard_of is not None:
+        run_worker(settings, shard=shard_of, progress=not no_progress)
+    if shard_of is not None:
+        if distributed.is_main():
+            typer.echo(
+                f"Shard {shard_of[0]}/{shard_of[1]} done in {settings.out}/cache; when every "
+                "shard is done, write the reports with: robustseg bench ... --merge"
+            )
+        return
+    results = run_bench(settings, overwrite=overwrite, progress=not no_progress, merge=merge)
+    if not distributed.is_main():
+        return
     print_matrices(results)
+    if results.missing:
+        typer.echo(f"Missing (not cached): {len(results.missing)} cells, e.g. {results.missing[0]}")
     typer.echo(
         f"Reports in {settings.out}/ (report.html, results.json, matrix.md, matrix.csv, "
         "heatmap.png, curves.png)"

@@ -125,10 +125,10 @@ def train_command(
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bars.")] = False,
 ) -> None:
     """Train a model with a defense; rerunning the same command resumes where it stopped."""
-    from robustseg.engine import TrainConfig, build_model, train
+    from robustseg.engine import TrainConfig, build_model, distributed, train
     from robustseg.registry import DATASETS, DEFENSES
 
-    console = Console()
+    console = Console(quiet=not distributed.is_main())  # under torchrun rank 0 reports
     data_kwargs = parse_assignments(dataset_arg, option="--dataset-arg")
     if image_size is not None:
         data_kwargs["image_size"] = parse_image_size(image_size)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import random
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -83,10 +83,25 @@ def make_loader(
     num_workers: int,
     drop_last: bool,
     pin_memory: bool,
+    batch_sampler: Iterable[list[int]] | None = None,
 ) -> DataLoader[Any]:
-    """A DataLoader over :class:`IndexedDataset` with a seeded generator and workers."""
+    """A DataLoader over :class:`IndexedDataset` with a seeded generator and workers.
+
+    With ``batch_sampler`` (the batches of dataset indices to load, e.g. one rank's shard),
+    ``batch_size``, ``shuffle`` and ``drop_last`` are not used.
+    """
     generator = torch.Generator()
     generator.manual_seed(seed)
+    if batch_sampler is not None:
+        return DataLoader(
+            IndexedDataset(dataset),
+            batch_sampler=batch_sampler,
+            num_workers=num_workers,
+            pin_memory=pin_memory,
+            generator=generator,
+            worker_init_fn=worker_init_fn if num_workers > 0 else None,
+            persistent_workers=False,
+        )
     return DataLoader(
         IndexedDataset(dataset),
         batch_size=batch_size,

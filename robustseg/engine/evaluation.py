@@ -12,9 +12,10 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from robustseg.engine import distributed as _dist
 from robustseg.engine._progress import ProgressBar
 from robustseg.engine._runtime import autocast, eval_mode, make_loader, resolve_device
-from robustseg.errors import ConfigError
+from robustseg.errors import AttackError, ConfigError, NumericalError
 from robustseg.metrics import per_image_confusion, per_image_miou, scores_from_confusion
 
 __all__ = ["EvalResult", "evaluate"]
@@ -148,6 +149,29 @@ class EvalResult:
         }
 
 
+def _span(index: torch.Tensor) -> str:
+    ids = index.tolist()
+    return f"{ids[0]}..{ids[-1]}" if len(ids) > 1 else str(ids[0])
+
+
+def _check_finite(logits: torch.Tensor, label: str, index: torch.Tensor, amp: bool) -> None:
+    """Raise instead of scoring the argmax of NaN/inf logits (a meaningless mIoU)."""
+    finite = torch.isfinite(logits.detach())
+    if bool(finite.all()):
+        return
+    bad = (~finite).flatten(1).any(dim=1)
+    images = [int(i) for i, b in zip(index.tolist(), bad.tolist(), strict=True) if b]
+    kind = "NaN" if bool(torch.isnan(logits).any()) else "infinite"
+    raise NumericalError(
+        f"{label}: the model outputs {kind} logits for dataset images {images[:10]}"
+        + (f" (and {len(images) - 10} more)" if len(images) > 10 else "")
+        + "; its mIoU would be meaningless",
+        hint="evaluate without --amp (float16 can overflow)"
+        if amp
+        else "check the checkpoint's weights (a diverged training run?) and the inputs",
+    )
+
+
 def evaluate(
     model: nn.Module,
     dataset: Dataset[Any],
@@ -160,6 +184,7 @@ def evaluate(
     amp: bool = False,
     keep_predictions: bool = False,
     description: str | None = None,
+    distributed: bool | None = None,
 ) -> EvalResult:
     """Evaluate ``model`` on ``dataset``, clean or under ``attack``.
 
@@ -167,6 +192,12 @@ def evaluate(
     ``device``. The attack gets the dataset indices as ``sample_ids``, so each image's random
     start depends only on the attack's seed and the image, not on the batch it lands in:
     sharded or re-batched evaluations give the same adversarial images.
+
+    Under ``torch.distributed`` (``torchrun``, see :mod:`robustseg.engine.distributed`) every
+    rank must call this: each rank attacks and scores a contiguous run of the batches a
+    single process would run, and the per-image confusion matrices are gathered back into
+    dataset order on every rank, so the result (mIoU, per-image scores) is exactly the
+    single-process one.
 
     Args:
         model: a SegModel (images in [0, 1] -> logits ``[B, C, H, W]``).
@@ -181,12 +212,17 @@ def evaluate(
         amp: mixed-precision forward passes (the attack runs inside autocast too).
         keep_predictions: keep the predicted labels in the result.
         description: text for the progress bar.
+        distributed: shard over the ranks of the process group; ``None`` (default) does when
+            a group of more than one process is initialised, ``False`` evaluates the whole
+            dataset in this process alone.
 
     Returns:
         The :class:`EvalResult`.
 
     Raises:
         ConfigError: a dataset without classes, an empty dataset, or a bad batch size.
+        NumericalError: the model outputs NaN or infinite logits (naming the images).
+        AttackError: the attack cannot run meaningfully (NaN or constant logits).
     """
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(
@@ -204,7 +240,14 @@ def evaluate(
     free_class = getattr(dataset, "free_class", None)
     if len(dataset) == 0:  # type: ignore[arg-type]
         raise ConfigError("Expected a non-empty dataset to evaluate, but it has no items")
+    if distributed is None:
+        _dist.init()
+        distributed = _dist.is_distributed()
+    sharded = bool(distributed) and _dist.is_distributed()
     dev = resolve_device(device)
+    if sharded:
+        dev = _dist.resolve_device(dev)
+        progress = progress and _dist.is_main()
     model.to(dev)
     loader = make_loader(
         dataset,
@@ -214,6 +257,14 @@ def evaluate(
         num_workers=num_workers,
         drop_last=False,
         pin_memory=dev.type == "cuda",
+        batch_sampler=_dist.shard_batches(
+            len(dataset),  # type: ignore[arg-type]
+            batch_size,
+            rank=_dist.rank(),
+            world=_dist.world_size(),
+        )
+        if sharded
+        else None,
     )
     matrices: list[torch.Tensor] = []
     predictions: list[torch.Tensor] = []
@@ -225,22 +276,40 @@ def evaluate(
             masks = masks.to(dev, non_blocking=True)
             with autocast(dev, amp):
                 if attack is not None:
-                    images = attack(model, images, masks, sample_ids=index.tolist())
+                    try:
+                        images = attack(model, images, masks, sample_ids=index.tolist())
+                    except AttackError as exc:
+                        raise AttackError(
+                            f"{label}: {exc.message} (dataset images {_span(index)})",
+                            hint=exc.hint,
+                        ) from exc
                 with torch.no_grad():
                     logits = model(images)
+            _check_finite(logits, label, index, amp)
             pred = logits.argmax(dim=1)
             matrices.append(per_image_confusion(pred, masks, num_classes, ignore_index).cpu())
             if keep_predictions:
                 dtype = torch.uint8 if num_classes <= 256 else torch.int64
                 predictions.append(pred.to("cpu", dtype))
             bar.advance(1)
+    local = (
+        torch.cat(matrices)
+        if matrices
+        else torch.zeros((0, num_classes, num_classes), dtype=torch.int64)
+    )
+    if sharded:
+        local = _dist.gather_rows(local.to(dev)).cpu()
+        if keep_predictions:
+            shards: list[Any] = [None] * _dist.world_size()
+            torch.distributed.all_gather_object(shards, predictions)
+            predictions = [p for shard in shards for p in shard]
     seconds = time.perf_counter() - start
     kept = None
     if keep_predictions and predictions:
         shapes = {p.shape[1:] for p in predictions}
         kept = torch.cat(predictions) if len(shapes) == 1 else None
     return EvalResult.from_confusion(
-        torch.cat(matrices),
+        local,
         class_names=class_names,
         free_class=free_class,
         attack=attack.describe() if attack is not None and hasattr(attack, "describe") else None,

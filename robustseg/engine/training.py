@@ -5,13 +5,16 @@ stopping on the clean validation mIoU, automatic device choice, optional mixed p
 channels-last, every RNG seeded, a rich progress bar with the loss terms, per-epoch metrics in
 ``out_dir/metrics.jsonl`` and checkpoints in ``out_dir``:
 
-=========================  ===========================================================
-``last.safetensors``       the model after the last completed epoch (+ ``last.json``)
-``last.state.safetensors`` optimizer, gradient scaler and step counter of that epoch
-``best.safetensors``       the model of the best epoch (+ ``best.json``): highest clean
-                           validation mIoU, or the last epoch when there is no val set
-``metrics.jsonl``          one JSON line per completed epoch
-=========================  ===========================================================
+===============================  =====================================================
+``last.safetensors``             the model after the last completed epoch (+ ``.json``)
+``last.state.safetensors``       optimizer, gradient scaler and step counter of that epoch
+``previous.state.safetensors``   the same of the epoch before (so a kill between writing
+                                 the state and ``last.safetensors`` can still resume)
+``best.safetensors``             the model of the best epoch (+ ``best.json``): highest
+                                 clean validation mIoU, or the last epoch without val set
+``metrics.jsonl``                one JSON line per completed epoch (``skipped_steps``:
+                                 steps the mixed-precision gradient scaler skipped)
+===============================  =====================================================
 
 Resume: calling :func:`train` again with the same ``out_dir`` and the same configuration
 (model spec, defense, datasets, train config: everything but device, workers and logging)
@@ -20,12 +23,23 @@ continues after the last completed epoch; a different configuration raises
 per epoch from ``(seed, epoch)`` (python, numpy, torch, the data order, and the attack's
 ``sample_ids = epoch * len(train_set) + index``), so a resumed run equals an uninterrupted
 one. A KeyboardInterrupt mid-epoch leaves the checkpoint of the last completed epoch.
+
+Distributed (``torchrun``, see :mod:`robustseg.engine.distributed`): every rank calls
+:func:`train`; the objective runs inside ``DistributedDataParallel`` (gradients averaged over
+the ranks), ``config.batch_size`` is the *global* batch (a multiple of ``WORLD_SIZE``) and
+each rank takes its slice of every single-process batch
+(:class:`~robustseg.engine.distributed.ShardedBatchSampler`) with the same ``sample_ids``, so
+the attacks see the same per-image seeds as in one process. BatchNorm becomes SyncBatchNorm
+on CUDA; on CPU (gloo) it stays per-rank BatchNorm (statistics of the local batch; rank 0's
+running statistics are broadcast). Rank 0 alone resumes, writes checkpoints and
+``metrics.jsonl``; its decisions and the optimizer state are broadcast.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -36,6 +50,8 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from robustseg._atomic import make_dirs
+from robustseg.engine import distributed as _dist
 from robustseg.engine._io import (
     atomic_write_text,
     config_hash,
@@ -54,14 +70,24 @@ from robustseg.engine._runtime import (
 from robustseg.engine.checkpoint import load_state, model_metadata, read_metadata, save_model
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.evaluation import evaluate
-from robustseg.errors import CheckpointError, ConfigError, RobustSegError
+from robustseg.errors import CheckpointError, ConfigError, NumericalError
 
-__all__ = ["BEST", "LAST", "METRICS", "STATE", "TrainResult", "train"]
+__all__ = [
+    "BEST",
+    "LAST",
+    "METRICS",
+    "PREVIOUS_STATE",
+    "STATE",
+    "TrainResult",
+    "scaler_step",
+    "train",
+]
 
 logger = logging.getLogger(__name__)
 
 LAST = "last.safetensors"
 STATE = "last.state.safetensors"
+PREVIOUS_STATE = "previous.state.safetensors"
 BEST = "best.safetensors"
 METRICS = "metrics.jsonl"
 
@@ -232,7 +258,7 @@ def train(
             checkpoint (nothing is overwritten).
         ConfigError: a model and dataset that do not fit, or a defense that cannot work with
             the model (e.g. unknown hidden layers), raised before anything is written.
-        RobustSegError: the loss became NaN or infinite.
+        NumericalError: the loss became NaN or infinite (epoch, step and terms named).
         KeyboardInterrupt: re-raised after an interrupt; the last completed epoch is kept.
     """
     start_time = time.perf_counter()
@@ -242,11 +268,18 @@ def train(
     show = config.progress if progress is None else progress
     _check_compatible(model, train_set, val_set)
     defense.check_model(model)
-    device = resolve_device(config.device)
+    _dist.init()
+    distributed = _dist.is_distributed()
+    device = _dist.resolve_device(resolve_device(config.device))
+    if distributed:
+        show = show and _dist.is_main()
     fingerprint = _fingerprint(model, defense, train_set, val_set, config)
     run_hash = config_hash(fingerprint)
     folder = Path(out_dir) if out_dir is not None else None
 
+    if distributed and device.type == "cuda":
+        # Exact batch statistics over the global batch (SyncBatchNorm needs CUDA tensors).
+        model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
     model.to(device)
     if config.channels_last:
         model.to(memory_format=torch.channels_last)
@@ -265,8 +298,29 @@ def train(
     best_metric: float | None = None
     bad_epochs = 0
     stopped_early = False
-    if folder is not None and (folder / LAST).exists():
-        resumed = _resume(folder, model, optimizer, scaler, fingerprint, run_hash)
+    resumed = None
+    if folder is not None:
+        root = folder
+
+        def _load() -> dict[str, Any] | None:
+            if not (root / LAST).exists():
+                return None
+            return _resume(root, model, optimizer, scaler, fingerprint, run_hash)
+
+        # Rank 0 reads the checkpoint; its model reaches the others through DDP's initial
+        # broadcast, the optimizer and scaler state through this one.
+        resumed = _dist.run_on_main(_load)
+        if distributed and resumed is not None:
+            states = _dist.broadcast_object(
+                (optimizer.state_dict(), scaler.state_dict() if scaler.is_enabled() else None)
+                if _dist.is_main()
+                else None
+            )
+            if states is not None and not _dist.is_main():
+                optimizer.load_state_dict(states[0])
+                if states[1] is not None:
+                    scaler.load_state_dict(states[1])
+    if resumed is not None:
         history = resumed["history"]
         completed = int(resumed["epoch"])
         global_step = int(resumed["global_step"])
@@ -277,18 +331,35 @@ def train(
         model.to(device)
         logger.info("resuming %s after epoch %d", folder, completed)
     resumed_from = completed
-    if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
+    writes = folder is not None and _dist.is_main()
+    if folder is not None and writes:
+        make_dirs(folder)
         atomic_write_text(folder / METRICS, "".join(dumps(r) + "\n" for r in history))
 
     train_len = len(train_set)  # type: ignore[arg-type]
     batch_size = min(config.batch_size, train_len)
+    world = _dist.world_size()
+    objective: Any = None
+    if distributed:
+        if batch_size % world:
+            raise ConfigError(
+                f"Expected `batch_size` ({batch_size}) to be a multiple of the number of "
+                f"processes ({world}) for distributed training",
+                hint="the batch size is global: each process gets batch_size / WORLD_SIZE",
+            )
+        objective = torch.nn.parallel.DistributedDataParallel(
+            _dist.DistributedObjective(model, defense),
+            device_ids=[device.index] if device.type == "cuda" else None,
+            # A defense may leave parameters without gradient (e.g. a head it does not use).
+            find_unused_parameters=True,
+        )
     # Drop the ragged last batch (a batch of 1 breaks BatchNorm and contrastive distances).
     batches = train_len // batch_size
     steps_per_epoch = min(batches, config.steps_per_epoch or batches)
     total_steps = config.epochs * steps_per_epoch
 
     def _finish() -> TrainResult:
+        _dist.barrier()  # rank 0's files exist when train returns on any rank
         return TrainResult(
             model=model,
             history=history,
@@ -320,9 +391,15 @@ def train(
             num_workers=config.num_workers,
             drop_last=True,
             pin_memory=device.type == "cuda",
+            batch_sampler=_dist.ShardedBatchSampler(
+                train_len, batch_size, seed=epoch_seed, rank=_dist.rank(), world=world
+            )
+            if distributed
+            else None,
         )
         sums: dict[str, float] = {}
         steps = 0
+        skipped = 0
         model.train()
         try:
             with ProgressBar(
@@ -340,17 +417,20 @@ def train(
                         images = images.contiguous(memory_format=torch.channels_last)
                     sample_ids = (index + epoch * train_len).tolist()
                     with autocast(device, config.amp):
-                        loss, logs = defense.loss(model, images, masks, sample_ids=sample_ids)
+                        if objective is not None:
+                            loss, logs = objective(images, masks, sample_ids)
+                        else:
+                            loss, logs = defense.loss(model, images, masks, sample_ids=sample_ids)
+                    if distributed:
+                        # Global means (and one finite check that agrees on every rank).
+                        logs = _dist.all_reduce_mean(logs)
                     if not math.isfinite(float(logs.get("total", float(loss.detach())))):
-                        raise RobustSegError(
+                        raise NumericalError(
                             f"Training loss is not finite at epoch {epoch + 1}, step {steps + 1}: "
                             f"{format_terms(logs)}",
                             hint="lower the learning rate, or turn off mixed precision",
                         )
-                    optimizer.zero_grad(set_to_none=True)
-                    scaler.scale(loss).backward()
-                    scaler.step(optimizer)
-                    scaler.update()
+                    skipped += scaler_step(scaler, optimizer, loss)
                     global_step += 1
                     steps += 1
                     for key, value in logs.items():
@@ -367,7 +447,7 @@ def train(
                             format_terms(means),
                         )
         except KeyboardInterrupt:
-            if folder is not None and completed:
+            if writes and completed:
                 logger.warning(
                     "interrupted during epoch %d; the checkpoint of epoch %d in %s is kept and "
                     "a rerun resumes from it",
@@ -381,8 +461,20 @@ def train(
             "steps": steps,
             "lr": optimizer.param_groups[0]["lr"],
             "train": {k: v / max(steps, 1) for k, v in sums.items()},
+            "skipped_steps": skipped,
         }
+        if skipped:
+            logger.warning(
+                "epoch %d: the gradient scaler skipped %d of %d steps (inf/NaN gradients in "
+                "float16); loss scale now %g",
+                epoch + 1,
+                skipped,
+                steps,
+                scaler.get_scale(),
+            )
         improved = True
+        # Plain BatchNorm under DDP: give every rank rank 0's running statistics.
+        _dist.sync_buffers(model)
         if val_set is not None:
             scores = evaluate(
                 model,
@@ -415,7 +507,7 @@ def train(
         record["seconds"] = time.perf_counter() - epoch_start
         history.append(record)
         logger.info("epoch %d done: %s", completed, dumps(record))
-        if folder is not None:
+        if folder is not None and writes:
             meta = {
                 **dict(metadata or {}),
                 **fingerprint,
@@ -433,6 +525,10 @@ def train(
             if improved:
                 save_model(model, folder / BEST, metadata={**meta, "kind": "best"})
             tensors, structure = _encode_optimizer(optimizer)
+            # Keep the previous epoch's state until LAST names the new epoch: a kill between
+            # the two writes must leave a resumable pair (see _read_state).
+            if (folder / STATE).exists():
+                os.replace(folder / STATE, folder / PREVIOUS_STATE)
             write_safetensors(
                 folder / STATE,
                 tensors,
@@ -444,8 +540,7 @@ def train(
                 },
             )
             save_model(model, folder / LAST, metadata={**meta, "kind": "last"})
-            with (folder / METRICS).open("a", encoding="utf-8") as handle:
-                handle.write(dumps(record) + "\n")
+            atomic_write_text(folder / METRICS, "".join(dumps(r) + "\n" for r in history))
         if stopped_early:
             logger.info(
                 "early stopping after epoch %d: no val mIoU gain for %d epochs",
@@ -454,6 +549,45 @@ def train(
             )
             break
     return _finish()
+
+
+def scaler_step(
+    scaler: torch.amp.GradScaler, optimizer: torch.optim.Optimizer, loss: torch.Tensor
+) -> bool:
+    """Backward pass and optimizer step through ``scaler``; whether the step was skipped.
+
+    With mixed precision the scaler skips a step whose gradients hold inf/NaN (float16
+    overflow) and lowers its scale; that is detected as a lower scale after ``update()``.
+    A disabled scaler never skips.
+    """
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    before = scaler.get_scale() if scaler.is_enabled() else 0.0
+    scaler.step(optimizer)
+    scaler.update()
+    return scaler.is_enabled() and scaler.get_scale() < before
+
+
+def _read_state(folder: Path, epoch: Any) -> tuple[Path, dict[str, torch.Tensor], Any]:
+    """The training state of ``epoch``: ``STATE``, or ``PREVIOUS_STATE`` after a kill between
+    writing the new state and the new ``LAST``.
+
+    Raises:
+        CheckpointError: no state of that epoch, or a corrupt one.
+    """
+    found = []
+    for path in (folder / STATE, folder / PREVIOUS_STATE):
+        if not path.exists():
+            continue
+        tensors, state = read_safetensors(path)
+        if state and state.get("epoch") == epoch:
+            return path, tensors, state
+        found.append(f"'{path}' is of epoch {None if not state else state.get('epoch')}")
+    raise CheckpointError(
+        f"No training state of epoch {epoch} (the epoch of '{folder / LAST}') in '{folder}': "
+        + ("; ".join(found) or f"'{folder / STATE}' does not exist"),
+        hint="delete the output folder to start over",
+    )
 
 
 def _resume(
@@ -480,15 +614,7 @@ def _resume(
             f"(hash {meta.get('config_hash')} vs {run_hash}): {shown or 'unknown differences'}",
             hint="use another output folder, or delete this one to start over",
         )
-    state_path = folder / STATE
-    tensors, state = read_safetensors(state_path)
-    if not state or state.get("epoch") != meta.get("epoch"):
-        raise CheckpointError(
-            f"Training state '{state_path}' does not match '{last}' (epoch "
-            f"{None if not state else state.get('epoch')} vs {meta.get('epoch')}); the run was "
-            "interrupted while saving",
-            hint="delete the output folder to start over",
-        )
+    state_path, tensors, state = _read_state(folder, meta.get("epoch"))
     load_state(model, last)
     try:
         optimizer.load_state_dict(_decode_optimizer(tensors, state["optimizer"]))

@@ -73,8 +73,14 @@ def _command_lines() -> list[tuple[str, str]]:
         for match in FENCE.finditer(text):
             if match.group(1) not in ("bash", "sh", "console"):
                 continue
-            for raw in match.group(2).splitlines():
+            # Join shell continuation lines (a trailing backslash) into one command.
+            block = re.sub(r"\\\n\s*", " ", match.group(2))
+            for raw in block.splitlines():
                 command = raw.split(" #", 1)[0].strip().removeprefix("$ ").strip()
+                # `torchrun ... -m robustseg train ...` runs the same CLI.
+                command = command.split(" -m robustseg ", 1)[-1]
+                if " -m robustseg " in raw:
+                    command = "robustseg " + command
                 if command.startswith(("robustseg ", ".venv/bin/robustseg ")):
                     lines.append((page.name, command))
         for inline in re.findall(r"`((?:\.venv/bin/)?robustseg [^`]+)`", text):
