@@ -27,13 +27,14 @@ carry a ``worker`` field: who computed what.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
 import os
 import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -51,6 +52,17 @@ from robustseg.errors import ConfigError, RobustSegError
 __all__ = ["WorkerSummary", "parse_shard", "run_worker", "run_workers"]
 
 logger = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _released_on_error(board: ClaimBoard | None, key: str) -> Iterator[None]:
+    """Give the claim ``key`` back when the work under it fails (or is interrupted)."""
+    try:
+        yield
+    except BaseException:
+        if board is not None:
+            board.release(key)
+        raise
 
 
 def parse_shard(value: str | None) -> tuple[int, int] | None:
@@ -210,7 +222,7 @@ def run_worker(
                         waiting = True  # another worker trains it: its cells wait
                         continue
                 if record is None:
-                    try:
+                    with _released_on_error(board, key):
                         record = train_block(
                             prep,
                             store,
@@ -220,10 +232,6 @@ def run_worker(
                             console=console,
                             worker=name,
                         )
-                    except BaseException:
-                        if board is not None:
-                            board.release(key)
-                        raise
                     finish(key, "train", train_hash)
                     summary.trained.append(train_hash)
                     worked = True
@@ -234,7 +242,7 @@ def run_worker(
                     if not claim(key, partial(store.cell, cell_hash)):
                         waiting = waiting or not cached(cell_hash)
                         continue
-                    try:
+                    with _released_on_error(board, key):
                         _, model = eval_cell(
                             prep,
                             store,
@@ -246,10 +254,6 @@ def run_worker(
                             console=console,
                             worker=name,
                         )
-                    except BaseException:
-                        if board is not None:
-                            board.release(key)
-                        raise
                     finish(key, "cell", cell_hash)
                     summary.cells.append(cell_hash)
                     worked = True

@@ -92,26 +92,21 @@ def make_loader(
     """
     generator = torch.Generator()
     generator.manual_seed(seed)
+    common: dict[str, Any] = {
+        "num_workers": num_workers,
+        "pin_memory": pin_memory,
+        "generator": generator,
+        "worker_init_fn": worker_init_fn if num_workers > 0 else None,
+        "persistent_workers": False,
+    }
     if batch_sampler is not None:
-        return DataLoader(
-            IndexedDataset(dataset),
-            batch_sampler=batch_sampler,
-            num_workers=num_workers,
-            pin_memory=pin_memory,
-            generator=generator,
-            worker_init_fn=worker_init_fn if num_workers > 0 else None,
-            persistent_workers=False,
-        )
+        return DataLoader(IndexedDataset(dataset), batch_sampler=batch_sampler, **common)
     return DataLoader(
         IndexedDataset(dataset),
         batch_size=batch_size,
         shuffle=shuffle,
-        num_workers=num_workers,
         drop_last=drop_last,
-        pin_memory=pin_memory,
-        generator=generator,
-        worker_init_fn=worker_init_fn if num_workers > 0 else None,
-        persistent_workers=False,
+        **common,
     )
 
 
