@@ -34,3 +34,4 @@ nav:
       - CLI: cli.md
       - Bench config: bench.md
   - Results: results.md
+  - 'Study: the hidden-distance loss': study-hidden.md
