@@ -72,6 +72,16 @@ class HiddenAdversarialTraining(Defense):
     training attack (default PGD, L-inf, eps 0.01 in pixel space, 3 steps). The paper finds
     ``lambda <= 1`` helps and ``lambda = 10`` over-smooths.
 
+    Defaults: every encoder stage, ``mse``, ``lambda = 1``, the mixed base and the clean
+    features detached (a fixed target), the setting chosen by robustseg's hidden-loss study
+    (docs/study-hidden.md, ``benchmarks/study_hidden.py``): SegFormer-B0 from scratch, one
+    factor at a time around the previous default, strong evaluation (PGD 20 steps x 2
+    restarts, SegPGD, CosPGD and the per-image worst case at eps 0.005, 0.01, 0.02), 3
+    seeds. Detaching the clean features was the only change in the top three on both data
+    sets: robust mIoU 0.810 +- 0.016 against AT's 0.775 +- 0.024 on synthetic-indoor (3/3
+    seeds), 0.739 +- 0.005 against 0.738 +- 0.002 on CamVid (no difference; mixed-at
+    0.723 +- 0.016), and a far smaller spread over seeds than without detaching.
+
     Cost: the features are captured by forward hooks in the same two forward passes (clean
     and adversarial) that give the CE terms, through ``model.forward_features``: no extra
     forward pass, so a step costs the same as ``mixed-at`` plus the distance. With
@@ -91,7 +101,8 @@ class HiddenAdversarialTraining(Defense):
         lam: ``lambda >= 0``, the weight of the hidden loss (default 1.0).
         base: ``"mixed"`` or ``"adv"``.
         clean_weight: ``w`` of the mixed objective, in [0, 1] (default 0.5).
-        detach_clean: stop gradients through the clean features (they become a fixed target).
+        detach_clean: stop gradients through the clean features (they become a fixed
+            target; default ``True``, see above).
         distance_kwargs: parameters of the distance, e.g. ``{"temperature": 0.5}``.
         attack: the training attack (see :class:`~robustseg.defenses.base.Defense`).
         ignore_index: label of unlabeled pixels.
@@ -118,7 +129,7 @@ class HiddenAdversarialTraining(Defense):
         lam: float = 1.0,
         base: str = "mixed",
         clean_weight: float = 0.5,
-        detach_clean: bool = False,
+        detach_clean: bool = True,
         distance_kwargs: Mapping[str, Any] | None = None,
         attack: Attack | Mapping[str, Any] | str | None = None,
         ignore_index: int = 255,
