@@ -10,7 +10,7 @@ Stages, each a real bench run whose cache makes every training happen once:
 2. ``seeds DATASET``: seeds 1 and 2 of the baselines and of the best three ``hidden-at``
    settings of stage 1 (ranked by the robust score: worst-case mIoU averaged over eps
    0.005, 0.01, 0.02).
-3. ``deeplab``: DeepLabV3-ResNet18 on CamVid, seeds 0 and 1, baselines and the best setting
+3. ``deeplab``: DeepLabV3-ResNet18 on CamVid, seeds 0-2, baselines and the best setting
    (best mean robust score over the three SegFormer seeds).
 4. ``report``: docs/study-hidden/results.json (every cell of every run), the tables of
    docs/study-hidden.md (derived from that file only; a test re-derives them) and the plots.
@@ -41,7 +41,7 @@ ROBUST_EPS = (0.005, 0.01, 0.02)
 BASELINES = ("none", "at", "mixed-at")
 DATASETS = ("camvid", "synthetic")
 SEEDS = (0, 1, 2)
-DEEPLAB_SEEDS = (0, 1)
+DEEPLAB_SEEDS = (0, 1, 2)
 WORST = "worst-case"
 #: The centre of the one-factor-at-a-time sweep (the library default before the study).
 CENTRE = {

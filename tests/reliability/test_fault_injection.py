@@ -163,6 +163,16 @@ def _kill_when(
     return False
 
 
+def _kill_at_random_time(args: list[str], out: Path, rng: random.Random) -> None:
+    """Start the CLI, SIGKILL it after a random 0.5-4 s, check every visible file."""
+    delay = rng.uniform(0.5, 4.0)
+    print(f"kill after {delay:.2f} s")
+    proc = _start(args)
+    started = time.monotonic()
+    _kill_when(proc, out, lambda: time.monotonic() - started > delay)
+    check_visible_files(out)
+
+
 def _killed(code: int) -> bool:
     return code == -signal.SIGKILL
 
@@ -208,12 +218,7 @@ def test_bench_killed_at_several_points_resumes_to_the_same_results(tmp_path: Pa
         _finish(proc)
     check_visible_files(out)
     # 4: at a random moment.
-    delay = rng.uniform(0.5, 4.0)
-    print(f"kill after {delay:.2f} s")
-    proc = _start(args)
-    started = time.monotonic()
-    _kill_when(proc, out, lambda: time.monotonic() - started > delay)
-    check_visible_files(out)
+    _kill_at_random_time(args, out, rng)
 
     finished = {
         p: p.stat().st_mtime_ns
@@ -285,12 +290,7 @@ def test_train_killed_at_several_points_resumes_to_the_same_model(tmp_path: Path
     _run(args, FAULT_PLAN=f"{n}:before")
     check_visible_files(out)
     # 4: at a random moment.
-    delay = rng.uniform(0.5, 4.0)
-    print(f"kill after {delay:.2f} s")
-    proc = _start(args)
-    started = time.monotonic()
-    _kill_when(proc, out, lambda: time.monotonic() - started > delay)
-    check_visible_files(out)
+    _kill_at_random_time(args, out, rng)
 
     code, err = _run(args)
     assert code == 0, err
