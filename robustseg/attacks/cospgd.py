@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import torch
-
-from robustseg.attacks.pgd import PGD
+from robustseg.attacks.pgd import PresetLossPGD
 from robustseg.registry import ATTACKS
 
 __all__ = ["CosPGD"]
@@ -13,7 +11,7 @@ __all__ = ["CosPGD"]
 @ATTACKS.register(
     "cospgd", description="CosPGD (Agnihotri & Keuper 2024): PGD, CE weighted by cosine, L-inf/L2."
 )
-class CosPGD(PGD):
+class CosPGD(PresetLossPGD):
     """CosPGD (Agnihotri, Jung & Keuper, "CosPGD: an efficient white-box adversarial
     attack for pixel-wise prediction tasks", ICML 2024).
 
@@ -44,33 +42,4 @@ class CosPGD(PGD):
     """
 
     name = "cospgd"
-
-    def __init__(
-        self,
-        *,
-        eps: float = 0.01,
-        norm: str = "linf",
-        steps: int = 10,
-        alpha: float | None = None,
-        random_start: bool = True,
-        restarts: int = 1,
-        ignore_index: int = 255,
-        seed: int = 0,
-        targeted: bool = False,
-        target: str | torch.Tensor | None = None,
-        free_class: int = 1,
-    ) -> None:
-        super().__init__(
-            eps=eps,
-            norm=norm,
-            steps=steps,
-            alpha=alpha,
-            random_start=random_start,
-            restarts=restarts,
-            loss="cospgd",
-            ignore_index=ignore_index,
-            seed=seed,
-            targeted=targeted,
-            target=target,
-            free_class=free_class,
-        )
+    preset_loss = "cospgd"

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 
@@ -16,7 +17,7 @@ from robustseg.attacks.losses import LOSSES
 from robustseg.errors import ConfigError
 from robustseg.registry import ATTACKS
 
-__all__ = ["PGD", "default_alpha", "resolve_loss"]
+__all__ = ["PGD", "PresetLossPGD", "default_alpha", "resolve_loss"]
 
 #: ``alpha = ALPHA_FACTOR * eps / steps`` unless given (Madry et al.'s 2.5 eps / steps).
 ALPHA_FACTOR = 2.5
@@ -179,3 +180,28 @@ class PGD(Attack):
         if best is None:  # pragma: no cover - restarts >= 1 is validated
             raise ConfigError("Expected argument `restarts` >= 1")
         return best
+
+
+class PresetLossPGD(PGD):
+    """PGD whose loss is fixed by the subclass (``preset_loss``), e.g. SegPGD and CosPGD.
+
+    The subclass's signature is PGD's without ``loss`` (set in ``__init_subclass__``), so the
+    registry's argument check, ``robustseg list`` and the CLI see the real parameters.
+    """
+
+    preset_loss: ClassVar[str]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        signature = inspect.signature(PGD)
+        cls.__signature__ = signature.replace(  # type: ignore[attr-defined]
+            parameters=[p for name, p in signature.parameters.items() if name != "loss"]
+        )
+
+    def __init__(self, **kwargs: Any) -> None:
+        if "loss" in kwargs:
+            raise ConfigError(
+                f"Attack '{self.name}' has the fixed loss '{self.preset_loss}'; "
+                "use pgd with `loss` for another one"
+            )
+        super().__init__(**kwargs, loss=self.preset_loss)

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import torch
-
-from robustseg.attacks.pgd import PGD
+from robustseg.attacks.pgd import PresetLossPGD
 from robustseg.registry import ATTACKS
 
 __all__ = ["SegPGD"]
@@ -13,7 +11,7 @@ __all__ = ["SegPGD"]
 @ATTACKS.register(
     "segpgd", description="SegPGD (Gu et al. 2022): PGD re-weighting fooled pixels, L-inf/L2."
 )
-class SegPGD(PGD):
+class SegPGD(PresetLossPGD):
     """SegPGD (Gu, Zhao, Tresp & Torr, "SegPGD: An Effective and Efficient Adversarial
     Attack for Evaluating and Boosting Segmentation Robustness", ECCV 2022).
 
@@ -43,33 +41,4 @@ class SegPGD(PGD):
     """
 
     name = "segpgd"
-
-    def __init__(
-        self,
-        *,
-        eps: float = 0.01,
-        norm: str = "linf",
-        steps: int = 10,
-        alpha: float | None = None,
-        random_start: bool = True,
-        restarts: int = 1,
-        ignore_index: int = 255,
-        seed: int = 0,
-        targeted: bool = False,
-        target: str | torch.Tensor | None = None,
-        free_class: int = 1,
-    ) -> None:
-        super().__init__(
-            eps=eps,
-            norm=norm,
-            steps=steps,
-            alpha=alpha,
-            random_start=random_start,
-            restarts=restarts,
-            loss="segpgd",
-            ignore_index=ignore_index,
-            seed=seed,
-            targeted=targeted,
-            target=target,
-            free_class=free_class,
-        )
+    preset_loss = "segpgd"
