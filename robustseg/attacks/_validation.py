@@ -1,93 +1,20 @@
-"""Argument and input checks shared by the attacks (torchmetrics-style messages)."""
+"""Input checks of the attacks (tensors); argument checks live in :mod:`robustseg.validation`."""
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
 from typing import Any
 
 import torch
 
 from robustseg.errors import ConfigError
-
-NORMS = ("linf", "l2")
-_NORM_ALIASES = {"linf": "linf", "inf": "linf", "l-inf": "linf", "l_inf": "linf", "l2": "l2"}
-
-
-def check_norm(norm: Any, *, choices: Sequence[str] = NORMS) -> str:
-    """The canonical norm name (``"linf"`` or ``"l2"``) of ``norm``.
-
-    Raises:
-        ConfigError: an unknown norm, or one this attack does not support.
-    """
-    canonical = _NORM_ALIASES.get(norm.lower()) if isinstance(norm, str) else None
-    if canonical is None or canonical not in choices:
-        raise ConfigError(
-            f"Expected argument `norm` to be one of {', '.join(repr(c) for c in choices)}, "
-            f"but got {norm!r}"
-        )
-    return canonical
-
-
-def check_eps(eps: Any, *, norm: str) -> float:
-    """``eps`` as a float: finite, >= 0 and, for L-inf, <= 1 (pixel space).
-
-    An L2 radius may exceed 1 (the L2 norm of a whole image perturbation).
-
-    Raises:
-        ConfigError: naming ``eps`` and the value.
-    """
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)):
-        raise ConfigError(f"Expected argument `eps` to be a float, but got {eps!r}")
-    value = float(eps)
-    if math.isnan(value) or math.isinf(value):
-        raise ConfigError(f"Expected argument `eps` to be a finite float, but got {eps}")
-    if norm == "linf" and not 0.0 <= value <= 1.0:
-        raise ConfigError(
-            f"Expected argument `eps` to be a float in [0, 1], but got {eps}",
-            hint="eps is in pixel space [0, 1]: 0.01 means 2.55/255",
-        )
-    if value < 0.0:
-        raise ConfigError(f"Expected argument `eps` to be a float >= 0, but got {eps}")
-    return value
-
-
-def check_positive_float(name: str, value: Any) -> float:
-    """``value`` as a finite float > 0.
-
-    Raises:
-        ConfigError: naming ``name``.
-    """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"Expected argument `{name}` to be a float > 0, but got {value!r}")
-    out = float(value)
-    if not math.isfinite(out) or out <= 0.0:
-        raise ConfigError(f"Expected argument `{name}` to be a finite float > 0, but got {value}")
-    return out
-
-
-def check_int(name: str, value: Any, *, minimum: int | None = None) -> int:
-    """``value`` as an int (not a bool), optionally ``>= minimum``.
-
-    Raises:
-        ConfigError: naming ``name``.
-    """
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"Expected argument `{name}` to be an int, but got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ConfigError(f"Expected argument `{name}` to be an int >= {minimum}, but got {value}")
-    return value
-
-
-def check_bool(name: str, value: Any) -> bool:
-    """``value`` as a bool.
-
-    Raises:
-        ConfigError: naming ``name``.
-    """
-    if not isinstance(value, bool):
-        raise ConfigError(f"Expected argument `{name}` to be a bool, but got {value!r}")
-    return value
+from robustseg.validation import (  # noqa: F401  (re-exported while callers move)
+    NORMS,
+    check_bool,
+    check_eps,
+    check_int,
+    check_norm,
+    check_positive_float,
+)
 
 
 def check_labels(labels: Any, images: torch.Tensor, *, name: str = "labels") -> torch.Tensor:
