@@ -29,6 +29,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from robustseg._atomic import atomic_write_bytes, atomic_write_text, make_dirs
+from robustseg.cli._options import parse_assignments
 from robustseg.errors import ConfigError
 
 __all__ = ["attack_command", "register"]
@@ -205,7 +206,6 @@ def attack_command(
     and a metrics summary."""
     import torch
 
-    from robustseg.cli.train import parse_assignments
     from robustseg.engine import resolve_device
     from robustseg.metrics import ConfusionMatrix, per_image_miou
     from robustseg.registry import ATTACKS, DATASETS

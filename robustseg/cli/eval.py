@@ -11,38 +11,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from robustseg.cli.train import parse_assignments, parse_image_size
+from robustseg.cli._options import parse_assignments, parse_eps, parse_image_size
 from robustseg.errors import ConfigError
 
-__all__ = ["eval_command", "parse_eps", "register"]
-
-
-def parse_eps(text: str) -> list[float]:
-    """``"0,0.005,0.01"`` -> ``[0.0, 0.005, 0.01]`` (pixel space; 0 means clean).
-
-    Raises:
-        ConfigError: an entry that is not a number in [0, 1].
-    """
-    values = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            value = float(part)
-        except ValueError:
-            raise ConfigError(
-                f"Expected `--eps` as comma-separated numbers, but got {part!r}"
-            ) from None
-        if not math.isfinite(value) or not 0.0 <= value <= 1.0:
-            raise ConfigError(
-                f"Expected every `--eps` in [0, 1] (pixel space), but got {value}",
-                hint="0.01 in pixel space is 2.55/255",
-            )
-        values.append(value)
-    if not values:
-        raise ConfigError("Expected at least one value in `--eps`, but got none")
-    return values
+__all__ = ["eval_command", "register"]
 
 
 def _first_items(base: Any, length: int) -> Any:

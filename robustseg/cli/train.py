@@ -2,66 +2,17 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
+from robustseg.cli._options import parse_assignments, parse_image_size
 from robustseg.errors import ConfigError
 
-__all__ = ["parse_assignments", "parse_image_size", "register", "train_command"]
-
-
-def _parse_value(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def parse_assignments(items: list[str] | None, *, option: str) -> dict[str, Any]:
-    """Parse repeated ``key=value`` options; values are JSON when they parse, else strings.
-
-    ``variant=tiny`` -> ``"tiny"``, ``lam=1`` -> ``1``, ``layers=["a","b"]`` -> a list,
-    ``detach_clean=true`` -> ``True``, ``layers={"encoder.stage4": 2}`` -> a dict.
-
-    Raises:
-        ConfigError: an item without ``=`` or with an empty key, naming the option.
-    """
-    parsed: dict[str, Any] = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ConfigError(
-                f"Expected `{option}` as key=value, but got {item!r}",
-                hint=f"e.g. {option} variant=tiny (values are parsed as JSON when possible)",
-            )
-        parsed[key] = _parse_value(value.strip())
-    return parsed
-
-
-def parse_image_size(text: str | None) -> int | list[int] | None:
-    """``"64"`` -> ``64``; ``"48x64"`` or ``"48,64"`` -> ``[48, 64]`` (height, width).
-
-    Raises:
-        ConfigError: anything else, or sizes below 1.
-    """
-    if text is None:
-        return None
-    parts = [p.strip() for p in text.lower().replace("x", ",").split(",")]
-    try:
-        sizes = [int(p) for p in parts]
-    except ValueError:
-        sizes = []
-    if len(sizes) not in (1, 2) or any(s < 1 for s in sizes):
-        raise ConfigError(
-            f"Expected `--image-size` as SIDE or HxW (e.g. 64 or 48x64), but got {text!r}"
-        )
-    return sizes[0] if len(sizes) == 1 else sizes
+__all__ = ["register", "train_command"]
 
 
 def _default_val_split(dataset: str, requested: str) -> str | None:

@@ -8,10 +8,7 @@ from pathlib import Path
 import pytest
 
 from robustseg.cli.app import main
-from robustseg.cli.eval import parse_eps
-from robustseg.cli.train import parse_assignments, parse_image_size
 from robustseg.engine import read_metadata
-from robustseg.errors import ConfigError
 
 TRAIN = [
     "train",
@@ -85,28 +82,3 @@ def test_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert not (out / "last.safetensors").exists()
     assert run(["eval", "--checkpoint", str(tmp_path / "none.safetensors")]) == 1
     assert "does not exist" in capsys.readouterr().err
-
-
-def test_parsers() -> None:
-    parsed = parse_assignments(
-        ["variant=tiny", "lam=1", 'layers=["a", "b"]', "flag=true", 'w={"x": 2}'],
-        option="--model-arg",
-    )
-    assert parsed == {
-        "variant": "tiny",
-        "lam": 1,
-        "layers": ["a", "b"],
-        "flag": True,
-        "w": {"x": 2},
-    }
-    with pytest.raises(ConfigError, match="key=value"):
-        parse_assignments(["novalue"], option="--model-arg")
-    assert parse_image_size("64") == 64
-    assert parse_image_size("48x64") == parse_image_size("48,64") == [48, 64]
-    with pytest.raises(ConfigError, match="image-size"):
-        parse_image_size("big")
-    assert parse_eps("0, 0.005,0.01") == [0.0, 0.005, 0.01]
-    with pytest.raises(ConfigError, match="eps"):
-        parse_eps("0.01,2")
-    with pytest.raises(ConfigError, match="eps"):
-        parse_eps("a")

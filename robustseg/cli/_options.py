@@ -1,0 +1,139 @@
+"""Option parsing shared by the CLI commands: ``key=value`` assignments, image sizes, eps lists.
+
+Every command spells ``--image-size`` the same way (:data:`IMAGE_SIZE_HELP`) and parses it
+with :func:`parse_image_size`; repeated ``--*-arg key=value`` options go through
+:func:`parse_assignments`. The ``*Option`` aliases are the typer declarations that several
+commands share, so the same option reads the same everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from typing import Annotated, Any
+
+import typer
+
+from robustseg.errors import ConfigError
+
+__all__ = [
+    "IMAGE_SIZE_HELP",
+    "DataRootOption",
+    "DatasetArgOption",
+    "DeviceOption",
+    "ImageSizeOption",
+    "NoProgressOption",
+    "parse_assignments",
+    "parse_eps",
+    "parse_image_size",
+]
+
+#: The help text of ``--image-size`` in every command.
+IMAGE_SIZE_HELP = "Resize images to SIDE or HxW pixels (e.g. 64 or 48x64)."
+
+DataRootOption = Annotated[str | None, typer.Option(help="Dataset root directory.")]
+DatasetArgOption = Annotated[
+    list[str] | None, typer.Option("--dataset-arg", help="Dataset argument key=value.")
+]
+ImageSizeOption = Annotated[str | None, typer.Option("--image-size", help=IMAGE_SIZE_HELP)]
+DeviceOption = Annotated[str, typer.Option(help="auto, cpu, cuda, cuda:N.")]
+NoProgressOption = Annotated[bool, typer.Option("--no-progress", help="No progress bars.")]
+
+_SIZE = re.compile(r"^\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?$")
+
+
+def _parse_value(text: str) -> Any:
+    """A JSON literal when ``text`` parses as one, else the text itself."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_assignments(items: list[str] | None, *, option: str) -> dict[str, Any]:
+    """Parse repeated ``key=value`` options; values are JSON when they parse, else strings.
+
+    ``variant=tiny`` -> ``"tiny"``, ``lam=1`` -> ``1``, ``layers=["a","b"]`` -> a list,
+    ``detach_clean=true`` -> ``True``, ``layers={"encoder.stage4": 2}`` -> a dict. A string
+    such as ``"no"`` stays a string: the component that takes the argument decides whether it
+    is a valid boolean.
+
+    Args:
+        items: the option's values as typed, or ``None``.
+        option: the option's name, for error messages (e.g. ``"--model-arg"``).
+
+    Returns:
+        The assignments in order; a repeated key keeps its last value.
+
+    Raises:
+        ConfigError: an item without ``=`` or with an empty key, naming the option.
+    """
+    parsed: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(
+                f"Expected `{option}` as key=value, but got {item!r}",
+                hint=f"e.g. {option} variant=tiny (values are parsed as JSON when possible)",
+            )
+        parsed[key] = _parse_value(value.strip())
+    return parsed
+
+
+def parse_image_size(text: str | None) -> int | list[int] | None:
+    """``"64"`` -> ``64``; ``"48x64"`` -> ``[48, 64]`` (height, width); ``None`` -> ``None``.
+
+    Args:
+        text: the ``--image-size`` value as typed.
+
+    Returns:
+        The side, ``[height, width]``, or ``None`` when no size was given.
+
+    Raises:
+        ConfigError: anything but SIDE or HxW with positive integers.
+    """
+    if text is None:
+        return None
+    match = _SIZE.match(text)
+    sizes = [int(group) for group in match.groups() if group is not None] if match else []
+    if not sizes or any(size < 1 for size in sizes):
+        raise ConfigError(
+            f"Expected `--image-size` as SIDE or HxW (e.g. 64 or 48x64), but got {text!r}"
+        )
+    return sizes[0] if len(sizes) == 1 else sizes
+
+
+def parse_eps(text: str) -> list[float]:
+    """``"0,0.005,0.01"`` -> ``[0.0, 0.005, 0.01]`` (pixel space; 0 means clean).
+
+    Args:
+        text: comma-separated numbers as typed.
+
+    Returns:
+        The values in order.
+
+    Raises:
+        ConfigError: an entry that is not a number in [0, 1], or no entry at all.
+    """
+    values = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            value = float(part)
+        except ValueError:
+            raise ConfigError(
+                f"Expected `--eps` as comma-separated numbers, but got {part!r}"
+            ) from None
+        if not math.isfinite(value) or not 0.0 <= value <= 1.0:
+            raise ConfigError(
+                f"Expected every `--eps` in [0, 1] (pixel space), but got {value}",
+                hint="0.01 in pixel space is 2.55/255",
+            )
+        values.append(value)
+    if not values:
+        raise ConfigError("Expected at least one value in `--eps`, but got none")
+    return values
