@@ -45,14 +45,15 @@ import os
 import re
 import threading
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from fnmatch import fnmatchcase
 from importlib import metadata
-from typing import Any, Generic, Literal, TypeVar, overload
+from typing import Any, Generic, Literal, TypeVar, Union, overload
 
 from robustseg.errors import ConfigError, DuplicateNameError, UnknownNameError
+from robustseg.validation import parse_bool
 
 __all__ = [
     "ATTACKS",
@@ -63,7 +64,9 @@ __all__ = [
     "REGISTRIES",
     "PluginStatus",
     "Registry",
+    "SPEC_ATTRIBUTE",
     "RegistryEntry",
+    "check_arguments",
     "plugins_disabled",
 ]
 
@@ -74,6 +77,8 @@ T = TypeVar("T", bound=Callable[..., Any])
 NO_PLUGINS_ENV = "ROBUSTSEG_NO_PLUGINS"
 DISABLE_PLUGINS_ENV = "ROBUSTSEG_DISABLE_PLUGINS"
 BUILTIN_SOURCE = "robustseg"
+#: The attribute :meth:`Registry.create` sets on a created model: ``{"name", "args"}``.
+SPEC_ATTRIBUTE = "_robustseg_spec"
 
 
 def plugins_disabled() -> bool:
@@ -155,6 +160,8 @@ class Registry(Generic[T]):
             ``robustseg.<kind>``.
         singular: singular name used in messages, e.g. ``"attack"``.
         builtins: modules imported at first use; importing them registers the built-ins.
+        record_spec: :meth:`create` records ``{"name", "args"}`` on what it returns (as
+            ``_robustseg_spec``), so the object can be created again from it.
 
     Example:
         >>> reg = Registry("widgets", singular="widget")
@@ -169,8 +176,16 @@ class Registry(Generic[T]):
         robustseg.errors.UnknownNameError: Unknown widget 'sqare'. Did you mean 'square'?
     """
 
-    def __init__(self, kind: str, *, singular: str, builtins: Sequence[str] = ()) -> None:
+    def __init__(
+        self,
+        kind: str,
+        *,
+        singular: str,
+        builtins: Sequence[str] = (),
+        record_spec: bool = False,
+    ) -> None:
         self.kind = kind
+        self._record_spec = record_spec
         self.singular = singular
         self.group = f"robustseg.{kind}"
         self._builtin_modules = tuple(builtins)
@@ -421,13 +436,27 @@ class Registry(Generic[T]):
     def create(self, name: str, /, **kwargs: Any) -> Any:
         """Instantiate ``name`` with keyword arguments, checked against its signature.
 
+        Arguments annotated ``bool`` (or ``bool | None``) are parsed strictly with
+        :func:`robustseg.validation.parse_bool`, so ``"false"`` or ``"no"`` from a TOML file
+        or the command line mean False and ``"nope"`` is an error, never silently True.
+        A registry made with ``record_spec=True`` (:data:`MODELS`) records the creation on
+        the returned object as ``_robustseg_spec = {"name": name, "args": {...}}`` (the
+        parsed arguments), which is what a checkpoint needs to build the model again.
+
         Raises:
             UnknownNameError: unknown name.
-            ConfigError: an argument it does not accept (the message lists those it does).
+            ConfigError: an argument it does not accept (the message lists those it does),
+                or a boolean argument that is not a boolean.
         """
         factory = self.get(name)
-        check_arguments(factory, kwargs, what=f"{self.singular} '{name}'")
-        return factory(**kwargs)
+        parsed = check_arguments(factory, kwargs, what=f"{self.singular} '{name}'")
+        created = factory(**parsed)
+        if self._record_spec:
+            try:
+                setattr(created, SPEC_ATTRIBUTE, {"name": name, "args": dict(parsed)})
+            except (AttributeError, TypeError):  # objects without a __dict__ (e.g. slots)
+                logger.debug("cannot record the spec of %s '%s'", self.singular, name)
+        return created
 
     def list(self, pattern: str | Sequence[str] = "*") -> builtins.list[str]:
         """Names matching an fnmatch pattern (or any of several), in natural order.
@@ -487,19 +516,70 @@ class Registry(Generic[T]):
         )
 
 
-def check_arguments(factory: Callable[..., Any], kwargs: dict[str, Any], *, what: str) -> None:
+def _bool_annotation(annotation: Any) -> tuple[bool, bool]:
+    """``(is a boolean, may be None)`` for a parameter annotated ``bool`` or ``bool | None``.
+
+    Annotations may be strings (``from __future__ import annotations``).
+    """
+    if isinstance(annotation, str):
+        text = annotation.replace("Optional[", "").replace("Union[", "").replace("]", "")
+        names = {part.strip() for part in re.split(r"[|,]", text)}
+        if annotation.strip().startswith("Optional["):
+            names.add("None")
+    elif annotation is bool:
+        names = {"bool"}
+    elif getattr(annotation, "__origin__", None) in (Union, None):  # X | Y, Optional[X]
+        args = getattr(annotation, "__args__", None) or ()
+        names = {"None" if a is type(None) else "bool" if a is bool else "?" for a in args}
+    else:
+        names = set()
+    return names - {"None"} == {"bool"}, "None" in names
+
+
+def _parse_bools(
+    params: Iterable[inspect.Parameter], kwargs: dict[str, Any], what: str
+) -> dict[str, Any]:
+    parsed = dict(kwargs)
+    for param in params:
+        if param.name not in parsed:
+            continue
+        is_bool, optional = _bool_annotation(param.annotation)
+        if not is_bool or (optional and parsed[param.name] is None):
+            continue
+        try:
+            parsed[param.name] = parse_bool(param.name, parsed[param.name])
+        except ConfigError as exc:
+            raise ConfigError(f"Invalid argument for {what}: {exc.message}") from None
+    return parsed
+
+
+def check_arguments(
+    factory: Callable[..., Any], kwargs: dict[str, Any], *, what: str
+) -> dict[str, Any]:
     """Check ``kwargs`` against ``factory``'s signature before calling it.
 
+    Args:
+        factory: the class or function the arguments are for.
+        kwargs: the keyword arguments, as given (for example parsed from TOML or the CLI).
+        what: how messages name the component, e.g. ``"dataset 'folder'"``.
+
+    Returns:
+        The arguments to call ``factory`` with: ``kwargs`` with every argument annotated
+        ``bool`` (or ``bool | None``) parsed strictly (true/false, 1/0, yes/no, on/off).
+
     Raises:
-        ConfigError: an unknown or missing argument, naming it and listing the accepted ones.
+        ConfigError: an unknown or missing argument, naming it and listing the accepted ones;
+            a boolean argument whose value is not a boolean, naming the component, the
+            argument and the value.
     """
     try:
         signature = inspect.signature(factory)
     except (TypeError, ValueError):
-        return
-    params = signature.parameters.values()
+        return dict(kwargs)
+    params = list(signature.parameters.values())
+    parsed = _parse_bools(params, kwargs, what)
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
-        return
+        return parsed
     accepted = [
         p.name
         for p in params
@@ -515,13 +595,14 @@ def check_arguments(factory: Callable[..., Any], kwargs: dict[str, Any], *, what
             hint=f"accepted arguments: {', '.join(accepted) or '(none)'}",
         )
     try:
-        signature.bind(**kwargs)
+        signature.bind(**parsed)
     except TypeError as exc:
         raise ConfigError(f"Invalid arguments for {what}: {exc}") from None
+    return parsed
 
 
 MODELS: Registry[Callable[..., Any]] = Registry(
-    "models", singular="model", builtins=("robustseg.models",)
+    "models", singular="model", builtins=("robustseg.models",), record_spec=True
 )
 DATASETS: Registry[Callable[..., Any]] = Registry(
     "datasets", singular="dataset", builtins=("robustseg.datasets",)

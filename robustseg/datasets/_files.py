@@ -10,68 +10,98 @@ from typing import Any
 import numpy as np
 
 from robustseg.datasets._io import (
+    IMAGE_EXTENSIONS,
+    MASK_EXTENSIONS,
+    MAX_PROBLEMS,
+    check_dir,
     check_same_size,
     display_path,
     files_digest,
+    list_files,
     load_image,
     load_mask,
+    pair_files,
+    problem_list,
 )
 from robustseg.datasets._pipeline import PipelineDataset
-from robustseg.datasets.base import IGNORE_INDEX
-from robustseg.datasets.transforms import SegTransform
 from robustseg.errors import DataError
+from robustseg.validation import check_positive_int
 
-__all__ = ["FilePairsDataset", "MaskMapper"]
+__all__ = ["FilePairsDataset", "MaskMapper", "find_pairs"]
 
 MaskMapper = Callable[[np.ndarray, Path], np.ndarray]
+Pairs = list[tuple[str, Path, Path]]
+
+
+def find_pairs(
+    images_dir: Path,
+    masks_dir: Path,
+    *,
+    strict: bool,
+    recursive: bool = False,
+    mask_suffix: str = "",
+    what: tuple[str, str] = ("images directory", "masks directory"),
+) -> Pairs:
+    """Image/mask pairs of two directories, paired by stem (see :func:`pair_files`).
+
+    When both are one directory, the masks are the files whose stem ends with
+    ``mask_suffix`` and the images are the others.
+
+    Args:
+        images_dir: the images' directory.
+        masks_dir: the masks' directory.
+        strict: unpaired or inaccessible files are an error; otherwise skipped.
+        recursive: also pair files in sub-directories.
+        mask_suffix: a mask's stem is its image's stem plus this.
+        what: how messages name the two directories.
+
+    Returns:
+        ``[(stem, image path, mask path)]`` in sorted stem order.
+
+    Raises:
+        DataError: a missing directory, or (``strict``) unpaired or inaccessible files.
+    """
+    check_dir(images_dir, what[0])
+    check_dir(masks_dir, what[1])
+    images = list_files(images_dir, IMAGE_EXTENSIONS, recursive=recursive, strict=strict)
+    masks = list_files(masks_dir, MASK_EXTENSIONS, recursive=recursive, strict=strict)
+    if images_dir.resolve() == masks_dir.resolve():
+        masks = {s: p for s, p in masks.items() if s.endswith(mask_suffix)}
+        images = {s: p for s, p in images.items() if not s.endswith(mask_suffix)}
+    return pair_files(
+        images,
+        masks,
+        images_dir=images_dir,
+        masks_dir=masks_dir,
+        strict=strict,
+        mask_suffix=mask_suffix,
+    )
 
 
 class FilePairsDataset(PipelineDataset):
     """A split made of image/mask file pairs; subclasses find the pairs and map the masks.
 
-    Subclasses call ``super().__init__`` and then :meth:`_set_pairs`. Pairing and the root
-    are checked at construction; file contents when an item is loaded.
-
-    Args:
-        split: the split's name.
-        class_names: one name per class.
-        root: the dataset root (recorded in :meth:`describe`).
-        image_size: output size, ``None`` for the native size.
-        augment: train-time augmentation.
-        seed: the augmentation seed.
-        ignore_index: the unlabeled mask value.
-        free_class: the class index of free space, if any.
+    Subclasses call ``PipelineDataset.__init__`` (through ``super().__init__``) and then
+    :meth:`_set_pairs`. Pairing and the root are checked at construction; file contents
+    when an item is loaded, or all at once with :meth:`check_files`. When an item's files
+    are bad, the error lists every bad file of the split (up to a limit), so one run
+    reports all of them instead of stopping at the first.
     """
 
-    def __init__(
-        self,
-        split: str,
-        class_names: Sequence[str],
-        *,
-        root: str | os.PathLike[str],
-        image_size: int | Sequence[int] | None,
-        augment: bool | SegTransform,
-        seed: int,
-        ignore_index: int = IGNORE_INDEX,
-        free_class: int | None = None,
-    ) -> None:
-        super().__init__(
-            split,
-            class_names,
-            image_size=image_size,
-            augment=augment,
-            seed=seed,
-            ignore_index=ignore_index,
-            free_class=free_class,
-        )
-        self.root = Path(root)
-        self.pairs: list[tuple[str, Path, Path]] = []
-        self._mapper: MaskMapper | None = None
-        self._colour_masks_to_gray = False
+    root: Path
+    pairs: Pairs
+    _mapper: MaskMapper
+    _colour_masks_to_gray = False
 
     def _set_pairs(
-        self, pairs: Sequence[tuple[str, Path, Path]], mapper: MaskMapper, *, searched: str
+        self,
+        root: str | os.PathLike[str],
+        pairs: Sequence[tuple[str, Path, Path]],
+        mapper: MaskMapper,
+        *,
+        searched: str,
     ) -> None:
+        self.root = Path(root)
         if not pairs:
             raise DataError(
                 f"No image/mask pairs found for split '{self.split}' under "
@@ -92,14 +122,60 @@ class FilePairsDataset(PipelineDataset):
         _, image, mask = self.pairs[self._index(index)]
         return image, mask
 
-    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+    def _load_pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         _, image_path, mask_path = self.pairs[index]
         image = load_image(image_path)
         raw = load_mask(mask_path, colour_to_gray=self._colour_masks_to_gray)
         check_same_size(image, raw, image_path, mask_path)
-        if self._mapper is None:  # pragma: no cover - _set_pairs is always called
-            raise DataError(f"{type(self).__name__} has no mask mapping")
         return image, self._mapper(raw, mask_path)
+
+    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            return self._load_pair(index)
+        except DataError as exc:
+            raise self._bad_files_error(exc, index) from None
+
+    def _problems(self, skip: int = -1) -> list[DataError]:
+        problems = []
+        for index in range(len(self.pairs)):
+            if index == skip:
+                continue
+            try:
+                self._load_pair(index)
+            except DataError as exc:
+                problems.append(exc)
+        return problems
+
+    def _bad_files_error(self, first: DataError, index: int) -> DataError:
+        """``first`` (the error of item ``index``) followed by every other bad pair."""
+        others = self._problems(skip=index)
+        if not others:
+            return first
+        where = f"split '{self.split}' under '{display_path(self.root)}'"
+        total = len(self.pairs)
+        header = f"{first.message}\n{len(others)} more of the {total} pairs of {where} are bad:"
+        listed = problem_list([p.message for p in others], header=header)
+        return DataError(listed, hint=first.hint)
+
+    def check_files(self, *, limit: int = MAX_PROBLEMS) -> None:
+        """Read every image and mask of the split once; report every bad one in one error.
+
+        Args:
+            limit: how many bad files the message lists before ``... and N more``.
+
+        Raises:
+            DataError: some files are unreadable, of mismatched sizes or hold mask values
+                outside the classes; the message names each of them.
+        """
+        check_positive_int(limit, "limit")
+        problems = self._problems()
+        if len(problems) == 1:
+            raise problems[0]
+        if problems:
+            where = f"split '{self.split}' under '{display_path(self.root)}'"
+            header = f"{len(problems)} of the {len(self.pairs)} pairs of {where} are bad:"
+            listed = problem_list([p.message for p in problems], limit=limit, header=header)
+            raise DataError(listed, hint=problems[0].hint)
 
     def describe(self) -> dict[str, Any]:
         """The base description plus the root and a digest of the paired file names."""

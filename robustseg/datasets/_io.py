@@ -36,6 +36,7 @@ from robustseg.errors import DataError
 __all__ = [
     "IMAGE_EXTENSIONS",
     "MASK_EXTENSIONS",
+    "MAX_PROBLEMS",
     "check_dir",
     "check_same_size",
     "display_path",
@@ -44,6 +45,7 @@ __all__ = [
     "load_image",
     "load_mask",
     "pair_files",
+    "problem_list",
     "unpaired_message",
 ]
 
@@ -54,6 +56,8 @@ MASK_EXTENSIONS = (".png", ".bmp", ".tif", ".tiff", ".gif", ".pgm", ".ppm", ".jp
 
 _GRAY16_MODES = ("I;16", "I;16L", "I;16B", "I;16N")
 _MAX_LISTED = 5
+#: How many bad files one error lists before ``... and N more``.
+MAX_PROBLEMS = 20
 
 
 def display_path(path: str | os.PathLike[str] | os.PathLike[bytes] | bytes) -> str:
@@ -211,15 +215,43 @@ def check_same_size(
         )
 
 
-def _is_file(entry: os.DirEntry[str], strict: bool) -> bool:
+def _entries(directory: Path) -> list[os.DirEntry[str]]:
     try:
-        return entry.is_file()
-    except OSError as exc:  # symlink loops (ELOOP), permission problems ...
-        message = f"Cannot access '{display_path(entry.path)}': {exc.strerror or exc}"
-        if strict:
-            raise DataError(message, hint="remove the broken link or pass strict=False") from None
-        logger.warning("%s; skipped", message)
+        return sorted(os.scandir(directory), key=lambda e: os.fsencode(e.name))
+    except OSError as exc:
+        raise DataError(
+            f"Cannot list directory '{display_path(directory)}': {exc.strerror or exc}"
+        ) from None
+
+
+def _is_subdir(entry: os.DirEntry[str]) -> bool:
+    try:
+        return entry.is_dir(follow_symlinks=False)
+    except OSError:
         return False
+
+
+def _walk(root: Path, exts: tuple[str, ...], recursive: bool, problems: list[str]) -> list[Path]:
+    """Files under ``root`` with a suffix in ``exts``; inaccessible ones go to ``problems``."""
+    found: list[Path] = []
+    stack = [root]
+    while stack:
+        for entry in _entries(stack.pop()):
+            if entry.name.startswith("."):
+                continue
+            if recursive and _is_subdir(entry):
+                stack.append(Path(entry.path))
+                continue
+            if os.path.splitext(entry.name)[1].lower() not in exts:
+                continue
+            try:
+                if entry.is_file():
+                    found.append(Path(entry.path))
+            except OSError as exc:  # symlink loops (ELOOP), permission problems ...
+                problems.append(
+                    f"Cannot access '{display_path(entry.path)}': {exc.strerror or exc}"
+                )
+    return found
 
 
 def list_files(
@@ -234,7 +266,8 @@ def list_files(
     Hidden files (names starting with ``.``) are skipped. With ``recursive`` the tree is
     walked without following symbolic links to directories (so link loops cannot hang it)
     and keys are relative stems such as ``"city/0001"``; otherwise only direct children are
-    listed. Names that are not valid UTF-8 are kept (``surrogateescape``).
+    listed. Names that are not valid UTF-8 are kept (``surrogateescape``). Every problem
+    found is reported at once, in one error.
 
     Args:
         directory: where to look.
@@ -248,45 +281,55 @@ def list_files(
         ``{stem: path}`` in sorted stem order.
 
     Raises:
-        DataError: the directory is missing, two files share a stem (``a.jpg``, ``a.png``),
-            or (``strict``) an entry cannot be accessed.
+        DataError: the directory is missing, files share a stem (``a.jpg``, ``a.png``), or
+            (``strict``) entries cannot be accessed; the message lists all of them.
     """
     root = check_dir(directory, "directory")
-    exts = tuple(e.lower() for e in extensions)
+    inaccessible: list[str] = []
+    paths = _walk(root, tuple(e.lower() for e in extensions), recursive, inaccessible)
     found: dict[str, Path] = {}
-    stack = [root]
-    while stack:
-        current = stack.pop()
-        try:
-            entries = sorted(os.scandir(current), key=lambda e: os.fsencode(e.name))
-        except OSError as exc:
-            raise DataError(
-                f"Cannot list directory '{display_path(current)}': {exc.strerror or exc}"
-            ) from None
-        for entry in entries:
-            if entry.name.startswith("."):
-                continue
-            if recursive:
-                try:
-                    is_dir = entry.is_dir(follow_symlinks=False)
-                except OSError:
-                    is_dir = False
-                if is_dir:
-                    stack.append(Path(entry.path))
-                    continue
-            suffix = os.path.splitext(entry.name)[1].lower()
-            if suffix not in exts or not _is_file(entry, strict):
-                continue
-            path = Path(entry.path)
-            stem = path.relative_to(root).with_suffix("").as_posix()
-            if stem in found:
-                raise DataError(
-                    f"Files '{display_path(found[stem])}' and '{display_path(path)}' share the "
-                    f"stem '{display_path(stem)}'",
-                    hint="images and masks are paired by file stem, so stems must be unique",
-                )
-            found[stem] = path
+    clashes: list[str] = []
+    for path in paths:
+        stem = path.relative_to(root).with_suffix("").as_posix()
+        if stem in found:
+            clashes.append(
+                f"Files '{display_path(found[stem])}' and '{display_path(path)}' share the "
+                f"stem '{display_path(stem)}'"
+            )
+        found[stem] = path
+    if inaccessible and not strict:
+        logger.warning("%s; skipped", "; ".join(inaccessible))
+    problems = clashes + (inaccessible if strict else [])
+    if problems:
+        hint = (
+            "images and masks are paired by file stem, so stems must be unique"
+            if clashes
+            else "remove the broken link or pass strict=False"
+        )
+        raise DataError(problem_list(problems), hint=hint)
     return dict(sorted(found.items(), key=lambda kv: os.fsencode(kv[0])))
+
+
+def problem_list(problems: Sequence[str], *, limit: int = MAX_PROBLEMS, header: str = "") -> str:
+    """One message for several problems: the first ``limit``, then ``... and N more``.
+
+    A single problem (and no ``header``) is returned as it is.
+
+    Args:
+        problems: one message per problem, each naming its file.
+        limit: how many to list.
+        header: the first line, e.g. ``"3 bad files in split 'train'"``; default: the count.
+
+    Returns:
+        The message.
+    """
+    if len(problems) == 1 and not header:
+        return problems[0]
+    lines = [header or f"{len(problems)} problems:"]
+    lines += [f"  - {p}" for p in problems[:limit]]
+    if len(problems) > limit:
+        lines.append(f"  ... and {len(problems) - limit} more")
+    return "\n".join(lines)
 
 
 def unpaired_message(names: Iterable[str], what: str, where: str | os.PathLike[str]) -> str:

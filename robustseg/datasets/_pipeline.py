@@ -12,8 +12,12 @@ import torch
 from robustseg.datasets.base import IGNORE_INDEX, SegDataset
 from robustseg.datasets.transforms import SegTransform, build_transform, item_rng, parse_size
 from robustseg.errors import ConfigError
+from robustseg.validation import parse_bool
 
-__all__ = ["PipelineDataset"]
+__all__ = ["FREE_SPACE", "PipelineDataset"]
+
+#: The classes of the binary free-space datasets: ``class_names`` and ``free_class``.
+FREE_SPACE: dict[str, Any] = {"class_names": ("obstacle", "free"), "free_class": 1}
 
 
 class PipelineDataset(SegDataset):
@@ -27,7 +31,8 @@ class PipelineDataset(SegDataset):
         split: the split's name.
         class_names: one name per class.
         image_size: output size (int or ``(H, W)``), ``None`` for the native size.
-        augment: train-time augmentation (``True``, ``False`` or a ``SegTransform``).
+        augment: train-time augmentation (``True``, ``False`` or a ``SegTransform``); the
+            strings true/false, yes/no, on/off, 1/0 are accepted, anything else is an error.
         seed: the augmentation seed.
         ignore_index: the unlabeled mask value.
         free_class: the class index of free space, if any.
@@ -52,6 +57,8 @@ class PipelineDataset(SegDataset):
             raise ConfigError(f"Expected argument `seed` to be an int, but got {seed!r}")
         self.seed = int(seed)
         self.image_size = parse_size(image_size)
+        if not isinstance(augment, SegTransform):  # "no" from a config or the CLI is False
+            augment = parse_bool("augment", augment)
         self.augment = augment
         self.transform = build_transform(self.image_size, augment)
         self.epoch = 0

@@ -26,19 +26,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from robustseg.datasets._files import FilePairsDataset
-from robustseg.datasets._io import (
-    IMAGE_EXTENSIONS,
-    MASK_EXTENSIONS,
-    display_path,
-    list_files,
-    pair_files,
-    unpaired_message,
-)
+from robustseg.datasets._files import FilePairsDataset, Pairs, find_pairs
+from robustseg.datasets._io import display_path, unpaired_message
 from robustseg.datasets._labels import LabelMapper
 from robustseg.datasets.transforms import SegTransform
 from robustseg.errors import ConfigError, DataError
 from robustseg.registry import DATASETS
+from robustseg.validation import parse_bool
 
 __all__ = ["CAMVID_CLASSES", "CAMVID_ENV", "CamVid", "default_camvid_root"]
 
@@ -125,6 +119,31 @@ class CamVid(FilePairsDataset):
         seed: int = 0,
         strict: bool = True,
     ) -> None:
+        names, free_class, mapping, free_ids = self._classes(mode, free_classes)
+        resolved = Path(root) if root is not None else default_camvid_root()
+        super().__init__(
+            split, names, image_size=image_size, augment=augment, seed=seed, free_class=free_class
+        )
+        self.mode = mode
+        self.free_classes = tuple(CAMVID_CLASSES[i] for i in free_ids)
+        self.strict = parse_bool("strict", strict)
+        self._check_root(resolved, given=root is not None)
+        mapping[UNLABELLED] = self.ignore_index
+        images_dir = resolved / split / "images"
+        labels_dir = resolved / split / "labels"
+        self._set_pairs(
+            resolved,
+            self._find(resolved / f"{split}.txt", images_dir, labels_dir),
+            LabelMapper(len(names), self.ignore_index, mapping, hint="CamVid ids are 0..11"),
+            searched=f"'{display_path(images_dir)}/*.png' with labels in "
+            f"'{display_path(labels_dir)}'",
+        )
+
+    @staticmethod
+    def _classes(
+        mode: str, free_classes: Sequence[int | str]
+    ) -> tuple[tuple[str, ...], int | None, dict[int, int], list[int]]:
+        """``(class names, free class, {CamVid id: class}, free ids)`` of a mode."""
         if mode not in ("binary", "multiclass"):
             raise ConfigError(
                 f"Expected argument `mode` to be 'binary' or 'multiclass', but got {mode!r}"
@@ -134,51 +153,26 @@ class CamVid(FilePairsDataset):
         free_ids = sorted({_class_id(c) for c in free_classes})
         if not free_ids:
             raise ConfigError("Expected argument `free_classes` to name at least one class")
+        ids = range(len(CAMVID_CLASSES))
         if mode == "binary":
-            names: tuple[str, ...] = ("not-free", "free")
-            free_class: int | None = 1
-            mapping = {i: (1 if i in free_ids else 0) for i in range(len(CAMVID_CLASSES))}
-        else:
-            names = CAMVID_CLASSES
-            free_class = free_ids[0] if len(free_ids) == 1 else None
-            mapping = {i: i for i in range(len(CAMVID_CLASSES))}
-        resolved = Path(root) if root is not None else default_camvid_root()
-        super().__init__(
-            split,
-            names,
-            root=resolved,
-            image_size=image_size,
-            augment=augment,
-            seed=seed,
-            free_class=free_class,
-        )
-        self.mode = mode
-        self.free_classes = tuple(CAMVID_CLASSES[i] for i in free_ids)
-        self.strict = bool(strict)
-        self._check_root(resolved, given=root is not None)
-        mapping[UNLABELLED] = self.ignore_index
-        images_dir = resolved / split / "images"
-        labels_dir = resolved / split / "labels"
+            return ("not-free", "free"), 1, {i: int(i in free_ids) for i in ids}, free_ids
+        single = free_ids[0] if len(free_ids) == 1 else None
+        return CAMVID_CLASSES, single, {i: i for i in ids}, free_ids
+
+    def _find(self, list_file: Path, images_dir: Path, labels_dir: Path) -> Pairs:
         for directory in (images_dir, labels_dir):
             if not directory.is_dir():
                 raise DataError(
                     f"CamVid directory '{display_path(directory)}' does not exist",
                     hint="expected <root>/{train,val,test}/{images,labels}",
                 )
-        list_file = resolved / f"{split}.txt"
         if list_file.is_file():
-            pairs = self._listed_pairs(list_file, images_dir, labels_dir)
-        else:
-            images = list_files(images_dir, IMAGE_EXTENSIONS, strict=strict)
-            labels = list_files(labels_dir, MASK_EXTENSIONS, strict=strict)
-            pairs = pair_files(
-                images, labels, images_dir=images_dir, masks_dir=labels_dir, strict=strict
-            )
-        self._set_pairs(
-            pairs,
-            LabelMapper(len(names), self.ignore_index, mapping, hint="CamVid ids are 0..11"),
-            searched=f"'{display_path(images_dir)}/*.png' with labels in "
-            f"'{display_path(labels_dir)}'",
+            return self._listed_pairs(list_file, images_dir, labels_dir)
+        return find_pairs(
+            images_dir,
+            labels_dir,
+            strict=self.strict,
+            what=("images directory", "labels directory"),
         )
 
     @staticmethod

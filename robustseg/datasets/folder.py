@@ -22,14 +22,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from robustseg.datasets._files import FilePairsDataset
+from robustseg.datasets._files import FilePairsDataset, Pairs, find_pairs
 from robustseg.datasets._io import (
     IMAGE_EXTENSIONS,
     MASK_EXTENSIONS,
     check_dir,
     display_path,
-    list_files,
-    pair_files,
     unpaired_message,
 )
 from robustseg.datasets._labels import LabelMapper, parse_class_map
@@ -37,6 +35,7 @@ from robustseg.datasets.base import IGNORE_INDEX
 from robustseg.datasets.transforms import SegTransform
 from robustseg.errors import ConfigError, DataError
 from robustseg.registry import DATASETS
+from robustseg.validation import parse_bool
 
 __all__ = ["FolderDataset", "read_list_file"]
 
@@ -139,14 +138,10 @@ class FolderDataset(FilePairsDataset):
             if not split_file:
                 raise ConfigError("Expected argument `split_file` to name at least one split")
             self.splits = tuple(str(k) for k in split_file)
-        mapping, default = (None, None)
-        if class_map is not None:
-            mapping, default = parse_class_map(class_map, ignore_index)
-        names = self._class_names(class_names, mapping, default, ignore_index)
+        names, mapper = self._classes(class_names, class_map, ignore_index)
         super().__init__(
             split,
             names,
-            root=root if root is not None else Path.cwd(),
             image_size=image_size,
             augment=augment,
             seed=seed,
@@ -154,58 +149,60 @@ class FolderDataset(FilePairsDataset):
             free_class=self._free_class(free_class, names),
         )
         self.class_map = class_map
-        self.strict = bool(strict)
+        self.strict = parse_bool("strict", strict)
         self.mask_suffix = mask_suffix
-        self.recursive = bool(recursive)
+        self.recursive = parse_bool("recursive", recursive)
         if root is not None:
             check_dir(root, "dataset root")
         base = Path(root) if root is not None else Path()
-        images_path = check_dir(base / images_dir, "images directory")
-        masks_path = check_dir(base / masks_dir, "masks directory")
-        same_dir = images_path.resolve() == masks_path.resolve()
-        if same_dir and not mask_suffix:
+        images_path, masks_path = base / images_dir, base / masks_dir
+        pairs = self._find(images_path, masks_path)
+        self.split_file = self._split_file(split_file, split, base)
+        if self.split_file is not None:
+            pairs = self._listed(pairs, read_list_file(self.split_file), images_path)
+        exts = "{" + ",".join(e.lstrip(".") for e in IMAGE_EXTENSIONS) + "}"
+        self._set_pairs(
+            root if root is not None else Path.cwd(),
+            pairs,
+            mapper,
+            searched=f"'{display_path(images_path)}/{'**/' if self.recursive else ''}*.{exts}' "
+            f"with masks in '{display_path(masks_path)}'",
+        )
+
+    def _find(self, images_path: Path, masks_path: Path) -> Pairs:
+        check_dir(images_path, "images directory")
+        check_dir(masks_path, "masks directory")
+        if images_path.resolve() == masks_path.resolve() and not self.mask_suffix:
             raise ConfigError(
                 f"Expected different `images_dir` and `masks_dir` (or a `mask_suffix`), but "
                 f"both are '{display_path(images_path)}'"
             )
-        images = list_files(images_path, IMAGE_EXTENSIONS, recursive=recursive, strict=strict)
-        masks = list_files(masks_path, MASK_EXTENSIONS, recursive=recursive, strict=strict)
-        if same_dir:  # one directory: masks are the files whose stem ends with the suffix
-            masks = {s: p for s, p in masks.items() if s.endswith(mask_suffix)}
-            images = {s: p for s, p in images.items() if not s.endswith(mask_suffix)}
-        pairs = pair_files(
-            images,
-            masks,
-            images_dir=images_path,
-            masks_dir=masks_path,
-            strict=strict,
-            mask_suffix=mask_suffix,
+        return find_pairs(
+            images_path,
+            masks_path,
+            strict=self.strict,
+            recursive=self.recursive,
+            mask_suffix=self.mask_suffix,
         )
-        self.split_file = self._split_file(split_file, split, base)
-        if self.split_file is not None:
-            wanted = read_list_file(self.split_file)
-            by_stem = {stem: (stem, i, m) for stem, i, m in pairs}
-            missing = [n for n in wanted if n not in by_stem]
-            if missing:
-                raise DataError(
-                    unpaired_message(missing, "names have no image/mask pair", self.split_file),
-                    hint=f"names are file stems relative to '{display_path(images_path)}'",
-                )
-            pairs = [by_stem[n] for n in wanted]
-        exts = "{" + ",".join(e.lstrip(".") for e in IMAGE_EXTENSIONS) + "}"
-        mapper = LabelMapper(
-            len(names),
-            ignore_index,
-            mapping,
-            default,
-            hint="map every mask value in `class_map` (or add a '*' entry)",
-        )
-        self._set_pairs(
-            pairs,
-            mapper,
-            searched=f"'{display_path(images_path)}/{'**/' if recursive else ''}*.{exts}' "
-            f"with masks in '{display_path(masks_path)}'",
-        )
+
+    def _listed(self, pairs: Pairs, wanted: list[str], images_path: Path) -> Pairs:
+        by_stem = {stem: (stem, i, m) for stem, i, m in pairs}
+        missing = [n for n in wanted if n not in by_stem]
+        if missing:
+            raise DataError(
+                unpaired_message(missing, "names have no image/mask pair", self.split_file or ""),
+                hint=f"names are file stems relative to '{display_path(images_path)}'",
+            )
+        return [by_stem[n] for n in wanted]
+
+    @classmethod
+    def _classes(
+        cls, class_names: Sequence[str] | None, class_map: Mapping[Any, Any] | None, ignore: int
+    ) -> tuple[tuple[str, ...], LabelMapper]:
+        mapping, default = (None, None) if class_map is None else parse_class_map(class_map, ignore)
+        names = cls._class_names(class_names, mapping, default, ignore)
+        hint = "map every mask value in `class_map` (or add a '*' entry)"
+        return names, LabelMapper(len(names), ignore, mapping, default, hint=hint)
 
     @staticmethod
     def _class_names(

@@ -26,19 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.datasets._files import FilePairsDataset
-from robustseg.datasets._io import (
-    IMAGE_EXTENSIONS,
-    MASK_EXTENSIONS,
-    check_dir,
-    display_path,
-    list_files,
-    pair_files,
-)
+from robustseg.datasets._files import FilePairsDataset, Pairs, find_pairs
+from robustseg.datasets._io import check_dir, display_path
 from robustseg.datasets._labels import LabelMapper
+from robustseg.datasets._pipeline import FREE_SPACE
 from robustseg.datasets.transforms import SegTransform
 from robustseg.errors import ConfigError, DataError
 from robustseg.registry import DATASETS
+from robustseg.validation import parse_bool
 
 __all__ = ["FreeSpaceFolder"]
 
@@ -95,40 +90,14 @@ class FreeSpaceFolder(FilePairsDataset):
         threshold: bool = False,
         strict: bool = True,
     ) -> None:
-        super().__init__(
-            split,
-            ("obstacle", "free"),
-            root=root,
-            image_size=image_size,
-            augment=augment,
-            seed=seed,
-            free_class=1,
-        )
-        self.threshold = bool(threshold)
-        self.strict = bool(strict)
-        root_dir = check_dir(self.root, "dataset root")
+        super().__init__(split, image_size=image_size, augment=augment, seed=seed, **FREE_SPACE)
+        self.threshold = parse_bool("threshold", threshold)
+        self.strict = parse_bool("strict", strict)
+        root_dir = check_dir(root, "dataset root")
+        self.scenes = self._select(self._scenes(root_dir), scenes)
         split_dir = SPLIT_DIRS[split]
-        available = self._scenes(root_dir)
-        self.scenes = self._select(available, scenes)
-        pairs: list[tuple[str, Path, Path]] = []
-        for scene in self.scenes:
-            base = root_dir / scene / split_dir
-            if not base.is_dir():
-                continue
-            images_dir = base / "images"
-            labels_dir = base / "labels"
-            images = list_files(
-                check_dir(images_dir, "images directory"), IMAGE_EXTENSIONS, strict=strict
-            )
-            labels = list_files(
-                check_dir(labels_dir, "labels directory"), MASK_EXTENSIONS, strict=strict
-            )
-            for stem, image, label in pair_files(
-                images, labels, images_dir=images_dir, masks_dir=labels_dir, strict=strict
-            ):
-                pairs.append((f"{scene}/{stem}", image, label))
+        mapper: Any = _binarise
         if self.threshold:
-            mapper: Any = _binarise
             self._colour_masks_to_gray = True  # RGB JPEG labels: threshold their luminance
         else:
             mapper = LabelMapper(
@@ -139,11 +108,26 @@ class FreeSpaceFolder(FilePairsDataset):
                 "binarise at 128",
             )
         self._set_pairs(
-            pairs,
+            root,
+            self._find(root_dir, split_dir),
             mapper,
             searched=f"'<scene>/{split_dir}/images/*' with labels in '<scene>/{split_dir}/labels/' "
             f"for scenes {', '.join(display_path(s) for s in self.scenes)}",
         )
+
+    def _find(self, root_dir: Path, split_dir: str) -> Pairs:
+        pairs: Pairs = []
+        for scene in self.scenes:
+            base = root_dir / scene / split_dir
+            if base.is_dir():
+                found = find_pairs(
+                    base / "images",
+                    base / "labels",
+                    strict=self.strict,
+                    what=("images directory", "labels directory"),
+                )
+                pairs += [(f"{scene}/{stem}", image, label) for stem, image, label in found]
+        return pairs
 
     @staticmethod
     def _scenes(root: Path) -> list[str]:

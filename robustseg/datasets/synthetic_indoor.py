@@ -34,10 +34,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from robustseg.datasets._indoor_scene import SceneInfo, render_indoor_scene
-from robustseg.datasets._pipeline import PipelineDataset
+from robustseg.datasets._pipeline import FREE_SPACE, PipelineDataset
 from robustseg.datasets.transforms import SegTransform
 from robustseg.errors import ConfigError
 from robustseg.registry import DATASETS
+from robustseg.validation import parse_bool
 
 __all__ = ["SceneInfo", "SyntheticIndoor"]
 
@@ -95,14 +96,7 @@ class SyntheticIndoor(PipelineDataset):
                 "but got None",
                 hint="scenes are rendered at this size",
             )
-        super().__init__(
-            split,
-            ("obstacle", "free"),
-            image_size=image_size,
-            augment=augment,
-            seed=seed,
-            free_class=1,
-        )
+        super().__init__(split, image_size=image_size, augment=augment, seed=seed, **FREE_SPACE)
         if num_items is None:
             num_items = self.DEFAULT_NUM_ITEMS[split]
         if isinstance(num_items, bool) or not isinstance(num_items, int) or num_items < 1:
@@ -111,7 +105,7 @@ class SyntheticIndoor(PipelineDataset):
             )
         self.num_items = num_items
         self.challenging = split == "test"
-        self.cache = bool(cache)
+        self.cache = parse_bool("cache", cache)
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:

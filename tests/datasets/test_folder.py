@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -71,8 +72,12 @@ def test_unmapped_values_name_the_file(folder: Path) -> None:
         data[0]
     assert "class_map" in (err.value.hint or "")
     identity = FolderDataset(root=folder, class_names=[str(c) for c in range(11)])
-    with pytest.raises(DataError, match=r"001\.png.*: 11$"):
+    with pytest.raises(DataError, match=r"(?m)\A.*001\.png.*: 11$") as err:
         identity[1]
+    # Every mask holds 11: the one error names all five files, the requested one first.
+    for i in range(5):
+        assert re.search(rf"(?m)^  - .*{i:03d}\.png.*: 11$", str(err.value)) or i == 1
+    assert "4 more of the 5 pairs" in str(err.value)
     ok = FolderDataset(root=folder, class_names=[str(c) for c in range(12)])
     assert int(ok[1][1].max()) == 11
 
