@@ -11,7 +11,7 @@ from robustseg.datasets.base import IGNORE_INDEX, SegDataset
 from robustseg.datasets.camvid import CAMVID_CLASSES, CamVid
 from robustseg.datasets.folder import FolderDataset
 from robustseg.datasets.freespace_folder import FreeSpaceFolder
-from robustseg.datasets.synthetic_indoor import SceneInfo, SyntheticIndoor
+from robustseg.datasets.synthetic import SceneInfo, SyntheticIndoor
 from robustseg.datasets.transforms import (
     ColorJitter,
     Compose,

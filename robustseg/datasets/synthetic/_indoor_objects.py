@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.datasets._indoor_materials import hsv, jitter
+from robustseg.datasets.synthetic._indoor_materials import hsv, jitter
 
 __all__ = ["PATH_HALF_WIDTH", "Obstacle", "build_obstacle", "sample_obstacles"]
 
@@ -40,18 +40,26 @@ def _rot(yaw: float, lx: float, lz: float) -> tuple[float, float]:
     return c * lx + s * lz, -s * lx + c * lz
 
 
-def _box(
-    ob: Obstacle,
-    yaw: float,
-    local: tuple[float, float, float],
-    half: tuple[float, float, float],
-    colour: np.ndarray,
-    tex: float,
+Vec3 = tuple[float, float, float]
+
+
+def _solid(
+    tag: str, ob: Obstacle, yaw: float, local: Vec3, size: Vec3, colour: Any, tex: float
 ) -> None:
+    """Add a yawed solid (``"box"``: half sizes, ``"ell"``: radii) at ``local`` to ``ob``."""
     dx, dz = _rot(yaw, local[0], local[2])
-    ob.prims.append(
-        ("box", np.array([ob.x + dx, local[1], ob.z + dz]), np.array(half), yaw, colour, tex)
-    )
+    centre = np.array([ob.x + dx, local[1], ob.z + dz])
+    ob.prims.append((tag, centre, np.array(size), yaw, colour, tex))
+
+
+def _box(ob: Obstacle, yaw: float, local: Vec3, half: Vec3, colour: np.ndarray, tex: float) -> None:
+    _solid("box", ob, yaw, local, half, colour, tex)
+
+
+def _ell(
+    ob: Obstacle, yaw: float, local: Vec3, radii: Vec3, colour: np.ndarray, tex: float
+) -> None:
+    _solid("ell", ob, yaw, local, radii, colour, tex)
 
 
 def _cyl(
@@ -68,20 +76,6 @@ def _cyl(
     dx, dz = _rot(yaw, lx, lz)
     radii = (r, r) if isinstance(r, float | int) else r
     ob.prims.append(("cyl", ob.x + dx, ob.z + dz, radii, y0, y1, yaw, colour, tex))
-
-
-def _ell(
-    ob: Obstacle,
-    yaw: float,
-    local: tuple[float, float, float],
-    radii: tuple[float, float, float],
-    colour: np.ndarray,
-    tex: float,
-) -> None:
-    dx, dz = _rot(yaw, local[0], local[2])
-    ob.prims.append(
-        ("ell", np.array([ob.x + dx, local[1], ob.z + dz]), np.array(radii), yaw, colour, tex)
-    )
 
 
 def build_obstacle(

@@ -4,14 +4,14 @@ A scene is a corridor or a room seen by a robot's camera: floor, side walls (wit
 doors, open doorways into recesses, baseboards), ceiling with lamps, a back wall (sometimes a
 window), and obstacles standing on the floor (boxes, cabinets, tables and chairs with thin
 legs, bins, plants, low thresholds, people). Everything is ray cast in 3-D with
-:mod:`robustseg.datasets._raycast`, so perspective, scale and occlusion are exact; the free
--space mask is "the nearest surface is the floor". Appearance: procedural floor textures
+:mod:`robustseg.datasets.synthetic._raycast`, so perspective, scale and occlusion are exact;
+the free-space mask is "the nearest surface is the floor". Appearance: procedural floor textures
 (tiles, wood planks, carpet, linoleum, checkerboard), wall paint / wainscot / panels /
 bricks, point-light shading with falloff, specular floor highlights, contact shadows,
 corner occlusion, fog, exposure, colour cast, vignetting, sensor noise and occasional blur.
 
-Materials live in :mod:`robustseg.datasets._indoor_materials`, obstacles in
-:mod:`robustseg.datasets._indoor_objects`. Everything random comes from the
+Materials live in :mod:`robustseg.datasets.synthetic._indoor_materials`, obstacles in
+:mod:`robustseg.datasets.synthetic._indoor_objects`. Everything random comes from the
 ``numpy.random.Generator`` passed in.
 """
 
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.datasets._indoor_materials import (
+from robustseg.datasets.synthetic._indoor_materials import (
     FloorMaterial,
     WallMaterial,
     floor_material,
@@ -32,8 +32,8 @@ from robustseg.datasets._indoor_materials import (
     sample_noise,
     wall_material,
 )
-from robustseg.datasets._indoor_objects import Obstacle, sample_obstacles
-from robustseg.datasets._raycast import (
+from robustseg.datasets.synthetic._indoor_objects import Obstacle, sample_obstacles
+from robustseg.datasets.synthetic._raycast import (
     Camera,
     Frame,
     hit_box,

@@ -33,8 +33,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from robustseg.datasets._indoor_scene import SceneInfo, render_indoor_scene
 from robustseg.datasets._pipeline import FREE_SPACE, PipelineDataset
+from robustseg.datasets.synthetic._indoor_scene import SceneInfo, render_indoor_scene
 from robustseg.datasets.transforms import SegTransform
 from robustseg.errors import ConfigError
 from robustseg.registry import DATASETS
