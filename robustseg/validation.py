@@ -8,10 +8,12 @@ but got -0.1"). Every check raises :class:`~robustseg.errors.ConfigError` (or
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import functools
 import math
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
 
 from robustseg.errors import ConfigError, UnknownNameError
 
@@ -181,3 +183,151 @@ def parse_bool(name: str, value: Any) -> bool:
     raise ConfigError(
         f"Expected argument `{name}` to be a bool (true/false, 1/0, yes/no), but got {value!r}"
     )
+
+
+# ----------------------------------------------------------------------------------------
+# Floats, strings, and declarative (pydantic) configurations in the same style.
+
+__all__ += ["check_float", "check_str", "config_errors", "field_check"]
+
+_T = TypeVar("_T")
+
+#: How pydantic's own type errors read in words (for fields without a robustseg check).
+_TYPE_WORDS = {
+    "bool_type": "a bool",
+    "dict_type": "a table",
+    "float_type": "a float",
+    "int_type": "an int",
+    "list_type": "a list",
+    "string_type": "a string",
+    "tuple_type": "a list",
+}
+
+
+def check_float(
+    name: str, value: Any, *, low: float | None = None, high: float | None = None
+) -> float:
+    """``value`` as a finite float (an int is fine, a bool is not) in ``[low, high]``.
+
+    Args:
+        name: the argument's name, for the message.
+        value: the value to check.
+        low: the smallest accepted value (``None``: no lower bound).
+        high: the largest accepted value (``None``: no upper bound).
+
+    Returns:
+        ``float(value)``.
+
+    Raises:
+        ConfigError: naming ``name`` and the accepted range.
+    """
+    bounds = ""
+    if low is not None and high is not None:
+        bounds = f" in [{low:g}, {high:g}]"
+    elif low is not None:
+        bounds = f" >= {low:g}"
+    elif high is not None:
+        bounds = f" <= {high:g}"
+    number = not isinstance(value, bool) and isinstance(value, (int, float))
+    out = float(value) if number else math.nan
+    inside = (low is None or out >= low) and (high is None or out <= high)
+    if not (math.isfinite(out) and inside):
+        raise ConfigError(
+            f"Expected argument `{name}` to be a finite float{bounds}, but got {value!r}"
+        )
+    return out
+
+
+def check_str(name: str, value: Any, *, empty: bool = False) -> str:
+    """``value`` as a string, non-empty unless ``empty``.
+
+    Raises:
+        ConfigError: naming ``name``.
+    """
+    if not isinstance(value, str):
+        raise ConfigError(f"Expected argument `{name}` to be a string, but got {value!r}")
+    if not value and not empty:
+        raise ConfigError(f"Expected argument `{name}` to be a non-empty string, but got ''")
+    return value
+
+
+def field_check(check: Callable[..., Any], *, optional: bool = False, **options: Any) -> Any:
+    """A pydantic validator that runs ``check(field_name, value, **options)`` on a field.
+
+    It declares a field's check in the house style, with the house's messages::
+
+        epochs: Annotated[int, field_check(check_int, minimum=1)] = 50
+
+    Args:
+        check: one of this module's checks (called with the field's name and the value; its
+            return value becomes the field's value), or any function of that shape.
+        optional: let ``None`` through unchecked.
+        options: keyword arguments for ``check``.
+
+    Returns:
+        A ``pydantic.PlainValidator`` for ``typing.Annotated``.
+    """
+    from pydantic import PlainValidator
+
+    def validate(value: Any, info: Any) -> Any:
+        if optional and value is None:
+            return None
+        return check(info.field_name, value, **options)
+
+    return PlainValidator(validate)
+
+
+def config_errors(what: str) -> Callable[[type[_T]], type[_T]]:
+    """Class decorator: a pydantic dataclass raises one ConfigError instead of ValidationError.
+
+    Put it above ``@pydantic.dataclasses.dataclass(...)`` (with ``extra="forbid"``). A check
+    that raised a ConfigError (see :func:`field_check`) is re-raised as it was; an unknown
+    key reads "Unknown <what> `batchsize`. Did you mean `batch_size`?"; pydantic's own type
+    errors read "Expected argument `device` to be a string, but got 3". Several errors are
+    joined into one message.
+
+    Args:
+        what: how a key is called in messages, e.g. ``"TrainConfig argument"``.
+
+    Returns:
+        The decorator (it returns the class it is given, with a wrapped ``__init__``).
+    """
+
+    def decorate(cls: type[_T]) -> type[_T]:
+        from pydantic import ValidationError
+
+        init = cls.__init__
+        names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+
+        @functools.wraps(init)
+        def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+            try:
+                init(self, *args, **kwargs)
+            except ValidationError as exc:
+                # Unknown keys first: a typo explains the errors that may follow it.
+                found = sorted(
+                    exc.errors(), key=lambda e: e["type"] != "unexpected_keyword_argument"
+                )
+                errors = [_pydantic_error(e, what, names) for e in found]
+                message = "; ".join(dict.fromkeys(e.message for e in errors))
+                raise ConfigError(message, hint=errors[0].hint) from None
+
+        cls.__init__ = __init__  # type: ignore[method-assign]
+        return cls
+
+    return decorate
+
+
+def _pydantic_error(error: Any, what: str, names: Sequence[str]) -> ConfigError:
+    key = ".".join(str(part) for part in error["loc"])
+    cause = error.get("ctx", {}).get("error")
+    if isinstance(cause, ConfigError):
+        return cause
+    if error["type"] == "unexpected_keyword_argument":
+        close = close_names(key, names, n=1)
+        more = f" Did you mean `{close[0]}`?" if close else ""
+        return ConfigError(f"Unknown {what} `{key}`.{more}", hint=f"known keys: {', '.join(names)}")
+    words = _TYPE_WORDS.get(error["type"])
+    if words is not None:
+        return ConfigError(f"Expected argument `{key}` to be {words}, but got {error['input']!r}")
+    return ConfigError(f"Invalid {what} `{key}`: {error['msg']} (got {error.get('input')!r})")

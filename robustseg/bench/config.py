@@ -37,17 +37,29 @@ docs/bench.md for every key.
 
 from __future__ import annotations
 
-import difflib
+import dataclasses
 import itertools
 import json
-import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+from pydantic import ConfigDict
+from pydantic import dataclasses as pydantic_dataclasses
+
+from robustseg.engine.config import TrainConfig
 from robustseg.errors import ConfigError
+from robustseg.validation import (
+    check_eps,
+    check_int,
+    check_positive_int,
+    check_str,
+    close_names,
+    config_errors,
+    field_check,
+)
 
 __all__ = [
     "DEFAULT_EPS",
@@ -55,6 +67,8 @@ __all__ = [
     "ComponentSpec",
     "load_config",
     "parse_component_list",
+    "quick_config",
+    "quick_keeps",
 ]
 
 DEFAULT_EPS = (0.0, 0.005, 0.01, 0.02, 0.05)
@@ -152,180 +166,170 @@ def parse_component_list(value: Any, what: str) -> tuple[ComponentSpec, ...]:
     return tuple(specs)
 
 
-def _parse_eps(value: Any) -> tuple[float, ...]:
+def _parse_eps(name: str, value: Any) -> tuple[float, ...]:
     if isinstance(value, str):
         try:
             value = [float(v) for v in value.split(",") if v.strip()]
         except ValueError:
             raise ConfigError(
-                f"Expected `eps` to be a comma-separated list of numbers, but got '{value}'"
+                f"Expected `{name}` to be a comma-separated list of numbers, but got '{value}'"
             ) from None
-    if isinstance(value, (int, float)):
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
         value = [value]
     if not isinstance(value, (list, tuple)) or not value:
-        raise ConfigError(f"Expected `eps` to be a non-empty list of floats, but got {value!r}")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
-            raise ConfigError(f"Expected each `eps` to be a number in [0, 1], but got {v!r}")
-        if not 0 <= v <= 1:
+        raise ConfigError(f"Expected `{name}` to be a non-empty list of floats, but got {value!r}")
+    return tuple(sorted({check_eps(v, norm="linf") for v in value}))
+
+
+def _parse_components(name: str, value: Any) -> tuple[ComponentSpec, ...]:
+    return parse_component_list(value, name)
+
+
+def _parse_out(name: str, value: Any) -> Path:
+    if isinstance(value, Path):
+        return value
+    return Path(check_str(name, value))
+
+
+def _parse_image_size(name: str, value: Any) -> int | tuple[int, int]:
+    if isinstance(value, (list, tuple)) and len(value) == 2:
+        return (
+            check_positive_int(value[0], name, low=16, high=4096),
+            check_positive_int(value[1], name, low=16, high=4096),
+        )
+    if isinstance(value, (list, tuple)):
+        raise ConfigError(f"Expected `{name}` to be an int or [H, W], but got {list(value)!r}")
+    return check_positive_int(value, name, low=16, high=4096)
+
+
+def _parse_table(name: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"Expected `{name}` to be a table, but got {value!r}")
+    return dict(value)
+
+
+_TRAIN_KEYS = [f.name for f in dataclasses.fields(TrainConfig)]
+
+
+def _parse_train(name: str, value: Any) -> dict[str, Any]:
+    """The ``[train]`` table, checked as TrainConfig fields (values normalised, e.g. "no")."""
+    table = _parse_table(name, value)
+    for key in table:
+        if key not in _TRAIN_KEYS:
+            close = close_names(str(key), _TRAIN_KEYS, n=1)
+            more = f" Did you mean `{close[0]}`?" if close else ""
             raise ConfigError(
-                f"Expected each `eps` to be in [0, 1] (pixel space), but got {v}",
-                hint="eps is in pixel space: 8/255 is 0.0314",
+                f"[{name}] unknown key `{key}`.{more}",
+                hint=f"[{name}] takes TrainConfig fields: {', '.join(_TRAIN_KEYS)}",
             )
-        out.append(float(v))
-    return tuple(sorted(set(out)))
+    try:
+        checked = TrainConfig(**table)
+    except ConfigError as exc:
+        raise ConfigError(f"[{name}] {exc.message}", hint=exc.hint) from None
+    return {key: getattr(checked, key) for key in table}
 
 
-@dataclass(frozen=True)
+_Components = Annotated[tuple[ComponentSpec, ...], field_check(_parse_components)]
+_Name = Annotated[str, field_check(check_str)]
+_Count = Annotated[int, field_check(check_int, minimum=1)]
+_Limit = Annotated[int, field_check(check_int, minimum=0)]
+
+
+@config_errors("bench config key")
+@pydantic_dataclasses.dataclass(
+    frozen=True, config=ConfigDict(extra="forbid", strict=True, arbitrary_types_allowed=True)
+)
 class BenchConfig:
     """Everything that defines a bench run (see the module docstring for the TOML form).
+
+    A pydantic dataclass: every field is checked when the config is made, by
+    :func:`dataclasses.replace` and by :func:`from_mapping` (unknown keys are refused with
+    the closest known key; numbers are not parsed from strings, except ``models``,
+    ``defenses``, ``attacks`` and ``eps`` which also take comma-separated text).
 
     Attributes:
         out: output directory (reports, cache of checkpoints and cells).
         dataset: DATASETS name; ``dataset_args`` are passed to every split.
         data_root: the dataset's ``root`` (for datasets that read files).
-        image_size: side (or ``[H, W]``) every image is resized to.
+        image_size: side (or ``[H, W]``) every image is resized to, in [16, 4096].
         train_split, val_split, test_split: split names; ``val_split`` may be empty.
         max_train_items, max_test_items: use only the first N items (0 = all).
         models, defenses, attacks: the grid.
         eps: the budgets, in pixel space; 0 is the clean score.
         epochs: training epochs (early stopping may end sooner).
-        train: further ``robustseg.engine.TrainConfig`` fields (batch_size, lr, ...).
+        train: further ``robustseg.engine.TrainConfig`` fields (batch_size, lr, ...),
+            checked as such.
         eval_batch_size: batch size of evaluation.
         device: ``auto``, ``cpu``, ``cuda``, ``cuda:1``...
         seed: seeds data, initialisation, training and attacks.
+
+    Raises:
+        ConfigError: an unknown key or a bad value, naming the key.
     """
 
-    out: Path = Path("robustseg-runs/default")
-    dataset: str = "synthetic-indoor"
-    dataset_args: Mapping[str, Any] = field(default_factory=dict)
-    data_root: str | None = None
-    image_size: int | tuple[int, int] = 64
-    train_split: str = "train"
-    val_split: str = "val"
-    test_split: str = "test"
-    max_train_items: int = 0
-    max_test_items: int = 0
+    out: Annotated[Path, field_check(_parse_out)] = Path("robustseg-runs/default")
+    dataset: _Name = "synthetic-indoor"
+    dataset_args: Annotated[Mapping[str, Any], field_check(_parse_table)] = field(
+        default_factory=dict
+    )
+    data_root: Annotated[str | None, field_check(check_str, optional=True)] = None
+    image_size: Annotated[int | tuple[int, int], field_check(_parse_image_size)] = 64
+    train_split: _Name = "train"
+    val_split: Annotated[str, field_check(check_str, empty=True)] = "val"
+    test_split: _Name = "test"
+    max_train_items: _Limit = 0
+    max_test_items: _Limit = 0
     # SegFormer-B0 (3.7 M parameters) at 64 px: CPU-sized, and big enough to be as vulnerable
     # as the paper's models (the 0.1 M-parameter "tiny" variant barely reacts to eps 0.01).
-    models: tuple[ComponentSpec, ...] = (ComponentSpec("segformer", {"variant": "b0"}),)
-    defenses: tuple[ComponentSpec, ...] = tuple(
-        ComponentSpec(n) for n in ("none", "at", "mixed-at", "hidden-at")
-    )
-    attacks: tuple[ComponentSpec, ...] = (ComponentSpec("pgd", {"steps": 10}),)
-    eps: tuple[float, ...] = DEFAULT_EPS
-    epochs: int = 5
-    train: Mapping[str, Any] = field(default_factory=dict)
-    eval_batch_size: int = 32
-    device: str = "auto"
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if isinstance(self.image_size, bool) or not isinstance(self.image_size, (int, tuple)):
-            raise ConfigError(
-                f"Expected `image_size` to be an int or [H, W], but got {self.image_size!r}"
-            )
-        sizes = self.image_size if isinstance(self.image_size, tuple) else (self.image_size,)
-        if not all(isinstance(s, int) and 16 <= s <= 4096 for s in sizes):
-            raise ConfigError(f"Expected `image_size` in [16, 4096], but got {self.image_size!r}")
-        for name in ("epochs", "eval_batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"Expected `{name}` to be a positive int, but got {value!r}")
-        for name in ("max_train_items", "max_test_items", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ConfigError(f"Expected `{name}` to be a non-negative int, but got {value!r}")
-        if not self.models or not self.defenses or not self.attacks:
-            raise ConfigError("Expected at least one model, one defense and one attack")
+    models: _Components = (ComponentSpec("segformer", {"variant": "b0"}),)
+    defenses: _Components = tuple(ComponentSpec(n) for n in ("none", "at", "mixed-at", "hidden-at"))
+    attacks: _Components = (ComponentSpec("pgd", {"steps": 10}),)
+    eps: Annotated[tuple[float, ...], field_check(_parse_eps)] = DEFAULT_EPS
+    epochs: _Count = 5
+    train: Annotated[Mapping[str, Any], field_check(_parse_train)] = field(default_factory=dict)
+    eval_batch_size: _Count = 32
+    device: _Name = "auto"
+    seed: _Limit = 0
 
     def with_overrides(self, **overrides: Any) -> BenchConfig:
         """A copy with some keys replaced (values parsed as in a TOML file)."""
-        return from_mapping({**self.to_dict(), **overrides}, base=None)
+        return from_mapping(overrides, base=self)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable form that :func:`from_mapping` reads back."""
-        return {
-            "out": str(self.out),
-            "dataset": self.dataset,
-            "dataset_args": dict(self.dataset_args),
-            "data_root": self.data_root,
-            "image_size": list(self.image_size)
-            if isinstance(self.image_size, tuple)
-            else self.image_size,
-            "train_split": self.train_split,
-            "val_split": self.val_split,
-            "test_split": self.test_split,
-            "max_train_items": self.max_train_items,
-            "max_test_items": self.max_test_items,
-            "models": [m.to_dict() for m in self.models],
-            "defenses": [d.to_dict() for d in self.defenses],
-            "attacks": [a.to_dict() for a in self.attacks],
-            "eps": list(self.eps),
-            "epochs": self.epochs,
-            "train": dict(self.train),
-            "eval_batch_size": self.eval_batch_size,
-            "device": self.device,
-            "seed": self.seed,
-        }
+        """A JSON-serialisable form that :func:`from_mapping` reads back (every field)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys) of :meth:`to_dict`."""
         return json.dumps(self.to_dict(), sort_keys=True)
 
 
-_FIELDS = {f.name for f in fields(BenchConfig)}
+def _plain(value: Any) -> Any:
+    """A field's value in TOML/JSON terms: paths as text, tuples as lists, specs as tables."""
+    if isinstance(value, ComponentSpec):
+        return value.to_dict()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return dict(value)
+    return value
 
 
 def from_mapping(data: Mapping[str, Any], *, base: BenchConfig | None = None) -> BenchConfig:
     """Build a config from a mapping (a parsed TOML file, or flags), on top of ``base``.
 
+    A ``None`` value leaves the key as in ``base`` (except ``data_root``, where it means none).
+
     Raises:
         ConfigError: unknown keys (with the closest known key), wrong types or values.
     """
-    unknown = [k for k in data if k not in _FIELDS]
-    if unknown:
-        key = unknown[0]
-        close = difflib.get_close_matches(key, sorted(_FIELDS), n=1)
-        more = f" Did you mean `{close[0]}`?" if close else ""
-        raise ConfigError(
-            f"Unknown bench config key `{key}`.{more}",
-            hint=f"known keys: {', '.join(sorted(_FIELDS))}",
-        )
-    values: dict[str, Any] = {}
-    for key, value in data.items():
-        if value is None and key != "data_root":
-            continue
-        if key in ("models", "defenses", "attacks"):
-            values[key] = parse_component_list(value, key)
-        elif key == "eps":
-            values[key] = _parse_eps(value)
-        elif key == "out":
-            values[key] = Path(value)
-        elif key == "image_size":
-            values[key] = tuple(value) if isinstance(value, list) else value
-        elif key in ("dataset_args", "train"):
-            if not isinstance(value, Mapping):
-                raise ConfigError(f"Expected `{key}` to be a table, but got {value!r}")
-            values[key] = dict(value)
-        else:
-            values[key] = value
-    for key in ("dataset", "device", "train_split", "test_split", "val_split"):
-        if key in values and not isinstance(values[key], str):
-            raise ConfigError(f"Expected `{key}` to be a string, but got {values[key]!r}")
-    return replace(base or BenchConfig(), **values)
+    values = {k: v for k, v in data.items() if v is not None or k == "data_root"}
+    return dataclasses.replace(base or BenchConfig(), **values)
 
 
-def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> BenchConfig:
-    """Read a TOML bench config, then apply ``overrides`` (CLI flags) on top.
-
-    Relative ``data_root`` and ``out`` are taken relative to the current directory.
-
-    Raises:
-        ConfigError: the file is missing, is not valid TOML, or holds invalid keys/values.
-    """
-    file = Path(path)
+def _read_toml(file: Path) -> dict[str, Any]:
     try:
         text = file.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -333,26 +337,77 @@ def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) ->
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"Cannot read bench config file {file}: {exc}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"Bench config file {file} is not valid TOML: {exc}") from None
+
+
+def load_config(
+    path: str | Path, overrides: Mapping[str, Any] | None = None, *, quick: bool = False
+) -> BenchConfig:
+    """Read a TOML bench config, then apply ``overrides`` (CLI flags) on top.
+
+    Relative ``data_root`` and ``out`` are taken relative to the current directory.
+
+    Args:
+        path: the TOML file.
+        overrides: keys that replace the file's (``None`` values are ignored).
+        quick: apply :func:`quick_config` between the file and the overrides.
+
+    Returns:
+        The config.
+
+    Raises:
+        ConfigError: the file is missing, is not valid TOML, or holds invalid keys/values
+            (the message starts with the file's name).
+    """
+    file = Path(path)
+    data = _read_toml(file)
     try:
         config = from_mapping(data)
-        return from_mapping(dict(overrides or {}), base=config) if overrides else config
+        if quick:
+            config = quick_config(config)
+        return from_mapping(dict(overrides or {}), base=config)
     except ConfigError as exc:
         raise ConfigError(f"{file}: {exc.message}", hint=exc.hint) from None
 
 
+# What ``--quick`` sets: the size of the run (always) ...
+_QUICK_SIZE: dict[str, Any] = {
+    "image_size": 48,
+    "max_train_items": 64,
+    "max_test_items": 32,
+    "epochs": 2,
+}
+# ... and what is measured, where the config keeps the defaults.
+_QUICK_MEASURE: dict[str, Any] = {
+    "attacks": (ComponentSpec("pgd", {"steps": 3}),),
+    "eps": (0.0, 0.01, 0.03),
+}
+
+
 def quick_config(base: BenchConfig | None = None) -> BenchConfig:
-    """The ``--quick`` preset: a real but small run (the config's models, 48 px, 64 training
-    and 32 test images, 2 epochs, PGD-3): 23 s for the default SegFormer-B0 on 2 CPU cores."""
-    return replace(
-        base or BenchConfig(),
-        image_size=48,
-        max_train_items=64,
-        max_test_items=32,
-        epochs=2,
-        eps=(0.0, 0.01, 0.03),
-        attacks=(ComponentSpec("pgd", {"steps": 3}),),
-        out=(base.out if base is not None else Path("robustseg-runs/quick")),
-    )
+    """The ``--quick`` preset: a real but small run of ``base`` (default: the default run).
+
+    The size of the run is always the preset's: 48 px, 64 training and 32 test images,
+    2 epochs. What is measured is the preset's (PGD with 3 steps at eps 0, 0.01, 0.03) only
+    where ``base`` keeps the default ``attacks`` / ``eps``: attacks and eps a config names
+    are kept, and still checked (an invalid attack argument is still an error).
+
+    Args:
+        base: the config to shrink; ``None`` is the default run, written to
+            ``robustseg-runs/quick``.
+
+    Returns:
+        The small config.
+    """
+    config = base or BenchConfig(out=Path("robustseg-runs/quick"))
+    kept = quick_keeps(config)
+    measure = {k: v for k, v in _QUICK_MEASURE.items() if k not in kept}
+    return dataclasses.replace(config, **_QUICK_SIZE, **measure)
+
+
+def quick_keeps(config: BenchConfig) -> list[str]:
+    """The keys ``--quick`` keeps from ``config``: ``attacks``, ``eps`` if not the defaults."""
+    defaults = BenchConfig()
+    return [k for k in _QUICK_MEASURE if getattr(config, k) != getattr(defaults, k)]

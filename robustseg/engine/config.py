@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
-import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
-from robustseg.errors import ConfigError
+from pydantic import ConfigDict
+from pydantic.dataclasses import dataclass
+
+from robustseg.validation import (
+    check_float,
+    check_int,
+    check_positive_float,
+    check_str,
+    config_errors,
+    field_check,
+    parse_bool,
+)
 
 __all__ = ["TrainConfig"]
 
@@ -15,8 +24,14 @@ __all__ = ["TrainConfig"]
 # resumed on another device, with more workers or another logging interval.
 _NOT_HASHED = ("device", "num_workers", "log_every", "progress")
 
+_Count = Annotated[int, field_check(check_int, minimum=1)]
+_Index = Annotated[int, field_check(check_int, minimum=0)]
+_Rate = Annotated[float, field_check(check_float, low=0.0)]
+_Flag = Annotated[bool, field_check(parse_bool)]
 
-@dataclass(frozen=True)
+
+@config_errors("TrainConfig argument")
+@dataclass(frozen=True, config=ConfigDict(extra="forbid", strict=True))
 class TrainConfig:
     """How to train (defaults from the paper: SGD, lr 0.01, momentum 0.9, wd 5e-4, batch 16).
 
@@ -44,47 +59,36 @@ class TrainConfig:
         steps_per_epoch: at most this many steps per epoch (``None``: the whole training
             set); a knob for quick runs and tests.
         progress: show a progress bar (only when stderr is a terminal).
+
+    Every field is checked when the config is made (and by :meth:`replace`): numbers must be
+    numbers (``"3"`` is not parsed), booleans are parsed strictly (``True``, ``"false"``,
+    ``"yes"``, ``0``; ``"nope"`` is an error), unknown arguments are refused.
+
+    Raises:
+        ConfigError: an unknown argument (with the closest known one) or a bad value, e.g.
+            "Expected argument `epochs` to be an int >= 1, but got 0".
+
+    Example:
+        >>> TrainConfig(epochs=2, amp="false").replace(batch_size=4).to_dict()["batch_size"]
+        4
     """
 
-    epochs: int = 50
-    batch_size: int = 16
-    lr: float = 0.01
-    momentum: float = 0.9
-    weight_decay: float = 5e-4
-    poly_power: float = 0.9
-    patience: int | None = 10
-    min_delta: float = 0.0
-    device: str = "auto"
-    amp: bool = False
-    channels_last: bool = False
-    seed: int = 0
-    num_workers: int = 0
-    log_every: int = 10
-    steps_per_epoch: int | None = None
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        _int(self.epochs, "epochs", 1)
-        _int(self.batch_size, "batch_size", 1)
-        _float(self.lr, "lr", strictly_positive=True)
-        _float(self.momentum, "momentum")
-        _float(self.weight_decay, "weight_decay")
-        _float(self.poly_power, "poly_power")
-        if self.patience is not None:
-            _int(self.patience, "patience", 1)
-        _float(self.min_delta, "min_delta")
-        if not isinstance(self.device, str) or not self.device:
-            raise ConfigError(f"Expected argument `device` to be a string, but got {self.device!r}")
-        for name in ("amp", "channels_last", "progress"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(
-                    f"Expected argument `{name}` to be a bool, but got {getattr(self, name)!r}"
-                )
-        _int(self.seed, "seed", 0)
-        _int(self.num_workers, "num_workers", 0)
-        _int(self.log_every, "log_every", 1)
-        if self.steps_per_epoch is not None:
-            _int(self.steps_per_epoch, "steps_per_epoch", 1)
+    epochs: _Count = 50
+    batch_size: _Count = 16
+    lr: Annotated[float, field_check(check_positive_float)] = 0.01
+    momentum: _Rate = 0.9
+    weight_decay: _Rate = 5e-4
+    poly_power: _Rate = 0.9
+    patience: Annotated[int | None, field_check(check_int, minimum=1, optional=True)] = 10
+    min_delta: _Rate = 0.0
+    device: Annotated[str, field_check(check_str)] = "auto"
+    amp: _Flag = False
+    channels_last: _Flag = False
+    seed: _Index = 0
+    num_workers: _Index = 0
+    log_every: _Count = 10
+    steps_per_epoch: Annotated[int | None, field_check(check_int, minimum=1, optional=True)] = None
+    progress: _Flag = True
 
     def to_dict(self) -> dict[str, Any]:
         """All fields as a dict."""
@@ -97,16 +101,3 @@ class TrainConfig:
     def replace(self, **changes: Any) -> TrainConfig:
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
-
-
-def _int(value: Any, name: str, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"Expected argument `{name}` to be an int >= {low}, but got {value!r}")
-
-
-def _float(value: Any, name: str, *, strictly_positive: bool = False) -> None:
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
-    ok = ok and (value > 0 if strictly_positive else value >= 0)
-    if not ok:
-        bound = "> 0" if strictly_positive else ">= 0"
-        raise ConfigError(f"Expected argument `{name}` to be a float {bound}, but got {value!r}")
