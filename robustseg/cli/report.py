@@ -1,4 +1,4 @@
-"""``robustseg report DIR``: write DIR/report.html, one self-contained page of a bench run."""
+"""``robustseg report DIR``: write the report of a bench run again, from its directory."""
 
 from __future__ import annotations
 
@@ -10,21 +10,28 @@ import typer
 
 def report(
     directory: Annotated[
-        Path, typer.Argument(help="A bench --out directory (finished or partial).")
+        Path,
+        typer.Argument(help="A bench --out directory (finished or partial), or its results.json."),
     ],
     gallery: Annotated[
-        int, typer.Option(min=0, help="Worst-hit test images per defense in the gallery (0: none).")
-    ] = 6,
+        int | None,
+        typer.Option(
+            min=0, help="At most N gallery images per defense (0: no gallery) [default: all]."
+        ),
+    ] = None,
 ) -> None:
-    """Write DIR/report.html: tables, plots, gallery, sanity checks, training curves.
+    """Write DIR/report.html, matrix.md, matrix.csv, heatmap.png and curves.png again.
 
-    The page inlines its styles and images, needs no network and no JavaScript, and can be
-    moved, mailed or printed. A partial run's report lists what is missing.
+    The page inlines its styles, charts and images, needs no network and no JavaScript, and
+    can be moved, mailed or printed. A partial run's report lists what is missing. Nothing
+    is recomputed: the gallery is the one cached with the cells.
     """
-    from robustseg.bench.html import write_html_report
+    from robustseg.report import rebuild_report
 
-    path = write_html_report(directory, gallery_size=gallery)
-    typer.echo(f"Wrote {path}")
+    written = rebuild_report(directory, gallery_size=gallery)
+    page = next(p for p in written if p.name == "report.html")
+    others = ", ".join(p.name for p in written if p != page)
+    typer.echo(f"Wrote {page} (and {others})")
 
 
 def register(app: typer.Typer) -> None:

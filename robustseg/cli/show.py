@@ -13,13 +13,15 @@ from robustseg.bench.results import BenchResults, eps_label, format_value
 
 
 def show(
-    directory: Annotated[Path, typer.Argument(help="A bench --out directory.")],
+    directory: Annotated[
+        Path, typer.Argument(help="A bench --out directory, or its results.json.")
+    ],
     other: Annotated[
         Path | None, typer.Argument(help="A second directory to compare with (side by side).")
     ] = None,
 ) -> None:
     """Print the matrices of a bench result; with two directories, the difference."""
-    from robustseg.bench.report import print_matrices
+    from robustseg.report import print_matrices
 
     results = BenchResults.load(directory)
     if other is None:

@@ -1,0 +1,81 @@
+"""BenchResults built directly (no bench run): small grids for fast report tests."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from robustseg.bench.results import WORST_CASE, BenchResults, CellResult, TrainingRecord
+
+CLASS_NAMES = ("obstacle", "free")
+
+
+def component(name: str, label: str | None = None, **args: Any) -> dict[str, Any]:
+    return {"name": name, "label": label or name, "args": args}
+
+
+def make_results(
+    scores: Mapping[tuple[str, str, str, float], float],
+    *,
+    models: Sequence[dict[str, Any]] = (component("segformer"),),
+    defenses: Sequence[dict[str, Any]] = (component("none"), component("at")),
+    attacks: Sequence[dict[str, Any]] = (component("pgd"),),
+    eps: Sequence[float] = (0.0, 0.01, 0.03),
+    trained: bool = True,
+) -> BenchResults:
+    """Results whose cells are ``scores[(model, defense, attack, eps)] = miou``.
+
+    The clean (eps 0) score of a (model, defense) is keyed under any attack and repeated
+    under every attack row (``worst-case`` included), as the bench does.
+    """
+    config = {
+        "dataset": "synthetic-indoor",
+        "dataset_args": {},
+        "test_split": "test",
+        "train_split": "train",
+        "val_split": "",
+        "image_size": 32,
+        "seed": 7,
+        "models": list(models),
+        "defenses": list(defenses),
+        "attacks": list(attacks),
+        "eps": list(eps),
+        "epochs": 1,
+        "train": {"batch_size": 8},
+        "device": "cpu",
+    }
+    results = BenchResults(config=config, config_hash="c0ffee")
+    for (model, defense, attack, e), miou in scores.items():
+        rows = results.attacks if e == 0 else [attack]
+        for row in rows:
+            results.cells.append(_cell(model, defense, row, e, miou))
+    if trained:
+        results.trainings = [
+            TrainingRecord(
+                m, d, f"t-{m}-{d}", 1.5, 1, 0.5, f"cache/train/t-{m}-{d}/best.safetensors"
+            )
+            for m in results.models
+            for d in results.defenses
+        ]
+    return results
+
+
+def _cell(model: str, defense: str, attack: str, eps: float, miou: float) -> CellResult:
+    kind = "clean" if eps == 0 else (WORST_CASE if attack == WORST_CASE else "attack")
+    return CellResult(
+        model=model,
+        defense=defense,
+        attack=attack,
+        eps=eps,
+        kind=kind,
+        miou=miou,
+        per_class_iou={name: miou for name in CLASS_NAMES},
+        pixel_accuracy=miou,
+        obstacle_as_free=round(1 - miou, 6),
+        free_as_obstacle=round((1 - miou) / 2, 6),
+        num_images=4,
+        seconds=0.25,
+        train_hash=f"t-{model}-{defense}",
+        cell_hash=f"c-{model}-{defense}-{attack}-{eps:g}",
+        seed=7,
+    )
