@@ -342,20 +342,10 @@ def _read_toml(file: Path) -> dict[str, Any]:
         raise ConfigError(f"Bench config file {file} is not valid TOML: {exc}") from None
 
 
-def load_config(
-    path: str | Path, overrides: Mapping[str, Any] | None = None, *, quick: bool = False
-) -> BenchConfig:
+def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) -> BenchConfig:
     """Read a TOML bench config, then apply ``overrides`` (CLI flags) on top.
 
     Relative ``data_root`` and ``out`` are taken relative to the current directory.
-
-    Args:
-        path: the TOML file.
-        overrides: keys that replace the file's (``None`` values are ignored).
-        quick: apply :func:`quick_config` between the file and the overrides.
-
-    Returns:
-        The config.
 
     Raises:
         ConfigError: the file is missing, is not valid TOML, or holds invalid keys/values
@@ -365,9 +355,7 @@ def load_config(
     data = _read_toml(file)
     try:
         config = from_mapping(data)
-        if quick:
-            config = quick_config(config)
-        return from_mapping(dict(overrides or {}), base=config)
+        return from_mapping(dict(overrides or {}), base=config) if overrides else config
     except ConfigError as exc:
         raise ConfigError(f"{file}: {exc.message}", hint=exc.hint) from None
 

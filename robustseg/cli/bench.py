@@ -3,70 +3,91 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from robustseg.bench.config import BenchConfig, from_mapping, load_config, quick_config
+from robustseg.bench.config import (
+    BenchConfig,
+    from_mapping,
+    load_config,
+    quick_config,
+    quick_keeps,
+)
+from robustseg.cli._options import (
+    DataRootOption,
+    ImageSizeOption,
+    NoProgressOption,
+    parse_eps,
+    parse_image_size,
+)
 from robustseg.errors import ConfigError
+
+if TYPE_CHECKING:
+    from robustseg.bench.results import BenchResults
+
+_QUICK_HELP = (
+    "A real, small run: 48 px, 64/32 images, 2 epochs; PGD-3 at eps 0, 0.01, 0.03 unless "
+    "the config names its own attacks / eps (~25 s on 2 CPU cores)."
+)
+
+ConfigArgument = Annotated[
+    Path | None, typer.Argument(help="TOML bench config (docs/bench.md). Defaults apply without.")
+]
+OutOption = Annotated[Path | None, typer.Option(help="Output directory (reports and cache).")]
+DatasetOption = Annotated[str | None, typer.Option(help="DATASETS name.")]
+ModelsOption = Annotated[str | None, typer.Option(help="Comma-separated MODELS names.")]
+DefensesOption = Annotated[str | None, typer.Option(help="Comma-separated DEFENSES names.")]
+AttacksOption = Annotated[str | None, typer.Option(help="Comma-separated ATTACKS names.")]
+EpsOption = Annotated[str | None, typer.Option(help="Comma-separated eps in pixel space [0, 1].")]
+EpochsOption = Annotated[int | None, typer.Option(help="Training epochs.")]
+DeviceOption = Annotated[str | None, typer.Option(help="auto, cpu, cuda, cuda:N.")]
+SeedOption = Annotated[int | None, typer.Option(help="Seed of data, training and attacks.")]
+QuickOption = Annotated[bool, typer.Option("--quick", help=_QUICK_HELP)]
+OverwriteOption = Annotated[
+    bool, typer.Option("--overwrite", help="Replace reports of a different config in --out.")
+]
+WorkersOption = Annotated[
+    int,
+    typer.Option(
+        help="Local worker processes sharing --out (trainings and cells claimed atomically); "
+        "reports are written when all are done."
+    ),
+]
+ShardOption = Annotated[
+    str | None,
+    typer.Option(
+        help="INDEX/COUNT: compute only trainings k with k % COUNT == INDEX and their cells "
+        "(one per machine / SLURM array task), then run --merge.",
+    ),
+]
+MergeOption = Annotated[
+    bool,
+    typer.Option("--merge", help="Only assemble the reports from the cache (after --shard runs)."),
+]
 
 
 def bench(
-    config: Annotated[
-        Path | None,
-        typer.Argument(help="TOML bench config (docs/bench.md). Defaults apply without."),
-    ] = None,
-    out: Annotated[Path | None, typer.Option(help="Output directory (reports and cache).")] = None,
-    dataset: Annotated[str | None, typer.Option(help="DATASETS name.")] = None,
-    data_root: Annotated[str | None, typer.Option(help="Dataset root directory.")] = None,
-    models: Annotated[str | None, typer.Option(help="Comma-separated MODELS names.")] = None,
-    defenses: Annotated[str | None, typer.Option(help="Comma-separated DEFENSES names.")] = None,
-    attacks: Annotated[str | None, typer.Option(help="Comma-separated ATTACKS names.")] = None,
-    eps: Annotated[
-        str | None, typer.Option(help="Comma-separated eps in pixel space [0, 1].")
-    ] = None,
-    epochs: Annotated[int | None, typer.Option(help="Training epochs.")] = None,
-    image_size: Annotated[int | None, typer.Option(help="Image side in pixels.")] = None,
-    device: Annotated[str | None, typer.Option(help="auto, cpu, cuda, cuda:N.")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seed of data, training and attacks.")] = None,
-    quick: Annotated[
-        bool,
-        typer.Option(
-            "--quick", help="A real, small run: 48 px, 2 epochs, PGD-3 (~25 s on 2 CPU cores)."
-        ),
-    ] = False,
-    overwrite: Annotated[
-        bool,
-        typer.Option("--overwrite", help="Replace reports of a different config in --out."),
-    ] = False,
-    no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bars.")] = False,
-    workers: Annotated[
-        int,
-        typer.Option(
-            help="Local worker processes sharing --out (trainings and cells claimed "
-            "atomically); reports are written when all are done."
-        ),
-    ] = 1,
-    shard: Annotated[
-        str | None,
-        typer.Option(
-            help="INDEX/COUNT: compute only trainings k with k % COUNT == INDEX and their "
-            "cells (one per machine / SLURM array task), then run --merge.",
-        ),
-    ] = None,
-    merge: Annotated[
-        bool,
-        typer.Option(
-            "--merge", help="Only assemble the reports from the cache (after --shard runs)."
-        ),
-    ] = False,
+    config: ConfigArgument = None,
+    out: OutOption = None,
+    dataset: DatasetOption = None,
+    data_root: DataRootOption = None,
+    models: ModelsOption = None,
+    defenses: DefensesOption = None,
+    attacks: AttacksOption = None,
+    eps: EpsOption = None,
+    epochs: EpochsOption = None,
+    image_size: ImageSizeOption = None,
+    device: DeviceOption = None,
+    seed: SeedOption = None,
+    quick: QuickOption = False,
+    overwrite: OverwriteOption = False,
+    no_progress: NoProgressOption = False,
+    workers: WorkersOption = 1,
+    shard: ShardOption = None,
+    merge: MergeOption = False,
 ) -> None:
     """Train each defense, attack it at every eps, and report the mIoU matrix."""
-    from robustseg.bench.report import print_matrices
-    from robustseg.bench.runner import run_bench
-    from robustseg.bench.workers import parse_shard, run_worker, run_workers
-    from robustseg.engine import distributed
-
     flags: dict[str, Any] = {
         "out": out,
         "dataset": dataset,
@@ -74,24 +95,62 @@ def bench(
         "models": models,
         "defenses": defenses,
         "attacks": attacks,
-        "eps": eps,
+        "eps": parse_eps(eps) if eps is not None else None,
         "epochs": epochs,
-        "image_size": image_size,
+        "image_size": parse_image_size(image_size),
         "device": device,
         "seed": seed,
     }
-    given = {k: v for k, v in flags.items() if v is not None}
-    base = load_config(config) if config is not None else BenchConfig()
-    if quick:
-        base = quick_config(base if config is not None else None)
-    settings = from_mapping(given, base=base)
-    shard_of = parse_shard(shard)
-    if merge and (shard_of is not None or workers != 1):
+    given = {key: value for key, value in flags.items() if value is not None}
+    settings = bench_settings(config, given, quick=quick)
+    if merge and (shard is not None or workers != 1):
         raise ConfigError("Expected --merge alone, without --shard or --workers")
+    _run(
+        settings,
+        workers=workers,
+        shard=shard,
+        merge=merge,
+        overwrite=overwrite,
+        progress=not no_progress,
+    )
+
+
+def bench_settings(config: Path | None, flags: dict[str, Any], *, quick: bool) -> BenchConfig:
+    """The run's config: the file (or the defaults), ``--quick``, then the flags on top.
+
+    ``--quick`` keeps the attacks and eps a file names (and says so), see
+    :func:`~robustseg.bench.config.quick_config`.
+
+    Raises:
+        ConfigError: a bad file, key or value.
+    """
+    base = load_config(config) if config is not None else None
+    if quick:
+        kept = quick_keeps(base) if base is not None else []
+        if kept and config is not None:
+            typer.echo(f"--quick: a small run, with the {' and '.join(kept)} of {config.name}")
+        base = quick_config(base)
+    return from_mapping(flags, base=base or BenchConfig())
+
+
+def _run(
+    settings: BenchConfig,
+    *,
+    workers: int,
+    shard: str | None,
+    merge: bool,
+    overwrite: bool,
+    progress: bool,
+) -> None:
+    from robustseg.bench.runner import run_bench
+    from robustseg.bench.workers import parse_shard, run_worker, run_workers
+    from robustseg.engine import distributed
+
+    shard_of = parse_shard(shard)
     if workers != 1:
         run_workers(settings, workers, shard=shard_of)
     elif shard_of is not None:
-        run_worker(settings, shard=shard_of, progress=not no_progress)
+        run_worker(settings, shard=shard_of, progress=progress)
     if shard_of is not None:
         if distributed.is_main():
             typer.echo(
@@ -99,9 +158,14 @@ def bench(
                 "shard is done, write the reports with: robustseg bench ... --merge"
             )
         return
-    results = run_bench(settings, overwrite=overwrite, progress=not no_progress, merge=merge)
-    if not distributed.is_main():
-        return
+    results = run_bench(settings, overwrite=overwrite, progress=progress, merge=merge)
+    if distributed.is_main():
+        _summary(settings, results)
+
+
+def _summary(settings: BenchConfig, results: BenchResults) -> None:
+    from robustseg.bench.report import print_matrices
+
     print_matrices(results)
     if results.missing:
         typer.echo(f"Missing (not cached): {len(results.missing)} cells, e.g. {results.missing[0]}")

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import pickle
 from pathlib import Path
 
 import pytest
@@ -12,7 +15,11 @@ from robustseg.bench.config import (
     from_mapping,
     load_config,
     quick_config,
+    quick_keeps,
 )
+from robustseg.cli import main
+from robustseg.cli._options import parse_image_size
+from robustseg.cli.bench import bench_settings
 from robustseg.errors import ConfigError
 
 
@@ -115,3 +122,158 @@ def test_missing_config_file(tmp_path: Path) -> None:
 def test_component_spec_display() -> None:
     assert ComponentSpec("pgd").display == "pgd"
     assert ComponentSpec("pgd", {}, "strong").display == "strong"
+
+
+# --------------------------------------------------------------------------- strict values
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[train]\nbatchsize = 4\n", "[train] unknown key `batchsize`. Did you mean `batch_size`?"),
+        (
+            "[train]\nlr = -1\n",
+            "[train] Expected argument `lr` to be a finite float > 0, but got -1",
+        ),
+        ("[train]\namp = 'nope'\n", "[train] Expected argument `amp` to be a bool"),
+        ("[train]\npatience = '3'\n", "[train] Expected argument `patience` to be an int, but"),
+        ("train = 3\n", "Expected `train` to be a table, but got 3"),
+        ("epochs = '3'\n", "Expected argument `epochs` to be an int, but got '3'"),
+        ("epochs = 2.5\n", "Expected argument `epochs` to be an int, but got 2.5"),
+        ("eval_batch_size = true\n", "Expected argument `eval_batch_size` to be an int, but"),
+        ("seed = -1\n", "Expected argument `seed` to be an int >= 0, but got -1"),
+        ("max_test_items = -3\n", "Expected argument `max_test_items` to be an int >= 0"),
+        ("image_size = [48]\n", "Expected `image_size` to be an int or [H, W], but got [48]"),
+        ("image_size = [48, 8]\n", "`image_size` to be an int in [16, 4096], but got 8"),
+        ("eps = [nan]\n", "Expected argument `eps` to be a finite float"),
+        ("eps = [true]\n", "Expected argument `eps` to be a float, but got True"),
+        ("device = ''\n", "Expected argument `device` to be a non-empty string"),
+        ("dataset_args = 'binary'\n", "Expected `dataset_args` to be a table"),
+        # Several errors make one message; the unknown key comes first.
+        ("seed = 'x'\nepoch = 3\n", "Unknown bench config key `epoch`. Did you mean `epochs`?; "),
+    ],
+)
+def test_bad_values_name_the_key_and_the_file(tmp_path: Path, text: str, message: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value).startswith(f"{path}: ")
+    assert message in str(info.value)
+
+
+def test_unknown_train_key_hints_the_fields(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(write(tmp_path, "[train]\nbatchsize = 4\n"))
+    assert "batch_size" in str(info.value.hint) and "poly_power" in str(info.value.hint)
+
+
+@pytest.mark.parametrize(("text", "value"), [("false", False), ("no", False), ("on", True)])
+def test_string_booleans_in_train_are_parsed_strictly(
+    tmp_path: Path, text: str, value: bool
+) -> None:
+    config = load_config(write(tmp_path, f"[train]\namp = '{text}'\nbatch_size = 4\n"))
+    assert config.train == {"amp": value, "batch_size": 4}  # stored parsed, not as text
+
+
+def test_replace_and_construction_check_every_field() -> None:
+    with pytest.raises(ConfigError, match=r"`epochs` to be an int >= 1, but got 0"):
+        dataclasses.replace(BenchConfig(), epochs=0)
+    with pytest.raises(ConfigError, match=r"Unknown bench config key `epoch`"):
+        BenchConfig(epoch=3)  # type: ignore[call-arg]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        BenchConfig().epochs = 3  # type: ignore[misc]
+    # The component lists and eps also take the flags' comma-separated text.
+    config = BenchConfig(defenses="none, at", eps="0.02,0")  # type: ignore[arg-type]
+    assert [d.name for d in config.defenses] == ["none", "at"] and config.eps == (0.0, 0.02)
+
+
+# --------------------------------------------------------------------------- round trip
+def test_to_dict_of_the_default_run_is_unchanged() -> None:
+    """The exact form that results.json and the bench config hash are built from."""
+    spec = {"args": {}, "label": ""}
+    assert BenchConfig().to_dict() == {
+        "out": "robustseg-runs/default",
+        "dataset": "synthetic-indoor",
+        "dataset_args": {},
+        "data_root": None,
+        "image_size": 64,
+        "train_split": "train",
+        "val_split": "val",
+        "test_split": "test",
+        "max_train_items": 0,
+        "max_test_items": 0,
+        "models": [{"name": "segformer", "args": {"variant": "b0"}, "label": "segformer"}],
+        "defenses": [
+            {**spec, "name": n, "label": n} for n in ("none", "at", "mixed-at", "hidden-at")
+        ],
+        "attacks": [{"name": "pgd", "args": {"steps": 10}, "label": "pgd"}],
+        "eps": [0.0, 0.005, 0.01, 0.02, 0.05],
+        "epochs": 5,
+        "train": {},
+        "eval_batch_size": 32,
+        "device": "auto",
+        "seed": 0,
+    }
+    assert list(BenchConfig().to_dict()) == [f.name for f in dataclasses.fields(BenchConfig)]
+
+
+def test_round_trip_through_json_and_pickle() -> None:
+    config = from_mapping(
+        {
+            "out": "runs/r",
+            "data_root": "data",
+            "image_size": [48, 64],
+            "models": [{"name": "segformer", "args": {"variant": "tiny"}, "label": "small"}],
+            "defenses": [{"name": "hidden-at", "sweep": {"lam": [0.1, 1]}}],
+            "attacks": ["pgd", "fgsm"],
+            "eps": [0.03, 0],
+            "train": {"batch_size": 4, "amp": "false"},
+            "dataset_args": {"num_items": 8},
+            "val_split": "",
+        }
+    )
+    again = from_mapping(json.loads(config.to_json()))
+    assert again == config and again.to_json() == config.to_json()
+    assert pickle.loads(pickle.dumps(config)) == config  # worker processes receive it
+    assert config.with_overrides(epochs=1) == dataclasses.replace(config, epochs=1)
+
+
+# --------------------------------------------------------------------------- --quick
+def test_quick_keeps_the_attacks_and_eps_a_config_names() -> None:
+    named = from_mapping({"attacks": ["fgsm"], "eps": [0, 0.1], "epochs": 9})
+    quick = quick_config(named)
+    assert [a.name for a in quick.attacks] == ["fgsm"] and quick.eps == (0.0, 0.1)
+    assert quick.epochs == 2 and quick.image_size == 48  # the size is always the preset's
+    assert quick_keeps(named) == ["attacks", "eps"]
+    only_attacks = quick_config(from_mapping({"attacks": ["fgsm"]}))
+    assert only_attacks.eps == (0.0, 0.01, 0.03)
+    default = quick_config()
+    assert default.attacks == (ComponentSpec("pgd", {"steps": 3}),)
+    assert default.out == Path("robustseg-runs/quick") and quick_keeps(BenchConfig()) == []
+
+
+def test_cli_quick_with_a_config_keeps_its_attacks(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path, "attacks = ['fgsm']\nepochs = 9\n")
+    settings = bench_settings(path, {"epochs": 3}, quick=True)
+    assert [a.name for a in settings.attacks] == ["fgsm"]
+    assert settings.eps == (0.0, 0.01, 0.03) and settings.epochs == 3  # flags win over both
+    assert "with the attacks of bench.toml" in capsys.readouterr().out
+    assert bench_settings(None, {}, quick=True) == quick_config()
+
+
+def test_cli_quick_does_not_hide_invalid_attack_arguments(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path, "[[attacks]]\nname = 'pgd'\nargs = { steps = 0 }\n")
+    with pytest.raises(SystemExit) as info:
+        main(["bench", str(path), "--quick", "--out", str(tmp_path / "o"), "--no-progress"])
+    assert info.value.code == 1
+    assert "Expected argument `steps` to be an int >= 1, but got 0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_image_size_takes_side_or_height_x_width(tmp_path: Path) -> None:
+    flags = {"image_size": parse_image_size("32x48")}
+    assert bench_settings(None, flags, quick=False).image_size == (32, 48)
+    with pytest.raises(ConfigError, match="--image-size"):
+        parse_image_size("32y48")
