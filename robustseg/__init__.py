@@ -35,13 +35,8 @@ _LAZY = {
     "SegDataset": "robustseg.datasets.base",
 }
 
-__all__ = [
-    "ATTACKS",
-    "DATASETS",
-    "DEFENSES",
-    "DISTANCES",
-    "MODELS",
-    "REGISTRIES",
+__all__ = ["ATTACKS", "DATASETS", "DEFENSES", "DISTANCES", "MODELS", "REGISTRIES", "Registry"]
+__all__ += [
     "AttackError",
     "CheckpointError",
     "ConfigError",
@@ -50,7 +45,6 @@ __all__ = [
     "MissingDependencyError",
     "NumericalError",
     "PluginError",
-    "Registry",
     "RobustSegError",
     "UnknownNameError",
     "__version__",

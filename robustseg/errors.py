@@ -59,15 +59,9 @@ class MissingDependencyError(RobustSegError, ImportError):
     """An optional dependency is needed for the requested feature but not installed."""
 
 
-__all__ = [
-    "AttackError",
-    "CheckpointError",
-    "ConfigError",
-    "DataError",
-    "DuplicateNameError",
-    "MissingDependencyError",
-    "NumericalError",
-    "PluginError",
-    "RobustSegError",
-    "UnknownNameError",
-]
+#: Every exception class defined above (``RobustSegError`` and its subclasses).
+__all__ = sorted(
+    name
+    for name, obj in list(globals().items())
+    if isinstance(obj, type) and issubclass(obj, RobustSegError)
+)

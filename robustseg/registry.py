@@ -62,9 +62,9 @@ __all__ = [
     "DISTANCES",
     "MODELS",
     "REGISTRIES",
+    "SPEC_ATTRIBUTE",
     "PluginStatus",
     "Registry",
-    "SPEC_ATTRIBUTE",
     "RegistryEntry",
     "check_arguments",
     "plugins_disabled",
@@ -199,22 +199,12 @@ class Registry(Generic[T]):
     # ------------------------------------------------------------------ registration
     @overload
     def register(
-        self,
-        name: str | None = None,
-        *,
-        description: str | None = None,
-        override: bool = False,
-        obj: None = None,
+        self, name: str | None = ..., *, description: str | None = ..., override: bool = ...
     ) -> Callable[[T], T]: ...
 
     @overload
     def register(
-        self,
-        name: str | None = None,
-        *,
-        description: str | None = None,
-        override: bool = False,
-        obj: T,
+        self, name: str | None = ..., *, obj: T, description: str | None = ..., override: bool = ...
     ) -> T: ...
 
     def register(
@@ -306,53 +296,57 @@ class Registry(Generic[T]):
                 self._entries = saved
 
     # ------------------------------------------------------------------ loading
-    def _ensure_builtins(self) -> None:
-        if self._builtins_loaded:
+    def _once(self, flag: str, action: Callable[[], None]) -> None:
+        """Run ``action`` the first time only (``flag`` names the attribute recording it)."""
+        if getattr(self, flag):
             return
         with self._lock:
-            if self._builtins_loaded:
+            if getattr(self, flag):
                 return
-            self._builtins_loaded = True
-            for module in self._builtin_modules:
-                importlib.import_module(module)
+            setattr(self, flag, True)
+            action()
+
+    def _ensure_builtins(self) -> None:
+        self._once("_builtins_loaded", self._import_builtins)
+
+    def _import_builtins(self) -> None:
+        for module in self._builtin_modules:
+            importlib.import_module(module)
 
     def _discover(self) -> None:
-        if self._discovered:
-            return
-        with self._lock:
-            if self._discovered:
-                return
-            self._discovered = True
-            # With autoload off every entry point is recorded as disabled (never imported),
-            # so `robustseg plugins` still shows what is installed and would otherwise run.
-            all_off = plugins_disabled()
-            disabled = _disabled_entry_points()
-            for ep in metadata.entry_points(group=self.group):
-                dist = getattr(ep, "dist", None)
-                status = PluginStatus(
-                    group=self.group,
-                    name=ep.name,
-                    value=ep.value,
-                    distribution=dist.name if dist is not None else "?",
-                    version=dist.version if dist is not None else "?",
-                    status="pending",
+        self._once("_discovered", self._read_entry_points)
+
+    def _read_entry_points(self) -> None:
+        # With autoload off every entry point is recorded as disabled (never imported),
+        # so `robustseg plugins` still shows what is installed and would otherwise run.
+        all_off = plugins_disabled()
+        disabled = _disabled_entry_points()
+        for ep in metadata.entry_points(group=self.group):
+            dist = getattr(ep, "dist", None)
+            status = PluginStatus(
+                group=self.group,
+                name=ep.name,
+                value=ep.value,
+                distribution=dist.name if dist is not None else "?",
+                version=dist.version if dist is not None else "?",
+                status="pending",
+            )
+            if all_off or ep.name in disabled or f"{self.group}:{ep.name}" in disabled:
+                self._plugins[ep.name] = dataclasses.replace(status, status="disabled")
+                continue
+            if ep.name in self._plugins:
+                # Two distributions declare the same name: keep the first, report the second.
+                first = self._plugins[ep.name]
+                key = f"{ep.name}@{status.distribution}"
+                self._plugins[key] = dataclasses.replace(
+                    status,
+                    status="broken",
+                    error=f"DuplicateNameError: '{ep.name}' is also declared by "
+                    f"{first.distribution}",
                 )
-                if all_off or ep.name in disabled or f"{self.group}:{ep.name}" in disabled:
-                    self._plugins[ep.name] = dataclasses.replace(status, status="disabled")
-                    continue
-                if ep.name in self._plugins:
-                    # Two distributions declare the same name: keep the first, report the second.
-                    first = self._plugins[ep.name]
-                    key = f"{ep.name}@{status.distribution}"
-                    self._plugins[key] = dataclasses.replace(
-                        status,
-                        status="broken",
-                        error=f"DuplicateNameError: '{ep.name}' is also declared by "
-                        f"{first.distribution}",
-                    )
-                    continue
-                self._plugins[ep.name] = status
-                self._entry_points[ep.name] = ep
+                continue
+            self._plugins[ep.name] = status
+            self._entry_points[ep.name] = ep
 
     def _load_plugin(self, name: str) -> None:
         ep = self._entry_points.pop(name, None)

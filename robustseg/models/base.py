@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from robustseg.errors import ConfigError
+from robustseg.validation import parse_bool
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "LayerTap", "SegModel", "check_images"]
 
@@ -92,7 +93,8 @@ def _capture(store: dict[str, Any], names: list[str]) -> Callable[..., None]:
 class SegModel(nn.Module):
     """Base class of robustseg's segmentation models.
 
-    The contract (DESIGN.md, "Model"):
+    The contract every attack, defense and benchmark relies on (docs/library.md lists it
+    with the other contracts; docs/own-data.md shows how to wrap a network of your own):
 
     - ``forward(x)`` takes ``[B, 3, H, W]`` floats in pixel space [0, 1] and returns logits
       ``[B, num_classes, H, W]`` at the input resolution. Normalisation (``mean``/``std``)
@@ -130,7 +132,7 @@ class SegModel(nn.Module):
                 f"Expected `mean` and `std` of 3 values with std > 0, but got {mean}, {std}"
             )
         self.num_classes = num_classes
-        self.check_inputs = check_inputs
+        self.check_inputs = parse_bool("check_inputs", check_inputs)
         self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1))
         self.mean: torch.Tensor

@@ -20,9 +20,9 @@ import torch
 from torch import nn
 
 from robustseg.errors import CheckpointError, ConfigError, RobustSegError
-from robustseg.models._checks import unknown_choice
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel
 from robustseg.registry import MODELS
+from robustseg.validation import unknown_choice
 
 __all__ = ["SEGFORMER_VARIANTS", "SegFormer"]
 
@@ -50,51 +50,30 @@ _MIT_COMMON: dict[str, Any] = {
 #: ``SegformerConfig`` fields of each variant: b0 .. b5 as published in the ``nvidia/mit-b0``
 #: .. ``nvidia/mit-b5`` configs (and transformers' conversion script), plus ``tiny``, a
 #: CPU-test-sized network (about 0.1 M parameters) that is not a published model.
+_MIT_WIDE = [64, 128, 320, 512]
+
+
+def _mit(hidden: list[int], depths: list[int], decoder: int, **more: Any) -> dict[str, Any]:
+    """The ``SegformerConfig`` fields of one MiT variant."""
+    return {
+        **_MIT_COMMON,
+        "hidden_sizes": hidden,
+        "depths": depths,
+        "decoder_hidden_size": decoder,
+        **more,
+    }
+
+
 SEGFORMER_VARIANTS: dict[str, dict[str, Any]] = {
-    "b0": {
-        **_MIT_COMMON,
-        "hidden_sizes": [32, 64, 160, 256],
-        "depths": [2, 2, 2, 2],
-        "decoder_hidden_size": 256,
-    },
-    "b1": {
-        **_MIT_COMMON,
-        "hidden_sizes": [64, 128, 320, 512],
-        "depths": [2, 2, 2, 2],
-        "decoder_hidden_size": 256,
-    },
-    "b2": {
-        **_MIT_COMMON,
-        "hidden_sizes": [64, 128, 320, 512],
-        "depths": [3, 4, 6, 3],
-        "decoder_hidden_size": 768,
-    },
-    "b3": {
-        **_MIT_COMMON,
-        "hidden_sizes": [64, 128, 320, 512],
-        "depths": [3, 4, 18, 3],
-        "decoder_hidden_size": 768,
-    },
-    "b4": {
-        **_MIT_COMMON,
-        "hidden_sizes": [64, 128, 320, 512],
-        "depths": [3, 8, 27, 3],
-        "decoder_hidden_size": 768,
-    },
-    "b5": {
-        **_MIT_COMMON,
-        "hidden_sizes": [64, 128, 320, 512],
-        "depths": [3, 6, 40, 3],
-        "decoder_hidden_size": 768,
-    },
-    "tiny": {
-        **_MIT_COMMON,
-        "hidden_sizes": [8, 16, 32, 64],
-        "depths": [1, 1, 1, 1],
-        "num_attention_heads": [1, 1, 2, 2],
-        "mlp_ratios": [2, 2, 2, 2],
-        "decoder_hidden_size": 32,
-    },
+    "b0": _mit([32, 64, 160, 256], [2, 2, 2, 2], 256),
+    "b1": _mit(_MIT_WIDE, [2, 2, 2, 2], 256),
+    "b2": _mit(_MIT_WIDE, [3, 4, 6, 3], 768),
+    "b3": _mit(_MIT_WIDE, [3, 4, 18, 3], 768),
+    "b4": _mit(_MIT_WIDE, [3, 8, 27, 3], 768),
+    "b5": _mit(_MIT_WIDE, [3, 6, 40, 3], 768),
+    "tiny": _mit(
+        [8, 16, 32, 64], [1, 1, 1, 1], 32, num_attention_heads=[1, 1, 2, 2], mlp_ratios=[2, 2, 2, 2]
+    ),
 }
 
 # Fields a checkpoint's config must agree on with an explicitly requested variant.
@@ -241,6 +220,30 @@ def _load_pretrained(pretrained: str, num_classes: int, overrides: Mapping[str, 
     return net
 
 
+def _check_overrides(config: Mapping[str, Any] | None) -> dict[str, Any]:
+    overrides = dict(config or {})
+    for key in ("num_labels", "id2label", "label2id"):
+        if key in overrides:
+            raise ConfigError(f"Set `num_classes` instead of `config['{key}']`")
+    unknown = sorted(set(overrides) - _config_fields()) if overrides else []
+    if unknown:
+        raise ConfigError(
+            f"Unknown SegformerConfig field `{unknown[0]}` in argument `config`",
+            hint=f"fields: {', '.join(sorted(_config_fields()))}",
+        )
+    return overrides
+
+
+def _build_random(fields: Mapping[str, Any], num_classes: int) -> nn.Module:
+    from transformers import SegformerConfig, SegformerForSemanticSegmentation
+
+    try:
+        hf_config = SegformerConfig(**{**fields, "num_labels": num_classes})
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"Invalid SegFormer config in argument `config`: {exc}") from exc
+    return SegformerForSemanticSegmentation(hf_config)
+
+
 @MODELS.register(
     "segformer",
     description="SegFormer (Xie et al. 2021) via transformers; variants b0..b5 and tiny.",
@@ -305,19 +308,8 @@ class SegFormer(SegModel):
             not isinstance(variant, str) or variant.lower() not in SEGFORMER_VARIANTS
         ):
             raise unknown_choice("SegFormer variant", str(variant), list(SEGFORMER_VARIANTS))
-        overrides = dict(config or {})
-        if overrides:
-            for key in ("num_labels", "id2label", "label2id"):
-                if key in overrides:
-                    raise ConfigError(f"Set `num_classes` instead of `config['{key}']`")
-            unknown = sorted(set(overrides) - _config_fields())
-            if unknown:
-                raise ConfigError(
-                    f"Unknown SegformerConfig field `{unknown[0]}` in argument `config`",
-                    hint=f"fields: {', '.join(sorted(_config_fields()))}",
-                )
+        overrides = _check_overrides(config)
         self.variant = variant.lower() if variant is not None else None
-
         if pretrained is not None:
             if not isinstance(pretrained, (str, os.PathLike)) or not str(pretrained):
                 raise ConfigError(
@@ -331,18 +323,8 @@ class SegFormer(SegModel):
             # and float32 like the randomly initialised models.
             self.net.float()
         else:
-            from transformers import SegformerConfig, SegformerForSemanticSegmentation
-
-            fields: dict[str, Any] = {
-                **SEGFORMER_VARIANTS[self.variant or "b0"],
-                **overrides,
-                "num_labels": num_classes,
-            }
-            try:
-                hf_config = SegformerConfig(**fields)
-            except (TypeError, ValueError) as exc:
-                raise ConfigError(f"Invalid SegFormer config in argument `config`: {exc}") from exc
-            self.net = SegformerForSemanticSegmentation(hf_config)
+            fields = {**SEGFORMER_VARIANTS[self.variant or "b0"], **overrides}
+            self.net = _build_random(fields, num_classes)
         self.net.train(self.training)
         hf_cfg = self.hf_config
         if not getattr(hf_cfg, "reshape_last_stage", True):

@@ -20,9 +20,9 @@ import torch
 import torch.nn.functional as F
 
 from robustseg.errors import CheckpointError, ConfigError
-from robustseg.models._checks import check_positive_int, close_names, unknown_choice
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel
 from robustseg.registry import MODELS
+from robustseg.validation import check_positive_int, close_names, unknown_choice
 
 __all__ = ["DEFAULT_ENCODER", "DeepLabV3", "PSPNet", "SMPModel", "smp_architectures"]
 
@@ -177,11 +177,12 @@ class SMPModel(SegModel):
                 **kwargs,
             )
         except (OSError, ConnectionError) as exc:
-            raise CheckpointError(
-                f"Could not load encoder weights `encoder_weights`='{encoder_weights}' for "
-                f"`encoder_name`='{self.encoder_name}': {type(exc).__name__}: {exc}",
-                hint="smp downloads encoder weights from the hub; use encoder_weights=None offline",
-            ) from exc
+            which = (
+                f"`encoder_weights`='{encoder_weights}' for `encoder_name`='{self.encoder_name}'"
+            )
+            hint = "smp downloads encoder weights from the hub; use encoder_weights=None offline"
+            message = f"Could not load encoder weights {which}: {type(exc).__name__}: {exc}"
+            raise CheckpointError(message, hint=hint) from exc
         except (ValueError, KeyError, TypeError, RuntimeError, AssertionError, IndexError) as exc:
             message = str(exc.args[0]) if exc.args else str(exc)
             raise ConfigError(
@@ -264,6 +265,9 @@ class SMPModel(SegModel):
         return aliases
 
 
+_TINY_ENCODER: dict[str, Any] = {"encoder_name": DEFAULT_ENCODER, "encoder_depth": 3}
+
+
 @MODELS.register(
     "deeplabv3",
     description="DeepLabV3 (Chen et al. 2017) via segmentation-models-pytorch.",
@@ -277,34 +281,31 @@ class DeepLabV3(SMPModel):
 
     Args:
         num_classes: number of output classes.
-        encoder_name: smp encoder name (default ``"resnet18"``).
-        encoder_weights: ``None`` (random, default) or smp weights name (downloads).
-        encoder_depth: encoder stages, 3 to 5 (default 5).
         encoder_output_stride: 8 (default, as in smp) or 16.
         decoder_channels: ASPP channels (default 256).
+        encoder_depth: encoder stages, 3 to 5 (default 5).
+        encoder_name: smp encoder name (default ``"resnet18"``), as for :class:`SMPModel`.
+        encoder_weights: ``None`` (random, default) or smp weights name (downloads).
         pad_mode: see :class:`SMPModel`.
         **arch_kwargs: further ``smp.DeepLabV3`` arguments.
 
     Raises:
-        ConfigError: see :class:`SMPModel`.
-        CheckpointError: see :class:`SMPModel`.
+        ConfigError: an output stride other than 8 or 16, a depth outside 3..5, and the
+            errors of :class:`SMPModel`.
+        CheckpointError: as for :class:`SMPModel`.
     """
 
-    tiny_kwargs: ClassVar[dict[str, Any]] = {
-        "encoder_name": DEFAULT_ENCODER,
-        "encoder_depth": 3,
-        "decoder_channels": 16,
-    }
+    tiny_kwargs: ClassVar[dict[str, Any]] = {**_TINY_ENCODER, "decoder_channels": 16}
 
     def __init__(
         self,
         num_classes: int,
         *,
-        encoder_name: str = DEFAULT_ENCODER,
-        encoder_weights: str | None = None,
-        encoder_depth: int = 5,
         encoder_output_stride: int = 8,
         decoder_channels: int = 256,
+        encoder_depth: int = 5,
+        encoder_name: str = DEFAULT_ENCODER,
+        encoder_weights: str | None = None,
         pad_mode: str = "reflect",
         **arch_kwargs: Any,
     ) -> None:
@@ -314,6 +315,7 @@ class DeepLabV3(SMPModel):
                 "Expected argument `encoder_output_stride` to be 8 or 16, but got "
                 f"{encoder_output_stride!r}"
             )
+        arch_kwargs["decoder_channels"] = check_positive_int(decoder_channels, "decoder_channels")
         super().__init__(
             num_classes,
             "DeepLabV3",
@@ -322,7 +324,6 @@ class DeepLabV3(SMPModel):
             encoder_depth=encoder_depth,
             pad_mode=pad_mode,
             encoder_output_stride=encoder_output_stride,
-            decoder_channels=check_positive_int(decoder_channels, "decoder_channels"),
             **arch_kwargs,
         )
 
@@ -336,39 +337,38 @@ class PSPNet(SMPModel):
 
     The encoder (3 stages by default, output stride 8) feeds a pyramid pooling module; see
     :class:`SMPModel` for padding, normalisation and the layer aliases (``decoder`` is the
-    pyramid pooling output, ``[B, psp_out_channels, H/8, W/8]`` by default).
+    pyramid pooling output, ``[B, psp_out_channels, H/8, W/8]`` by default). The encoder
+    arguments (``encoder_name``, ``encoder_weights``, ``encoder_depth`` 1 to 5, default 3
+    as in smp) and ``pad_mode`` are those of :class:`SMPModel`.
 
     Args:
         num_classes: number of output classes.
-        encoder_name: smp encoder name (default ``"resnet18"``).
-        encoder_weights: ``None`` (random, default) or smp weights name (downloads).
-        encoder_depth: encoder stages, 1 to 5 (default 3, as in smp).
         psp_out_channels: channels of the pyramid pooling output (default 512).
-        pad_mode: see :class:`SMPModel`.
+        encoder_depth: encoder stages (default 3).
+        encoder_name: smp encoder name.
+        encoder_weights: ``None`` (random) or smp weights name.
+        pad_mode: how inputs are padded to the output stride.
         **arch_kwargs: further ``smp.PSPNet`` arguments.
 
     Raises:
-        ConfigError: see :class:`SMPModel`.
+        ConfigError: see :class:`SMPModel`; also a ``psp_out_channels`` below 1.
         CheckpointError: see :class:`SMPModel`.
     """
 
-    tiny_kwargs: ClassVar[dict[str, Any]] = {
-        "encoder_name": DEFAULT_ENCODER,
-        "encoder_depth": 3,
-        "psp_out_channels": 16,
-    }
+    tiny_kwargs: ClassVar[dict[str, Any]] = {**_TINY_ENCODER, "psp_out_channels": 16}
 
     def __init__(
         self,
         num_classes: int,
         *,
+        psp_out_channels: int = 512,
+        encoder_depth: int = 3,
+        pad_mode: str = "reflect",
         encoder_name: str = DEFAULT_ENCODER,
         encoder_weights: str | None = None,
-        encoder_depth: int = 3,
-        psp_out_channels: int = 512,
-        pad_mode: str = "reflect",
         **arch_kwargs: Any,
     ) -> None:
+        channels = check_positive_int(psp_out_channels, "psp_out_channels")
         super().__init__(
             num_classes,
             "PSPNet",
@@ -376,6 +376,6 @@ class PSPNet(SMPModel):
             encoder_weights=encoder_weights,
             encoder_depth=encoder_depth,
             pad_mode=pad_mode,
-            psp_out_channels=check_positive_int(psp_out_channels, "psp_out_channels"),
+            psp_out_channels=channels,
             **arch_kwargs,
         )

@@ -9,10 +9,10 @@ import torch
 from torch import nn
 
 from robustseg.errors import ConfigError
-from robustseg.models._checks import close_names
 from robustseg.models._tinynet import TinyConvNet
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel
 from robustseg.registry import MODELS
+from robustseg.validation import close_names
 
 __all__ = ["WrappedModule", "wrap_module"]
 
@@ -184,13 +184,7 @@ class WrappedModule(SegModel):
 
 
 def wrap_module(
-    module: nn.Module | Callable[[int], nn.Module],
-    num_classes: int,
-    *,
-    mean: Sequence[float] = IMAGENET_MEAN,
-    std: Sequence[float] = IMAGENET_STD,
-    layer_aliases: Mapping[str, str | LayerTap] | None = None,
-    output_key: str | None = None,
+    module: nn.Module | Callable[[int], nn.Module], num_classes: int, **options: Any
 ) -> SegModel:
     """Wrap a user's network into a :class:`SegModel` (same as ``MODELS.create("module", ...)``).
 
@@ -198,12 +192,12 @@ def wrap_module(
         module: the network (receives normalised images), or a callable building it from
             ``num_classes``.
         num_classes: number of output classes.
-        mean: normalisation mean in pixel space; ImageNet's by default.
-        std: normalisation standard deviation.
-        layer_aliases: alias -> module path inside ``module``, e.g.
-            ``{"encoder.stage1": "backbone.layer1", "decoder": "classifier.0"}``.
-        output_key: where the logits are in a dict / ``ModelOutput`` output (default:
-            ``"logits"``, then ``"out"``); tuples give their first element.
+        **options: the keyword arguments of :class:`WrappedModule`: ``mean`` and ``std``
+            (normalisation in pixel space; ImageNet's by default), ``layer_aliases`` (alias
+            -> module path inside ``module``, e.g. ``{"encoder.stage1": "backbone.layer1",
+            "decoder": "classifier.0"}``), ``output_key`` (where the logits are in a dict /
+            ``ModelOutput`` output; default ``"logits"``, then ``"out"``; tuples give their
+            first element) and ``check_inputs``.
 
     Returns:
         A :class:`WrappedModule`; the network is its ``net`` attribute.
@@ -220,11 +214,4 @@ def wrap_module(
         >>> logits.shape, feats["decoder"].shape
         (torch.Size([1, 2, 8, 8]), torch.Size([1, 4, 8, 8]))
     """
-    return WrappedModule(
-        module,
-        num_classes,
-        mean=mean,
-        std=std,
-        layer_aliases=layer_aliases,
-        output_key=output_key,
-    )
+    return WrappedModule(module, num_classes, **options)

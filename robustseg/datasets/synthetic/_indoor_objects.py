@@ -62,6 +62,15 @@ def _ell(
     _solid("ell", ob, yaw, local, radii, colour, tex)
 
 
+def _four_legs(
+    ob: Obstacle, yaw: float, at: tuple[float, float], height: float, lw: float, colour: Any
+) -> None:
+    """Four thin legs of ``height`` at ``(+-at[0], +-at[1])`` (a table's or a chair's)."""
+    for sx in (-1, 1):
+        for sz in (-1, 1):
+            _box(ob, yaw, (sx * at[0], height / 2, sz * at[1]), (lw, height / 2, lw), colour, 0.0)
+
+
 def _cyl(
     ob: Obstacle,
     yaw: float,
@@ -106,16 +115,7 @@ def build_obstacle(
         legs = np.full(3, rng.uniform(0.08, 0.7))
         _box(ob, yaw, (0, h - 0.02, 0), (w / 2, 0.02, d / 2), top, 0.04)
         lw = rng.uniform(0.02, 0.035)
-        for sx in (-1, 1):
-            for sz in (-1, 1):
-                _box(
-                    ob,
-                    yaw,
-                    (sx * (w / 2 - 0.06), (h - 0.04) / 2, sz * (d / 2 - 0.06)),
-                    (lw, (h - 0.04) / 2, lw),
-                    legs,
-                    0.0,
-                )
+        _four_legs(ob, yaw, (w / 2 - 0.06, d / 2 - 0.06), h - 0.04, lw, legs)
         ob.radius = 0.5 * math.hypot(w, d)
     elif kind == "chair":
         s, h = rng.uniform(0.38, 0.48), rng.uniform(0.42, 0.48)
@@ -124,16 +124,7 @@ def build_obstacle(
         _box(ob, yaw, (0, h, 0), (s / 2, 0.025, s / 2), colour, 0.03)
         _box(ob, yaw, (0, h + 0.24, s / 2 - 0.02), (s / 2, 0.2, 0.02), colour, 0.03)
         lw = rng.uniform(0.012, 0.022)
-        for sx in (-1, 1):
-            for sz in (-1, 1):
-                _box(
-                    ob,
-                    yaw,
-                    (sx * (s / 2 - 0.03), (h - 0.025) / 2, sz * (s / 2 - 0.03)),
-                    (lw, (h - 0.025) / 2, lw),
-                    legs,
-                    0.0,
-                )
+        _four_legs(ob, yaw, (s / 2 - 0.03, s / 2 - 0.03), h - 0.025, lw, legs)
         ob.radius = 0.5 * s * 1.4
     elif kind == "bin":
         r, h = rng.uniform(0.12, 0.25), rng.uniform(0.35, 0.8)

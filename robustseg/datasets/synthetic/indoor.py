@@ -55,8 +55,8 @@ class SyntheticIndoor(PipelineDataset):
 
     Item ``i`` of a split is a pure function of ``(seed, split, i)``: the same item twice
     gives identical tensors and another seed gives other scenes. Scenes are rendered at
-    ``image_size`` directly (any resolution; about 8-15 ms for 128x128 on one CPU core), so
-    no resizing is involved; ``augment`` adds the train-time augmentation on top.
+    ``image_size`` directly (any resolution), so no resizing is involved; ``augment`` adds
+    the train-time augmentation on top.
 
     Args:
         split: ``train`` (positive scenes), ``val`` (positive, held out) or ``test``
