@@ -1,9 +1,10 @@
-"""Drawing shared by ``robustseg attack`` and the bench's HTML report, as uint8 RGB arrays.
+"""Drawing shared by ``robustseg attack`` and the bench's report, as uint8 RGB arrays.
 
 Masks get one colour per class: on free-space data the free class is green and obstacles
 red; other classes get distinct colours (never green, so free space stays unambiguous);
 ignored pixels get ``ignore_colour``. Perturbations are amplified to the full range:
-``0.5 + delta / (2 max|delta|)`` (grey = unchanged).
+``0.5 + delta / (2 max|delta|)`` (grey = unchanged). :func:`panel` puts tiles side by side
+under a caption (the attack command's per-image panels).
 
 Example:
     >>> import torch
@@ -15,6 +16,8 @@ Example:
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -27,22 +30,14 @@ __all__ = [
     "class_palette",
     "image_to_uint8",
     "mask_to_rgb",
+    "panel",
 ]
 
+# The palette below as hex RGB codes.
+_HEX = "c82828 28b446 325ad2 e6c828 aa3cbe 28bec8 f08228 8c8c8c 78461e fa96c8 64a028 143c64"
 #: Class colours in order (the first two: obstacle red, free green).
-PALETTE: tuple[tuple[int, int, int], ...] = (
-    (200, 40, 40),
-    (40, 180, 70),
-    (50, 90, 210),
-    (230, 200, 40),
-    (170, 60, 190),
-    (40, 190, 200),
-    (240, 130, 40),
-    (140, 140, 140),
-    (120, 70, 30),
-    (250, 150, 200),
-    (100, 160, 40),
-    (20, 60, 100),
+PALETTE: tuple[tuple[int, int, int], ...] = tuple(
+    (int(code[0:2], 16), int(code[2:4], 16), int(code[4:6], 16)) for code in _HEX.split(" ")
 )
 #: The colour of the free-space class.
 FREE_COLOUR = PALETTE[1]
@@ -131,3 +126,50 @@ def amplified_perturbation(clean: Any, adversarial: Any) -> tuple[np.ndarray, fl
     peak = float(np.abs(delta).max()) if delta.size else 0.0
     factor = 1.0 / (2.0 * peak) if peak > 0 else 1.0
     return image_to_uint8(0.5 + delta * factor), factor
+
+
+_TITLE_HEIGHT = 16
+_CAPTION_HEIGHT = 20
+_GAP = 4
+
+
+def panel(
+    tiles: Sequence[np.ndarray], titles: Sequence[str], caption: str, *, min_height: int = 160
+) -> np.ndarray:
+    """Tiles of one size side by side, each under its title, all under a caption.
+
+    Args:
+        tiles: ``[H, W, 3]`` uint8 images of the same size (e.g. from :func:`image_to_uint8`
+            and :func:`mask_to_rgb`).
+        titles: one title per tile.
+        caption: the line above everything.
+        min_height: tiles are enlarged (nearest neighbour, by a whole factor) to at least
+            this height, so that small images stay readable.
+
+    Returns:
+        The panel as ``[height, width, 3]`` uint8 RGB on white.
+
+    Raises:
+        ValueError: no tiles, tiles of different sizes, or not one title per tile.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    if not tiles or len(titles) != len(tiles) or len({t.shape for t in tiles}) != 1:
+        raise ValueError(
+            f"Expected tiles of one size with one title each, but got {len(tiles)} tiles of "
+            f"sizes {sorted({t.shape for t in tiles})} and {len(titles)} titles"
+        )
+    height, width = tiles[0].shape[:2]
+    scale = max(1, math.ceil(min_height / height))
+    tile_h, tile_w = height * scale, width * scale
+    size = (len(tiles) * (tile_w + _GAP) - _GAP, _CAPTION_HEIGHT + _TITLE_HEIGHT + tile_h)
+    canvas = Image.new("RGB", size, (255, 255, 255))
+    draw = ImageDraw.Draw(canvas)
+    font = ImageFont.load_default()
+    draw.text((4, 4), caption, fill=(0, 0, 0), font=font)
+    for i, (tile, title) in enumerate(zip(tiles, titles, strict=True)):
+        x = i * (tile_w + _GAP)
+        draw.text((x + 2, _CAPTION_HEIGHT + 2), title, fill=(0, 0, 0), font=font)
+        image = Image.fromarray(tile).resize((tile_w, tile_h), Image.Resampling.NEAREST)
+        canvas.paste(image, (x, _CAPTION_HEIGHT + _TITLE_HEIGHT))
+    return np.asarray(canvas)

@@ -19,12 +19,19 @@ from robustseg.errors import ConfigError
 
 __all__ = [
     "IMAGE_SIZE_HELP",
+    "AttackArgOption",
     "DataRootOption",
     "DatasetArgOption",
     "DeviceOption",
     "ImageSizeOption",
     "NoProgressOption",
+    "SplitOption",
+    "StepsOption",
+    "TargetOption",
+    "check_count",
+    "dataset_overrides",
     "parse_assignments",
+    "parse_attack_args",
     "parse_eps",
     "parse_image_size",
 ]
@@ -39,6 +46,21 @@ DatasetArgOption = Annotated[
 ImageSizeOption = Annotated[str | None, typer.Option("--image-size", help=IMAGE_SIZE_HELP)]
 DeviceOption = Annotated[str, typer.Option(help="auto, cpu, cuda, cuda:N.")]
 NoProgressOption = Annotated[bool, typer.Option("--no-progress", help="No progress bars.")]
+SplitOption = Annotated[str, typer.Option(help="Dataset split.")]
+AttackArgOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--attack-arg",
+        help="Attack argument key=value, e.g. norm=l2 (eps, steps, seed, target: own options).",
+    ),
+]
+StepsOption = Annotated[int | None, typer.Option(help="Attack iterations (iterative attacks).")]
+TargetOption = Annotated[
+    str | None, typer.Option(help="Targeted goal: obstacle-to-free or free-to-obstacle.")
+]
+
+#: Attack arguments that have their own option, and that option.
+_ATTACK_OPTIONS = {"eps": "--eps", "seed": "--seed", "steps": "--steps", "target": "--target"}
 
 _SIZE = re.compile(r"^\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?$")
 
@@ -137,3 +159,63 @@ def parse_eps(text: str) -> list[float]:
     if not values:
         raise ConfigError("Expected at least one value in `--eps`, but got none")
     return values
+
+
+def parse_attack_args(items: list[str] | None) -> dict[str, Any]:
+    """Parse ``--attack-arg key=value`` options, refusing the arguments with their own option.
+
+    ``--attack-arg eps=0.5`` beside ``--eps`` would leave two values for one argument, so
+    eps, steps, seed and target are given only through ``--eps``, ``--steps``, ``--seed``
+    and ``--target``, the same way in every command.
+
+    Args:
+        items: the option's values as typed, or ``None``.
+
+    Returns:
+        The further attack arguments.
+
+    Raises:
+        ConfigError: an item that is not key=value, or a key with its own option.
+    """
+    parsed = parse_assignments(items, option="--attack-arg")
+    for key, option in _ATTACK_OPTIONS.items():
+        if key in parsed:
+            raise ConfigError(
+                f"Expected `{key}` through `{option}`, but got `--attack-arg {key}=...`",
+                hint=f"use {option} for {key}",
+            )
+    return parsed
+
+
+def dataset_overrides(
+    items: list[str] | None, image_size: str | None, data_root: str | None
+) -> dict[str, Any]:
+    """The dataset arguments of ``--dataset-arg``, ``--image-size`` and ``--data-root``.
+
+    Args:
+        items: the ``--dataset-arg`` values as typed.
+        image_size: the ``--image-size`` value as typed, or ``None``.
+        data_root: the ``--data-root`` value, or ``None``.
+
+    Returns:
+        The arguments; ``--image-size`` and ``--data-root`` win over ``--dataset-arg``.
+
+    Raises:
+        ConfigError: a bad ``--dataset-arg`` item or ``--image-size``.
+    """
+    kwargs = parse_assignments(items, option="--dataset-arg")
+    if image_size is not None:
+        kwargs["image_size"] = parse_image_size(image_size)
+    if data_root is not None:
+        kwargs["root"] = data_root
+    return kwargs
+
+
+def check_count(value: int | None, option: str) -> None:
+    """Refuse a count below 1 (``None`` passes: the option was not given).
+
+    Raises:
+        ConfigError: naming the option and the value.
+    """
+    if value is not None and value < 1:
+        raise ConfigError(f"Expected `{option}` to be an int >= 1, but got {value}")

@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from robustseg.cli._options import parse_assignments, parse_image_size
+from robustseg.cli._options import (
+    DataRootOption,
+    DatasetArgOption,
+    DeviceOption,
+    ImageSizeOption,
+    NoProgressOption,
+    dataset_overrides,
+    parse_assignments,
+)
 from robustseg.errors import ConfigError
 
 __all__ = ["register", "train_command"]
@@ -26,82 +34,72 @@ def _default_val_split(dataset: str, requested: str) -> str | None:
     return "val" if "val" in splits else None
 
 
+_Out = Annotated[Path, typer.Option("--out", help="Output folder (checkpoints, metrics).")]
+_ValSplit = Annotated[
+    str, typer.Option(help="Validation split for early stopping; 'auto' or 'none'.")
+]
+_ModelArg = Annotated[
+    list[str] | None,
+    typer.Option("--model-arg", help="Model argument key=value, e.g. variant=b0."),
+]
+_DefenseArg = Annotated[
+    list[str] | None,
+    typer.Option("--defense-arg", help="Defense argument key=value, e.g. lam=1."),
+]
+_Attack = Annotated[
+    str | None, typer.Option(help="Training attack (ATTACKS name); default PGD eps 0.01.")
+]
+_AttackArg = Annotated[
+    list[str] | None,
+    typer.Option("--attack-arg", help="Training attack argument key=value, e.g. steps=5."),
+]
+_Epochs = Annotated[int, typer.Option(help="Epochs (upper bound with early stopping).")]
+_Patience = Annotated[int, typer.Option(help="Early-stopping patience in epochs (0: off).")]
+_StepsPerEpoch = Annotated[int | None, typer.Option(help="At most this many steps per epoch.")]
+_Seed = Annotated[int, typer.Option(help="Seed of initialisation, data order, attacks.")]
+_Amp = Annotated[bool, typer.Option("--amp/--no-amp", help="Mixed precision.")]
+_ChannelsLast = Annotated[
+    bool, typer.Option("--channels-last", help="Channels-last memory format.")
+]
+
+
 def train_command(
-    out: Annotated[Path, typer.Option("--out", help="Output folder (checkpoints, metrics).")],
+    out: _Out,
     dataset: Annotated[str, typer.Option(help="DATASETS name.")] = "synthetic-indoor",
-    data_root: Annotated[str | None, typer.Option(help="Dataset root directory.")] = None,
-    dataset_arg: Annotated[
-        list[str] | None, typer.Option("--dataset-arg", help="Dataset argument key=value.")
-    ] = None,
-    image_size: Annotated[
-        str | None, typer.Option(help="Resize images to SIDE or HxW (e.g. 64, 48x64).")
-    ] = None,
+    data_root: DataRootOption = None,
+    dataset_arg: DatasetArgOption = None,
+    image_size: ImageSizeOption = None,
     train_split: Annotated[str, typer.Option(help="Training split.")] = "train",
-    val_split: Annotated[
-        str, typer.Option(help="Validation split for early stopping; 'auto' or 'none'.")
-    ] = "auto",
+    val_split: _ValSplit = "auto",
     model: Annotated[str, typer.Option(help="MODELS name.")] = "segformer",
-    model_arg: Annotated[
-        list[str] | None,
-        typer.Option("--model-arg", help="Model argument key=value, e.g. variant=b0."),
-    ] = None,
+    model_arg: _ModelArg = None,
     defense: Annotated[str, typer.Option(help="DEFENSES name.")] = "none",
-    defense_arg: Annotated[
-        list[str] | None,
-        typer.Option("--defense-arg", help="Defense argument key=value, e.g. lam=1."),
-    ] = None,
-    attack: Annotated[
-        str | None, typer.Option(help="Training attack (ATTACKS name); default PGD eps 0.01.")
-    ] = None,
-    attack_arg: Annotated[
-        list[str] | None,
-        typer.Option("--attack-arg", help="Training attack argument key=value, e.g. steps=5."),
-    ] = None,
-    epochs: Annotated[int, typer.Option(help="Epochs (upper bound with early stopping).")] = 50,
+    defense_arg: _DefenseArg = None,
+    attack: _Attack = None,
+    attack_arg: _AttackArg = None,
+    epochs: _Epochs = 50,
     batch_size: Annotated[int, typer.Option(help="Images per step.")] = 16,
     lr: Annotated[float, typer.Option(help="SGD learning rate (poly schedule).")] = 0.01,
     momentum: Annotated[float, typer.Option(help="SGD momentum.")] = 0.9,
     weight_decay: Annotated[float, typer.Option(help="SGD weight decay.")] = 5e-4,
-    patience: Annotated[int, typer.Option(help="Early-stopping patience in epochs (0: off).")] = 10,
-    steps_per_epoch: Annotated[
-        int | None, typer.Option(help="At most this many steps per epoch.")
-    ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of initialisation, data order, attacks.")] = 0,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda, cuda:N.")] = "auto",
-    amp: Annotated[bool, typer.Option("--amp/--no-amp", help="Mixed precision.")] = False,
-    channels_last: Annotated[
-        bool, typer.Option("--channels-last", help="Channels-last memory format.")
-    ] = False,
+    patience: _Patience = 10,
+    steps_per_epoch: _StepsPerEpoch = None,
+    seed: _Seed = 0,
+    device: DeviceOption = "auto",
+    amp: _Amp = False,
+    channels_last: _ChannelsLast = False,
     num_workers: Annotated[int, typer.Option(help="DataLoader workers.")] = 0,
-    no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bars.")] = False,
+    no_progress: NoProgressOption = False,
 ) -> None:
     """Train a model with a defense; rerunning the same command resumes where it stopped."""
-    from robustseg.engine import TrainConfig, build_model, distributed, train
-    from robustseg.registry import DATASETS, DEFENSES
+    from robustseg.engine import TrainConfig, build_model
 
-    console = Console(quiet=not distributed.is_main())  # under torchrun rank 0 reports
-    data_kwargs = parse_assignments(dataset_arg, option="--dataset-arg")
-    if image_size is not None:
-        data_kwargs["image_size"] = parse_image_size(image_size)
-    if data_root is not None:
-        data_kwargs["root"] = data_root
-    train_set = DATASETS.create(dataset, split=train_split, **data_kwargs)
-    val_name = _default_val_split(dataset, val_split)
-    val_kwargs = {**data_kwargs, **({"augment": False} if "augment" in data_kwargs else {})}
-    val_set = DATASETS.create(dataset, split=val_name, **val_kwargs) if val_name else None
-
+    data_kwargs = dataset_overrides(dataset_arg, image_size, data_root)
+    train_set, val_set = _datasets(dataset, data_kwargs, train_split, val_split)
     model_kwargs = parse_assignments(model_arg, option="--model-arg")
     model_kwargs.setdefault("num_classes", train_set.num_classes)
     net = build_model(model, seed=seed, **model_kwargs)
-
-    defense_kwargs = parse_assignments(defense_arg, option="--defense-arg")
-    attack_kwargs = parse_assignments(attack_arg, option="--attack-arg")
-    if attack is not None or attack_kwargs:
-        if "attack" in defense_kwargs:
-            raise ConfigError("Give the training attack either with --attack or --defense-arg")
-        defense_kwargs["attack"] = {"name": attack or "pgd", **attack_kwargs}
-    objective = DEFENSES.create(defense, **defense_kwargs)
-
+    objective = _objective(defense, defense_arg, attack, attack_arg)
     config = TrainConfig(
         epochs=epochs,
         batch_size=batch_size,
@@ -117,28 +115,69 @@ def train_command(
         num_workers=num_workers,
         progress=not no_progress,
     )
-    console.print(
-        f"[bold]train[/bold] {model} {model_kwargs} / {defense} on {dataset} "
-        f"({train_split}: {len(train_set)} images"
-        + (f", {val_name}: {len(val_set)}" if val_set is not None else ", no validation")
-        + f") -> {out}"
+    title = f"{model} {model_kwargs} / {defense} on {dataset}"
+    _run(title, (net, objective, train_set, val_set), config, out, (dataset, data_kwargs))
+
+
+def _datasets(
+    dataset: str, kwargs: dict[str, Any], train_split: str, val_split: str
+) -> tuple[Any, Any]:
+    """The training split and the validation split (``None`` without one)."""
+    from robustseg.registry import DATASETS
+
+    train_set = DATASETS.create(dataset, split=train_split, **kwargs)
+    val_name = _default_val_split(dataset, val_split)
+    if val_name is None:
+        return train_set, None
+    val_kwargs = {**kwargs, **({"augment": False} if "augment" in kwargs else {})}
+    return train_set, DATASETS.create(dataset, split=val_name, **val_kwargs)
+
+
+def _objective(
+    defense: str, defense_arg: list[str] | None, attack: str | None, attack_arg: list[str] | None
+) -> Any:
+    """The defense, with the training attack of ``--attack`` / ``--attack-arg`` if given."""
+    from robustseg.registry import DEFENSES
+
+    defense_kwargs = parse_assignments(defense_arg, option="--defense-arg")
+    attack_kwargs = parse_assignments(attack_arg, option="--attack-arg")
+    if attack is not None or attack_kwargs:
+        if "attack" in defense_kwargs:
+            raise ConfigError("Give the training attack either with --attack or --defense-arg")
+        defense_kwargs["attack"] = {"name": attack or "pgd", **attack_kwargs}
+    return DEFENSES.create(defense, **defense_kwargs)
+
+
+def _run(
+    title: str,
+    parts: tuple[Any, Any, Any, Any],
+    config: Any,
+    out: Path,
+    data: tuple[str, dict[str, Any]],
+) -> None:
+    """Train (``parts``: model, defense, training and validation split) and report."""
+    from robustseg.engine import distributed, train
+    from robustseg.engine.checkpoint_data import training_data_metadata
+
+    console = Console(quiet=not distributed.is_main())  # under torchrun rank 0 reports
+    net, objective, train_set, val_set = parts
+    split = f"{train_set.split}: {len(train_set)} images"
+    val = f", {val_set.split}: {len(val_set)}" if val_set is not None else ", no validation"
+    console.print(f"[bold]train[/bold] {title} ({split}{val}) -> {out}")
+    metadata = training_data_metadata(
+        data[0],
+        data[1],
+        train_split=train_set.split,
+        val_split=val_set.split if val_set is not None else None,
     )
     result = train(
-        net,
-        objective,
-        train_set,
-        val_set=val_set,
-        config=config,
-        out_dir=out,
-        metadata={
-            "cli": {
-                "dataset": dataset,
-                "dataset_kwargs": data_kwargs,
-                "train_split": train_split,
-                "val_split": val_name,
-            }
-        },
+        net, objective, train_set, val_set=val_set, config=config, out_dir=out, metadata=metadata
     )
+    _print_result(console, result, out)
+
+
+def _print_result(console: Console, result: Any, out: Path) -> None:
+    """The per-epoch table, and where the checkpoints are."""
     table = Table(title="training", title_justify="left", show_edge=False)
     for column in ("epoch", "loss", "terms", "val mIoU", "seconds"):
         table.add_column(column, justify="right" if column != "terms" else "left")

@@ -1,4 +1,15 @@
-"""Evaluation, clean or under an attack: :func:`evaluate` and :class:`EvalResult`."""
+"""Evaluation, clean or under an attack: :func:`evaluate` and :class:`EvalResult`.
+
+The attack gets the dataset indices as ``sample_ids``, so each image's random start depends
+only on the attack's seed and the image, not on the batch it lands in: sharded or
+re-batched evaluations give the same adversarial images.
+
+Under ``torch.distributed`` (``torchrun``, see :mod:`robustseg.engine.distributed`) every
+rank must call :func:`evaluate`: each rank attacks and scores a contiguous run of the
+batches a single process would run, and the per-image confusion matrices are gathered back
+into dataset order on every rank, so the result (mIoU, per-image scores) is exactly the
+single-process one.
+"""
 
 from __future__ import annotations
 
@@ -10,13 +21,15 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset, Subset
 
+from robustseg._modes import eval_mode
 from robustseg.engine import distributed as _dist
 from robustseg.engine._progress import ProgressBar
-from robustseg.engine._runtime import autocast, eval_mode, make_loader, resolve_device
+from robustseg.engine._runtime import autocast, make_loader, resolve_device
 from robustseg.errors import AttackError, ConfigError, NumericalError
 from robustseg.metrics import per_image_confusion, per_image_miou, scores_from_confusion
+from robustseg.validation import check_positive_int
 
 __all__ = ["EvalResult", "evaluate"]
 
@@ -45,6 +58,9 @@ class EvalResult:
         attack: the attack's ``describe()``, or ``None`` for a clean evaluation.
         predictions: with ``keep_predictions=True``, the predicted labels ``[N, H, W]``
             (uint8 when there are at most 256 classes), else ``None``.
+        inputs: with ``keep_inputs=True``, the images the model was scored on ``[N, 3, H, W]``
+            (float32 on the CPU; the adversarial images under an attack), else ``None``.
+            Both are ``None`` too when the images have different sizes.
     """
 
     miou: float
@@ -61,6 +77,7 @@ class EvalResult:
     free_class: int | None = None
     attack: dict[str, Any] | None = None
     predictions: torch.Tensor | None = field(default=None, repr=False)
+    inputs: torch.Tensor | None = field(default=None, repr=False)
 
     @classmethod
     def from_confusion(
@@ -72,8 +89,22 @@ class EvalResult:
         attack: dict[str, Any] | None = None,
         seconds: float = 0.0,
         predictions: torch.Tensor | None = None,
+        inputs: torch.Tensor | None = None,
     ) -> EvalResult:
-        """Build a result from per-image confusion matrices ``[N, C, C]``."""
+        """Build a result from per-image confusion matrices ``[N, C, C]``.
+
+        Args:
+            per_image: the confusion matrix of each image, rows true, columns predicted.
+            class_names: the dataset's class names.
+            free_class: the dataset's free-space class, or ``None``.
+            attack: the attack's ``describe()``, or ``None`` for clean images.
+            seconds: wall time of the evaluation.
+            predictions: the predicted labels to keep, or ``None``.
+            inputs: the scored images to keep, or ``None``.
+
+        Returns:
+            The result with the dataset-level and per-image scores.
+        """
         per_image = per_image.detach().cpu().long()
         total = per_image.sum(dim=0)
         scores = scores_from_confusion(total, class_names, free_class)
@@ -94,6 +125,7 @@ class EvalResult:
             free_class=free_class,
             attack=attack,
             predictions=predictions,
+            inputs=inputs,
         )
 
     @classmethod
@@ -185,26 +217,17 @@ def evaluate(
     keep_predictions: bool = False,
     description: str | None = None,
     distributed: bool | None = None,
+    limit: int | None = None,
+    keep_inputs: bool = False,
 ) -> EvalResult:
-    """Evaluate ``model`` on ``dataset``, clean or under ``attack``.
-
-    The model runs in eval mode (its modes are restored afterwards) and is moved to
-    ``device``. The attack gets the dataset indices as ``sample_ids``, so each image's random
-    start depends only on the attack's seed and the image, not on the batch it lands in:
-    sharded or re-batched evaluations give the same adversarial images.
-
-    Under ``torch.distributed`` (``torchrun``, see :mod:`robustseg.engine.distributed`) every
-    rank must call this: each rank attacks and scores a contiguous run of the batches a
-    single process would run, and the per-image confusion matrices are gathered back into
-    dataset order on every rank, so the result (mIoU, per-image scores) is exactly the
-    single-process one.
+    """Evaluate ``model`` on ``dataset``, clean or under ``attack`` (see the module docs).
 
     Args:
-        model: a SegModel (images in [0, 1] -> logits ``[B, C, H, W]``).
+        model: a SegModel (images in [0, 1] -> logits ``[B, C, H, W]``); it runs in eval
+            mode (each module's mode restored after) and is moved to ``device``.
         dataset: a SegDataset (``num_classes``, ``class_names``, ``ignore_index``,
             ``free_class``); items ``(image, mask)``.
-        attack: an attack object (``attack(model, images, labels, sample_ids=...)``), or
-            ``None`` for clean images.
+        attack: an attack (``attack(model, images, labels, sample_ids=...)``), or ``None``.
         batch_size: images per batch.
         device: ``"auto"``, ``"cpu"``, ``"cuda"``, ...
         progress: show a progress bar (only on a terminal).
@@ -213,42 +236,93 @@ def evaluate(
         keep_predictions: keep the predicted labels in the result.
         description: text for the progress bar.
         distributed: shard over the ranks of the process group; ``None`` (default) does when
-            a group of more than one process is initialised, ``False`` evaluates the whole
-            dataset in this process alone.
+            a group of more than one process is initialised, ``False`` never does.
+        limit: evaluate only the first ``limit`` items (``None``: all of them).
+        keep_inputs: keep the images the model was scored on (adversarial under an attack).
 
     Returns:
         The :class:`EvalResult`.
 
     Raises:
-        ConfigError: a dataset without classes, an empty dataset, or a bad batch size.
+        ConfigError: a dataset without classes, an empty dataset, a bad batch size or limit.
         NumericalError: the model outputs NaN or infinite logits (naming the images).
         AttackError: the attack cannot run meaningfully (NaN or constant logits).
     """
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ConfigError(
-            f"Expected argument `batch_size` to be an int >= 1, but got {batch_size!r}"
-        )
-    class_names = tuple(getattr(dataset, "class_names", ()) or ())
-    num_classes = getattr(dataset, "num_classes", len(class_names)) or getattr(
-        model, "num_classes", 0
+    check_positive_int(batch_size, "batch_size")
+    info = _DataInfo.of(dataset, model)
+    sharded = _sharded(distributed)
+    dev, loader = _prepare(
+        model, _first_items(dataset, limit), device, sharded, batch_size, num_workers
     )
-    if not num_classes:
-        raise ConfigError("Expected a dataset with `num_classes` (a SegDataset)")
-    if not class_names:
-        class_names = tuple(str(i) for i in range(num_classes))
-    ignore_index = int(getattr(dataset, "ignore_index", 255))
-    free_class = getattr(dataset, "free_class", None)
-    if len(dataset) == 0:  # type: ignore[arg-type]
-        raise ConfigError("Expected a non-empty dataset to evaluate, but it has no items")
+    label = description or ("clean" if attack is None else f"attack {getattr(attack, 'name', '')}")
+    run = _Run(model, attack, dev, amp, label, info, keep_predictions, keep_inputs)
+    shown = progress and (not sharded or _dist.is_main())
+    start = time.perf_counter()
+    with eval_mode(model), ProgressBar(label, len(loader), enabled=shown) as bar:
+        for images, masks, index in loader:
+            run.score(images, masks, index)
+            bar.advance(1)
+    return run.result(sharded, time.perf_counter() - start)
+
+
+@dataclass(frozen=True)
+class _DataInfo:
+    """What scoring needs to know about a dataset's labels."""
+
+    class_names: tuple[str, ...]
+    num_classes: int
+    ignore_index: int
+    free_class: int | None
+
+    @classmethod
+    def of(cls, dataset: Dataset[Any], model: nn.Module) -> _DataInfo:
+        class_names = tuple(getattr(dataset, "class_names", ()) or ())
+        num_classes = getattr(dataset, "num_classes", len(class_names)) or getattr(
+            model, "num_classes", 0
+        )
+        if not num_classes:
+            raise ConfigError("Expected a dataset with `num_classes` (a SegDataset)")
+        if len(dataset) == 0:  # type: ignore[arg-type]
+            raise ConfigError("Expected a non-empty dataset to evaluate, but it has no items")
+        return cls(
+            class_names=class_names or tuple(str(i) for i in range(num_classes)),
+            num_classes=int(num_classes),
+            ignore_index=int(getattr(dataset, "ignore_index", 255)),
+            free_class=getattr(dataset, "free_class", None),
+        )
+
+
+def _first_items(dataset: Dataset[Any], limit: int | None) -> Dataset[Any]:
+    """``dataset`` itself, or its first ``limit`` items (indices unchanged)."""
+    if limit is None:
+        return dataset
+    check_positive_int(limit, "limit")
+    length = len(dataset)  # type: ignore[arg-type]
+    return dataset if limit >= length else Subset(dataset, range(limit))
+
+
+def _sharded(distributed: bool | None) -> bool:
+    """Whether this evaluation is split over the ranks of a process group."""
     if distributed is None:
         _dist.init()
         distributed = _dist.is_distributed()
-    sharded = bool(distributed) and _dist.is_distributed()
+    return bool(distributed) and _dist.is_distributed()
+
+
+def _prepare(
+    model: nn.Module,
+    dataset: Dataset[Any],
+    device: str | torch.device,
+    sharded: bool,
+    batch_size: int,
+    num_workers: int,
+) -> tuple[torch.device, DataLoader[Any]]:
+    """The device (the model moved there) and the batches in order: all, or this rank's."""
     dev = resolve_device(device)
     if sharded:
         dev = _dist.resolve_device(dev)
-        progress = progress and _dist.is_main()
     model.to(dev)
+    length = len(dataset)  # type: ignore[arg-type]
     loader = make_loader(
         dataset,
         batch_size=batch_size,
@@ -258,61 +332,100 @@ def evaluate(
         drop_last=False,
         pin_memory=dev.type == "cuda",
         batch_sampler=_dist.shard_batches(
-            len(dataset),  # type: ignore[arg-type]
-            batch_size,
-            rank=_dist.rank(),
-            world=_dist.world_size(),
+            length, batch_size, rank=_dist.rank(), world=_dist.world_size()
         )
         if sharded
         else None,
     )
-    matrices: list[torch.Tensor] = []
-    predictions: list[torch.Tensor] = []
-    label = description or ("clean" if attack is None else f"attack {getattr(attack, 'name', '')}")
-    start = time.perf_counter()
-    with eval_mode(model), ProgressBar(label, len(loader), enabled=progress) as bar:
-        for images, masks, index in loader:
-            images = images.to(dev, non_blocking=True)
-            masks = masks.to(dev, non_blocking=True)
-            with autocast(dev, amp):
-                if attack is not None:
-                    try:
-                        images = attack(model, images, masks, sample_ids=index.tolist())
-                    except AttackError as exc:
-                        raise AttackError(
-                            f"{label}: {exc.message} (dataset images {_span(index)})",
-                            hint=exc.hint,
-                        ) from exc
-                with torch.no_grad():
-                    logits = model(images)
-            _check_finite(logits, label, index, amp)
-            pred = logits.argmax(dim=1)
-            matrices.append(per_image_confusion(pred, masks, num_classes, ignore_index).cpu())
-            if keep_predictions:
-                dtype = torch.uint8 if num_classes <= 256 else torch.int64
-                predictions.append(pred.to("cpu", dtype))
-            bar.advance(1)
-    local = (
-        torch.cat(matrices)
-        if matrices
-        else torch.zeros((0, num_classes, num_classes), dtype=torch.int64)
-    )
-    if sharded:
-        local = _dist.gather_rows(local.to(dev)).cpu()
-        if keep_predictions:
-            shards: list[Any] = [None] * _dist.world_size()
-            torch.distributed.all_gather_object(shards, predictions)
-            predictions = [p for shard in shards for p in shard]
-    seconds = time.perf_counter() - start
-    kept = None
-    if keep_predictions and predictions:
-        shapes = {p.shape[1:] for p in predictions}
-        kept = torch.cat(predictions) if len(shapes) == 1 else None
-    return EvalResult.from_confusion(
-        local,
-        class_names=class_names,
-        free_class=free_class,
-        attack=attack.describe() if attack is not None and hasattr(attack, "describe") else None,
-        seconds=seconds,
-        predictions=kept,
-    )
+    return dev, loader
+
+
+class _Run:
+    """Attacks and scores batches; collects confusion matrices and what is to be kept."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        attack: Any,
+        dev: torch.device,
+        amp: bool,
+        label: str,
+        info: _DataInfo,
+        keep_predictions: bool,
+        keep_inputs: bool,
+    ) -> None:
+        self.model, self.attack, self.dev, self.amp = model, attack, dev, amp
+        self.label, self.info = label, info
+        self.keep_predictions, self.keep_inputs = keep_predictions, keep_inputs
+        self.matrices: list[torch.Tensor] = []
+        self.predictions: list[torch.Tensor] = []
+        self.inputs: list[torch.Tensor] = []
+
+    def _attacked(self, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor) -> Any:
+        if self.attack is None:
+            return images
+        try:
+            return self.attack(self.model, images, masks, sample_ids=index.tolist())
+        except AttackError as exc:
+            raise AttackError(
+                f"{self.label}: {exc.message} (dataset images {_span(index)})", hint=exc.hint
+            ) from exc
+
+    def score(self, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor) -> None:
+        """Attack (if any) and score one batch."""
+        images = images.to(self.dev, non_blocking=True)
+        masks = masks.to(self.dev, non_blocking=True)
+        with autocast(self.dev, self.amp):
+            images = self._attacked(images, masks, index)
+            with torch.no_grad():
+                logits = self.model(images)
+        _check_finite(logits, self.label, index, self.amp)
+        pred = logits.argmax(dim=1)
+        info = self.info
+        matrix = per_image_confusion(pred, masks, info.num_classes, info.ignore_index)
+        self.matrices.append(matrix.cpu())
+        if self.keep_predictions:
+            dtype = torch.uint8 if info.num_classes <= 256 else torch.int64
+            self.predictions.append(pred.to("cpu", dtype))
+        if self.keep_inputs:
+            self.inputs.append(images.detach().to("cpu", torch.float32))
+
+    def result(self, sharded: bool, seconds: float) -> EvalResult:
+        """The result over every image, in dataset order (gathered from every rank)."""
+        size = self.info.num_classes
+        local = (
+            torch.cat(self.matrices)
+            if self.matrices
+            else torch.zeros((0, size, size), dtype=torch.int64)
+        )
+        predictions, inputs = self.predictions, self.inputs
+        if sharded:
+            local = _dist.gather_rows(local.to(self.dev)).cpu()
+            predictions = _gather_list(predictions) if self.keep_predictions else []
+            inputs = _gather_list(inputs) if self.keep_inputs else []
+        attack = self.attack
+        return EvalResult.from_confusion(
+            local,
+            class_names=self.info.class_names,
+            free_class=self.info.free_class,
+            attack=attack.describe()
+            if attack is not None and hasattr(attack, "describe")
+            else None,
+            seconds=seconds,
+            predictions=_concat(predictions),
+            inputs=_concat(inputs),
+        )
+
+
+def _gather_list(local: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Every rank's batches, rank after rank (the shards are contiguous runs of batches)."""
+    shards: list[Any] = [None] * _dist.world_size()
+    torch.distributed.all_gather_object(shards, local)
+    return [batch for shard in shards for batch in shard]
+
+
+def _concat(batches: list[torch.Tensor]) -> torch.Tensor | None:
+    """The batches as one tensor; ``None`` when there are none or their sizes differ."""
+    if not batches or len({batch.shape[1:] for batch in batches}) != 1:
+        return None
+    return torch.cat(batches)
