@@ -13,10 +13,10 @@ Example:
     True
 """
 
-from robustseg.engine._runtime import resolve_device
 from robustseg.engine.build import build_model, model_spec
 from robustseg.engine.checkpoint import load_model, load_state, read_metadata, save_model
 from robustseg.engine.config import TrainConfig
+from robustseg.engine.distributed import resolve_device
 from robustseg.engine.evaluation import EvalResult, evaluate
 from robustseg.engine.training import TrainResult, train
 

@@ -1,49 +1,33 @@
-"""Devices, seeding, autocast and the DataLoader plumbing shared by train and evaluate."""
+"""Seeding, autocast and the DataLoader plumbing shared by train and evaluate.
+
+The device choice is :func:`robustseg.engine.distributed.resolve_device` (it depends on the
+process's rank); it and :func:`robustseg._modes.eval_mode` are re-exported here for the modules
+that still import them from this one.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import random
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from robustseg.errors import ConfigError
+from robustseg._modes import eval_mode
+from robustseg.engine.distributed import resolve_device
 
-_SEED_MOD = 2**63 - 1
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU; other strings are checked.
-
-    Raises:
-        ConfigError: an unknown device string, or CUDA asked for but not available.
-    """
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        resolved = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise ConfigError(
-            "Expected argument `device` to be 'auto', 'cpu', 'cuda' or 'cuda:N', "
-            f"but got {device!r}"
-        ) from None
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"Device '{device}' was asked for, but CUDA is not available")
-    return resolved
-
-
-def derive_seed(seed: int, *parts: int) -> int:
-    """A seed for a sub-stream (epoch, worker, ...) of ``seed``, deterministic."""
-    value = seed
-    for part in parts:
-        value = (value * 1_000_003 + part + 1) % _SEED_MOD
-    return value
+__all__ = [
+    "IndexedDataset",
+    "autocast",
+    "eval_mode",
+    "make_loader",
+    "resolve_device",
+    "seed_everything",
+    "worker_init_fn",
+]
 
 
 def seed_everything(seed: int) -> None:
@@ -116,15 +100,3 @@ def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextM
         return contextlib.nullcontext()
     dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
     return torch.autocast(device_type=device.type, dtype=dtype)
-
-
-@contextlib.contextmanager
-def eval_mode(model: torch.nn.Module) -> Iterator[None]:
-    """``model`` in eval mode for the block; every submodule's mode restored after."""
-    saved = [(m, m.training) for m in model.modules()]
-    model.eval()
-    try:
-        yield
-    finally:
-        for module, mode in saved:
-            module.training = mode
