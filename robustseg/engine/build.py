@@ -1,4 +1,4 @@
-"""Build models through ``MODELS`` and remember how, so checkpoints can rebuild them."""
+"""Build models through ``MODELS``; read back how a model was made, so checkpoints rebuild it."""
 
 from __future__ import annotations
 
@@ -10,25 +10,22 @@ import torch
 from torch import nn
 
 from robustseg.errors import ConfigError
-from robustseg.registry import MODELS
+from robustseg.registry import MODELS, SPEC_ATTRIBUTE
 
 __all__ = ["SPEC_ATTRIBUTE", "build_model", "model_spec"]
 
 logger = logging.getLogger(__name__)
 
-#: The attribute of a model that records its registry name and keyword arguments.
-SPEC_ATTRIBUTE = "robustseg_spec"
-
 
 def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.Module:
-    """Create a model with ``MODELS.create(name, **kwargs)`` and record how it was made.
+    """Create a model with ``MODELS.create(name, **kwargs)``, optionally from a seed.
 
-    The model gets an attribute ``robustseg_spec = {"name": name, "kwargs": kwargs}``, which
-    checkpoints store so that :func:`robustseg.engine.checkpoint.load_model` can rebuild it.
+    ``MODELS.create`` records on the model how it was made (its name and keyword arguments,
+    see :func:`model_spec`); checkpoints store that, so that
+    :func:`robustseg.engine.checkpoint.load_model` can rebuild the model the same way.
     Keyword arguments that are not JSON-serialisable (for example an ``nn.Module`` given to
-    the ``module`` entry) cannot be recorded: the model is built, but without a spec, and its
-    checkpoints must be loaded into a model you build yourself
-    (:func:`~robustseg.engine.checkpoint.load_state`).
+    the ``module`` entry) cannot be stored: the model is built, but its checkpoints must be
+    loaded into a model you build yourself (:func:`~robustseg.engine.checkpoint.load_state`).
 
     Args:
         name: a ``MODELS`` name, e.g. ``"segformer"``.
@@ -41,12 +38,12 @@ def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.M
 
     Raises:
         UnknownNameError: unknown model name.
-        ConfigError: arguments the factory does not accept.
+        ConfigError: arguments the factory does not accept, or a seed that is not an int.
 
     Example:
-        >>> from robustseg.engine import build_model
+        >>> from robustseg.engine import build_model, model_spec
         >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
-        >>> model.robustseg_spec
+        >>> model_spec(model)
         {'name': 'segformer', 'kwargs': {'variant': 'tiny', 'num_classes': 2}}
     """
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
@@ -57,22 +54,36 @@ def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.M
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             model = MODELS.create(name, **kwargs)
-    try:
-        json.dumps(kwargs, allow_nan=False)
-    except (TypeError, ValueError):
+    if model_spec(model) is None:
         logger.warning(
             "model '%s' was built from arguments that are not JSON-serialisable; its "
             "checkpoints cannot rebuild it (load them with load_state into your own model)",
             name,
         )
-        return model
-    setattr(model, SPEC_ATTRIBUTE, {"name": name, "kwargs": dict(kwargs)})
     return model
 
 
 def model_spec(model: nn.Module) -> dict[str, Any] | None:
-    """The ``{"name", "kwargs"}`` a model was built from, or ``None`` if unknown."""
+    """How ``model`` was made, as checkpoints record it: ``{"name": ..., "kwargs": {...}}``.
+
+    Read from the spec ``MODELS.create`` records on the model (attribute
+    :data:`SPEC_ATTRIBUTE`, ``{"name": ..., "args": {...}}``).
+
+    Args:
+        model: any module.
+
+    Returns:
+        The registry name and keyword arguments, or ``None`` for a model not made by
+        ``MODELS.create`` or made from arguments that are not JSON-serialisable.
+    """
     spec = getattr(model, SPEC_ATTRIBUTE, None)
-    if isinstance(spec, dict) and "name" in spec:
-        return {"name": spec["name"], "kwargs": dict(spec.get("kwargs", {}))}
-    return None
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+        return None
+    args = spec.get("args", {})
+    if not isinstance(args, dict):
+        return None
+    try:
+        json.dumps(args, allow_nan=False)
+    except (TypeError, ValueError):
+        return None
+    return {"name": spec["name"], "kwargs": dict(args)}

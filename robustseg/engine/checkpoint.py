@@ -193,10 +193,11 @@ def load_model(
 ) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuild the model of a checkpoint and load its weights.
 
-    The model is rebuilt with ``MODELS.create(name, **kwargs)`` from the recorded spec; a
-    recorded ``pretrained`` argument is replaced by ``None`` (the weights come from the
-    checkpoint, nothing is downloaded). The model is returned in eval mode on
-    ``map_location``.
+    The model is rebuilt with ``MODELS.create(name, **kwargs)`` from the spec recorded when
+    it was made (``metadata["model"]``: ``name`` and ``kwargs``, see
+    :func:`~robustseg.engine.build.model_spec`); a recorded ``pretrained`` argument is replaced
+    by ``None`` (the weights come from the checkpoint, nothing is downloaded). The model is
+    returned in eval mode on ``map_location``.
 
     Args:
         path: the ``.safetensors`` checkpoint (a sidecar ``.json`` path works too).
@@ -232,7 +233,8 @@ def load_model(
             f"{exc.message}",
             hint=exc.hint,
         ) from exc
-    setattr(model, SPEC_ATTRIBUTE, {"name": name, "kwargs": dict(spec["kwargs"])})
+    # The spec as recorded (with its own `pretrained`), so that saving again records it too.
+    setattr(model, SPEC_ATTRIBUTE, {"name": name, "args": dict(spec["kwargs"])})
     load_state(model, path, map_location="cpu")
     model.to(map_location)
     model.eval()

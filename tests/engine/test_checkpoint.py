@@ -10,7 +10,14 @@ import torch
 from safetensors.torch import save_file
 
 from robustseg import MODELS
-from robustseg.engine import build_model, load_model, load_state, read_metadata, save_model
+from robustseg.engine import (
+    build_model,
+    load_model,
+    load_state,
+    model_spec,
+    read_metadata,
+    save_model,
+)
 from robustseg.errors import CheckpointError, ConfigError
 
 
@@ -33,7 +40,10 @@ def test_reload_gives_identical_predictions(name: str, tmp_path: Path) -> None:
         "class": f"{type(model).__module__}.{type(model).__qualname__}",
         "num_classes": 2,
     }
-    assert again.robustseg_spec == model.robustseg_spec
+    assert again._robustseg_spec == model._robustseg_spec
+    assert (
+        model_spec(again) == model_spec(model) == {"name": name, "kwargs": meta["model"]["kwargs"]}
+    )
     x = torch.rand(2, 3, 40, 56)
     with torch.no_grad():
         assert torch.equal(model(x), again(x))
@@ -53,10 +63,9 @@ def test_build_model_seed_and_spec() -> None:
         a.state_dict()["net.decode_head.classifier.weight"],
         c.state_dict()["net.decode_head.classifier.weight"],
     )
-    assert a.robustseg_spec == {
-        "name": "segformer",
-        "kwargs": {"variant": "tiny", "num_classes": 2},
-    }
+    # MODELS.create records the spec; checkpoints store it as `name` + `kwargs`.
+    assert a._robustseg_spec == {"name": "segformer", "args": {"variant": "tiny", "num_classes": 2}}
+    assert model_spec(a) == {"name": "segformer", "kwargs": {"variant": "tiny", "num_classes": 2}}
     with pytest.raises(ConfigError, match="seed"):
         build_model("segformer", variant="tiny", num_classes=2, seed="1")
 
@@ -75,11 +84,11 @@ def test_checkpoint_of_another_model(tmp_path: Path) -> None:
 
 def test_recorded_spec_that_no_longer_fits(tmp_path: Path) -> None:
     model = build_model("segformer", variant="tiny", num_classes=2)
-    model.robustseg_spec = {"name": "segformer", "kwargs": {"variant": "tiny", "num_classes": 4}}
+    model._robustseg_spec = {"name": "segformer", "args": {"variant": "tiny", "num_classes": 4}}
     path = save_model(model, tmp_path / "m.safetensors")
     with pytest.raises(CheckpointError, match="does not fit"):
         load_model(path)
-    model.robustseg_spec = {"name": "segformer", "kwargs": {"variant": "b9", "num_classes": 2}}
+    model._robustseg_spec = {"name": "segformer", "args": {"variant": "b9", "num_classes": 2}}
     path = save_model(model, tmp_path / "m.safetensors")
     with pytest.raises(CheckpointError, match="Cannot rebuild"):
         load_model(path)
@@ -113,7 +122,7 @@ def test_corrupt_and_foreign_files(tmp_path: Path) -> None:
 def test_model_without_spec(tmp_path: Path) -> None:
     net = torch.nn.Conv2d(3, 2, 3, padding=1)
     model = build_model("module", module=net, num_classes=2)
-    assert not hasattr(model, "robustseg_spec")
+    assert model_spec(model) is None  # an nn.Module argument cannot be written down
     path = save_model(model, tmp_path / "m.safetensors")
     with pytest.raises(CheckpointError, match="does not record how to build"):
         load_model(path)
@@ -121,3 +130,50 @@ def test_model_without_spec(tmp_path: Path) -> None:
     load_state(again, path)
     x = torch.rand(1, 3, 16, 16)
     assert torch.equal(model(x), again(x))
+
+
+def test_checkpoint_written_before_models_recorded_their_spec_still_loads(tmp_path: Path) -> None:
+    # The on-disk format: `model.name` + `model.kwargs` in the safetensors header, as every
+    # robustseg checkpoint has recorded it; written here by hand, without save_model.
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=4).eval()
+    old = {
+        "format": "robustseg-checkpoint/1",
+        "model": {
+            "name": "segformer",
+            "kwargs": {"variant": "tiny", "num_classes": 2},
+            "class": "robustseg.models.segformer.SegFormer",
+            "num_classes": 2,
+        },
+    }
+    path = tmp_path / "old.safetensors"
+    tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
+    save_file(tensors, str(path), metadata={"robustseg": json.dumps(old)})
+    again, meta = load_model(path)
+    assert meta["model"]["kwargs"] == {"variant": "tiny", "num_classes": 2}
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        assert torch.equal(model(x), again(x))
+    # Saved again, it records the same spec.
+    assert read_metadata(save_model(again, tmp_path / "new.safetensors"))["model"] == old["model"]
+
+
+def test_load_model_keeps_the_recorded_pretrained_argument(tmp_path: Path) -> None:
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=5)
+    # As if it had been made from local weights: the checkpoint holds the trained weights.
+    model._robustseg_spec["args"]["pretrained"] = str(tmp_path / "weights")
+    path = save_model(model, tmp_path / "m.safetensors")
+    again, _ = load_model(path)  # rebuilt with pretrained=None: nothing is read or downloaded
+    assert model_spec(again) == model_spec(model)
+    assert model_spec(again)["kwargs"]["pretrained"] == str(tmp_path / "weights")
+
+
+def test_model_made_by_the_registry_reloads_from_its_checkpoint(tmp_path: Path) -> None:
+    # One way to make a model: MODELS.create records the spec that load_model rebuilds from.
+    model = MODELS.create("segformer", variant="tiny", num_classes=2).eval()
+    path = save_model(model, tmp_path / "m.safetensors")
+    recorded = read_metadata(path)["model"]
+    assert (recorded["name"], recorded["kwargs"]["variant"]) == ("segformer", "tiny")
+    again, _ = load_model(path)
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        assert torch.equal(model(x), again(x))
