@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
-from collections.abc import Callable
-from pathlib import Path
+from collections.abc import Callable, Mapping
+from pathlib import Path, PurePath
 from typing import Any
 
 from robustseg.errors import RobustSegError
@@ -16,6 +17,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "json_ready",
     "make_dirs",
 ]
 
@@ -89,6 +91,52 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def json_ready(obj: Any) -> Any:
+    """``obj`` as plain JSON values, following the library's one policy for JSON.
+
+    Every JSON file robustseg writes, and every hash it computes, goes through this:
+
+    - non-finite floats (NaN, +-inf) become ``null``: the files are standard JSON that any
+      parser (browsers, ``jq``) reads;
+    - tuples become lists, paths become POSIX strings, NumPy and torch scalars and arrays
+      become numbers and lists, mapping keys become strings;
+    - anything else is refused (never written as its ``str()``).
+
+    Raises:
+        TypeError: a value of another type, naming the type and where it sits.
+
+    Example:
+        >>> json_ready({"eps": (0.01, float("nan")), "out": PurePath("r")})
+        {'eps': [0.01, None], 'out': 'r'}
+    """
+    return _ready(obj, "value")
+
+
+def _ready(obj: Any, where: str) -> Any:
+    if obj is None or isinstance(obj, (bool, int, str)):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {str(k): _ready(v, f"{where}[{k!r}]") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_ready(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    if isinstance(obj, PurePath):
+        return obj.as_posix()
+    tolist = getattr(obj, "tolist", None)  # NumPy / torch scalars and arrays
+    if callable(tolist) and type(obj).__module__.split(".")[0] in ("numpy", "torch"):
+        return _ready(tolist(), where)
+    raise TypeError(
+        f"Expected JSON-serialisable values, but {where} is a {type(obj).__name__}: {obj!r}"
+    )
+
+
 def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
-    """Write ``obj`` as indented JSON (NaN allowed, as Python's json writes it) atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
+    """Write ``obj`` as indented standard JSON atomically (see :func:`json_ready`).
+
+    Raises:
+        TypeError: ``obj`` holds a value that is not JSON (see :func:`json_ready`).
+        RobustSegError: the file cannot be written, naming ``path``.
+    """
+    text = json.dumps(json_ready(obj), indent=2, allow_nan=False)
+    return atomic_write_text(path, text + "\n")

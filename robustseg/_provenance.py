@@ -1,14 +1,33 @@
-"""Versions and stable hashes: what determines a result, recorded with it."""
+"""Versions, source fingerprints and stable hashes: what determines a result, recorded with it."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import inspect
 import json
+import os
 import platform
+import re
+import sys
+from collections.abc import Iterable
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
-__all__ = ["library_versions", "machine_info", "stable_hash"]
+from robustseg._atomic import json_ready
+
+__all__ = [
+    "defining_files",
+    "is_release",
+    "library_versions",
+    "machine_info",
+    "path_digest",
+    "source_digest",
+    "stable_hash",
+]
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
 
 _LIBRARIES = (
     "robustseg",
@@ -53,6 +72,115 @@ def machine_info() -> dict[str, Any]:
 
 
 def stable_hash(obj: Any, length: int = 16) -> str:
-    """A short SHA-256 hex digest of ``obj``'s canonical JSON (sorted keys)."""
-    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    """A short SHA-256 hex digest of ``obj``'s canonical JSON.
+
+    Canonical: keys sorted, no whitespace, values as :func:`robustseg._atomic.json_ready`
+    makes them (tuples equal lists, paths are POSIX strings, NaN and infinities are
+    ``null``, floats in their shortest exact form); a value that is not JSON is refused.
+    The bench's cache keys and the engine's resume check both use it.
+
+    Raises:
+        TypeError: ``obj`` holds a value that is not JSON.
+
+    Example:
+        >>> stable_hash({"b": (1, 2.5), "a": None}) == stable_hash({"a": None, "b": [1, 2.5]})
+        True
+    """
+    text = json.dumps(json_ready(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:length]
+
+
+@functools.lru_cache(maxsize=1)
+def is_release() -> bool:
+    """Whether the imported robustseg is a released build (its version alone identifies it).
+
+    It is not when the version carries ``.dev`` or a ``+local`` part, when robustseg is
+    imported from a source tree or an editable/local-directory install, or when the
+    installed distribution's files are not the ones imported.
+    """
+    try:
+        dist = metadata.distribution("robustseg")
+    except metadata.PackageNotFoundError:
+        return False
+    if re.search(r"(\.dev|\+)", dist.version):
+        return False
+    direct_url = dist.read_text("direct_url.json")
+    if direct_url and '"dir_info"' in direct_url:
+        return False
+    if dist.read_text("RECORD") is None:
+        return False  # an egg-info in a source tree
+    located = Path(str(dist.locate_file("robustseg/__init__.py"))).resolve()
+    return located == _PACKAGE_DIR / "__init__.py"
+
+
+def defining_files(obj: Any) -> list[Path]:
+    """The source files that define ``obj``: its module, and for a class (or an instance)
+    the modules of its bases, kept to robustseg and to ``obj``'s own top-level package.
+
+    Example:
+        >>> from robustseg.attacks.pgd import PGD
+        >>> sorted(p.name for p in defining_files(PGD))
+        ['base.py', 'pgd.py']
+    """
+    target = obj if inspect.isclass(obj) or inspect.isfunction(obj) else type(obj)
+    owner = (getattr(target, "__module__", "") or "").split(".")[0]
+    chain = inspect.getmro(target) if inspect.isclass(target) else (target,)
+    files: list[Path] = []
+    for item in chain:
+        module = sys.modules.get(getattr(item, "__module__", "") or "")
+        top = (getattr(module, "__name__", "") or "").split(".")[0]
+        path = getattr(module, "__file__", None)
+        if path and top in ("robustseg", owner) and Path(path).resolve() not in files:
+            files.append(Path(path).resolve())
+    return files
+
+
+def source_digest(files: Iterable[Path]) -> str:
+    """A digest of the contents of source files, named relative to their package.
+
+    For robustseg's own files of a release build (:func:`is_release`) the version stands
+    for the source and the file is not read.
+    """
+    parts: dict[str, str] = {}
+    for file in sorted({Path(f).resolve() for f in files}):
+        inside = file.is_relative_to(_PACKAGE_DIR)
+        name = f"robustseg/{file.relative_to(_PACKAGE_DIR).as_posix()}" if inside else file.name
+        if inside and is_release():
+            parts[name] = "release"
+        else:
+            parts[name] = _file_digest(str(file), *_stat_key(file))
+    return stable_hash(parts)
+
+
+def path_digest(path: str | os.PathLike[str]) -> str | None:
+    """A content digest of a local file or directory (every file in it, by relative name),
+    or ``None`` when ``path`` is not an existing local path."""
+    target = Path(path)
+    try:
+        if target.is_file():
+            return _file_digest(str(target.resolve()), *_stat_key(target))
+        if not target.is_dir():
+            return None
+    except OSError:
+        return None
+    parts = {
+        f.relative_to(target).as_posix(): _file_digest(str(f.resolve()), *_stat_key(f))
+        for f in sorted(target.rglob("*"))
+        if f.is_file()
+    }
+    return stable_hash(parts)
+
+
+def _stat_key(file: Path) -> tuple[int, int]:
+    stat = file.stat()
+    return stat.st_size, stat.st_mtime_ns
+
+
+@functools.lru_cache(maxsize=4096)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    # size and mtime are part of the cache key only: an edited file is read again.
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]

@@ -26,6 +26,7 @@ __all__ = [
     "load_gallery",
     "main_eps",
     "save_gallery",
+    "select_worst",
 ]
 
 #: The gallery's eps is the one closest to this among the grid's eps > 0.
@@ -110,3 +111,40 @@ def load_gallery(root: Path, cell_hash: str) -> GalleryData | None:
     if not math.isfinite(eps):
         return None
     return GalleryData(attack=attack, eps=eps, **arrays)
+
+
+def _per_image_miou(matrices: np.ndarray) -> np.ndarray:
+    import torch
+
+    from robustseg.metrics import per_image_miou
+
+    return per_image_miou(torch.from_numpy(np.asarray(matrices))).numpy().astype(np.float64)
+
+
+def select_worst(
+    clean: np.ndarray, adversarial: np.ndarray, size: int = GALLERY_SIZE
+) -> list[tuple[int, float, float]]:
+    """The ``size`` images with the largest drop of per-image mIoU, worst first.
+
+    Args:
+        clean: per-image confusion matrices ``[N, C, C]`` of the clean evaluation.
+        adversarial: those of the attacked evaluation, same images.
+        size: how many to return.
+
+    Returns:
+        ``[(dataset index, clean mIoU, adversarial mIoU), ...]``; images with an undefined
+        score (only ignored pixels) are left out; ties keep dataset order.
+
+    Example:
+        >>> eye = np.array([[[2, 0], [0, 2]]] * 3)
+        >>> bad = eye.copy(); bad[1] = [[0, 2], [2, 0]]
+        >>> [i for i, _, _ in select_worst(eye, bad, 2)]
+        [1, 0]
+    """
+    clean_scores = _per_image_miou(clean)
+    adv_scores = _per_image_miou(adversarial)
+    drop = clean_scores - adv_scores
+    order = sorted(
+        (i for i in range(len(drop)) if math.isfinite(drop[i])), key=lambda i: (-drop[i], i)
+    )
+    return [(i, float(clean_scores[i]), float(adv_scores[i])) for i in order[:size]]

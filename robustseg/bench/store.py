@@ -42,6 +42,7 @@ class BenchStore:
         self.root = Path(root)
         self.cells = self.root / "cache" / "cells"
         self.train = self.root / "cache" / "train"
+        self.claims = self.root / "cache" / "claims"
 
     # ------------------------------------------------------------------ config guard
     def claim(self, config: dict[str, Any], config_hash: str, *, overwrite: bool) -> None:
@@ -90,6 +91,10 @@ class BenchStore:
         except (OSError, ValueError):
             return None
         return record, matrices
+
+    def has_cell(self, cell_hash: str) -> bool:
+        """Whether the cell is cached (both files are there), without reading it."""
+        return all((self.cells / f"{cell_hash}{ext}").is_file() for ext in (".json", ".npy"))
 
     def write_cell(self, cell_hash: str, record: dict[str, Any], matrices: np.ndarray) -> None:
         """Store a cell: the matrices first, then the record that marks it complete."""

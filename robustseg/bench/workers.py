@@ -1,10 +1,11 @@
 """Bench cells spread over workers that share one output directory.
 
-A *worker* (:func:`run_worker`) walks the grid and computes whatever is neither cached nor
-claimed by a live worker: trainings first (a cell waits until its training is done, by
-whichever worker trains it), then cells. Every unit is claimed atomically
-(:class:`~robustseg.bench.claims.ClaimBoard`, ``OUT/cache/claims/``) and its result is
-written (atomically) before the claim is released, so no unit is computed twice and none
+A *worker* (:func:`run_worker`) is the bench's one walker
+(:class:`~robustseg.bench.scheduler.Scheduler`) on a claim board shared by the workers: it
+computes whatever is neither cached nor claimed by a live worker: trainings first (a cell
+waits until its training is done, by whichever worker trains it), then cells. Every unit is claimed
+atomically (:class:`~robustseg.bench.claims.ClaimBoard`, ``OUT/cache/claims/``) and its
+result is written (atomically) before the claim is released, so no unit is computed twice and none
 is lost: a worker killed with ``kill -9`` leaves a stale claim that the next worker takes
 over (same host: the pid is dead; another host: the heartbeat is older than the lease).
 Workers write no reports; :func:`~robustseg.bench.runner.run_bench` assembles them from the
@@ -21,30 +22,28 @@ assembles).
   are sharded.
 
 Each worker appends one line per computed unit to ``OUT/cache/workers/<worker>.jsonl``
-(``{"unit": "train"|"cell", "hash": ..., "worker": ...}``), and cell and training records
+(``{"unit": "train"|"cell"|"gallery", "hash": ..., "worker": ...}``; ``gallery`` only
+when a cell cached without its gallery gets one), and cell and training records
 carry a ``worker`` field: who computed what.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
 import multiprocessing
 import os
 import socket
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import partial
-from typing import Any
 
 import torch
 from rich.console import Console
 
 from robustseg.bench.claims import ClaimBoard
 from robustseg.bench.config import BenchConfig
-from robustseg.bench.runner import eval_cell, prepare, train_block
+from robustseg.bench.grid import prepare
+from robustseg.bench.scheduler import Scheduler
 from robustseg.bench.store import BenchStore
 from robustseg.engine import distributed as _dist
 from robustseg.errors import ConfigError, RobustSegError
@@ -52,17 +51,6 @@ from robustseg.errors import ConfigError, RobustSegError
 __all__ = ["WorkerSummary", "parse_shard", "run_worker", "run_workers"]
 
 logger = logging.getLogger(__name__)
-
-
-@contextlib.contextmanager
-def _released_on_error(board: ClaimBoard | None, key: str) -> Iterator[None]:
-    """Give the claim ``key`` back when the work under it fails (or is interrupted)."""
-    try:
-        yield
-    except BaseException:
-        if board is not None:
-            board.release(key)
-        raise
 
 
 def parse_shard(value: str | None) -> tuple[int, int] | None:
@@ -132,6 +120,9 @@ def run_worker(
 ) -> WorkerSummary:
     """Compute the grid's uncached, unclaimed trainings and cells until all are cached.
 
+    This is the bench's one :class:`~robustseg.bench.scheduler.Scheduler` on a
+    :class:`~robustseg.bench.claims.ClaimBoard` in ``OUT/cache/claims/``.
+
     Args:
         config: the bench config (the same for every worker).
         shard: ``(i, n)``: only the trainings ``k % n == i`` and their cells.
@@ -152,119 +143,31 @@ def run_worker(
     name = worker or _default_name()
     prep = prepare(config)
     main = _dist.is_main()
-    console = console or Console(quiet=not (progress and main))
     store = BenchStore(config.out)
-
-    def _guard() -> None:
-        # The same config guard as run_bench, without replacing another config's reports.
-        marker = store.root / "bench.json"
-        if not marker.exists():
-            store.claim(config.to_dict(), prep.config_hash, overwrite=False)
-            return
-        previous = json.loads(marker.read_text(encoding="utf-8"))
-        if previous.get("config_hash") != prep.config_hash:
-            store.claim(config.to_dict(), prep.config_hash, overwrite=False)  # raises
-
-    _dist.run_on_main(_guard)
+    _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=False))
     board = (
-        ClaimBoard(
-            store.root / "cache" / "claims",
-            worker=name,
-            lease_s=lease_s,
-            heartbeat_s=heartbeat_s,
-        )
+        ClaimBoard(store.claims, worker=name, lease_s=lease_s, heartbeat_s=heartbeat_s)
         if main
         else None
     )
-    log = store.root / "cache" / "workers" / f"{name.replace('/', '_')}.jsonl"
-    summary = WorkerSummary(worker=name)
     blocks = prep.blocks()
     mine = [b for k, b in enumerate(blocks) if shard is None or k % shard[1] == shard[0]]
-
-    def read_record(train_hash: str) -> dict[str, Any] | None:
-        return _dist.run_on_main(lambda: store.training_record(train_hash))
-
-    def cached(cell_hash: str) -> bool:
-        return _dist.run_on_main(lambda: store.cell(cell_hash) is not None)
-
-    def claim(key: str, done: Any) -> bool:
-        """Rank 0 claims ``key`` unless ``done()``; the decision reaches every rank."""
-
-        def decide() -> bool:
-            if board is None or done() is not None or not board.try_claim(key):
-                return False
-            if done() is not None:  # finished between the check and the claim
-                board.release(key)
-                return False
-            return True
-
-        return _dist.run_on_main(decide)
-
-    def finish(key: str, unit: str, unit_hash: str) -> None:
-        if main:
-            log.parent.mkdir(parents=True, exist_ok=True)
-            with log.open("a", encoding="utf-8") as handle:
-                handle.write(json.dumps({"unit": unit, "hash": unit_hash, "worker": name}) + "\n")
-            if board is not None:
-                board.release(key)
-
-    try:
-        while True:
-            waiting = False
-            worked = False
-            for model_spec, defense_spec in mine:
-                train_hash = prep.grid.train_hash(model_spec, defense_spec)
-                record = read_record(train_hash)
-                key = f"train-{train_hash}"
-                if record is None and not claim(key, partial(store.training_record, train_hash)):
-                    record = read_record(train_hash)
-                    if record is None:
-                        waiting = True  # another worker trains it: its cells wait
-                        continue
-                if record is None:
-                    with _released_on_error(board, key):
-                        record = train_block(
-                            prep,
-                            store,
-                            model_spec,
-                            defense_spec,
-                            progress=progress,
-                            console=console,
-                            worker=name,
-                        )
-                    finish(key, "train", train_hash)
-                    summary.trained.append(train_hash)
-                    worked = True
-                model: torch.nn.Module | None = None
-                for attack_spec, eps in prep.cell_plan():
-                    cell_hash = prep.grid.cell_hash(train_hash, attack_spec, eps)
-                    key = f"cell-{cell_hash}"
-                    if not claim(key, partial(store.cell, cell_hash)):
-                        waiting = waiting or not cached(cell_hash)
-                        continue
-                    with _released_on_error(board, key):
-                        _, model = eval_cell(
-                            prep,
-                            store,
-                            record,
-                            model,
-                            attack_spec,
-                            eps,
-                            progress=progress,
-                            console=console,
-                            worker=name,
-                        )
-                    finish(key, "cell", cell_hash)
-                    summary.cells.append(cell_hash)
-                    worked = True
-            if not waiting:
-                break
-            if not worked:
-                time.sleep(poll_s)
-    finally:
-        if board is not None:
-            board.close()
-    summary.seconds = time.perf_counter() - started
+    scheduler = Scheduler(
+        prep,
+        store,
+        board,
+        worker=name,
+        blocks=mine,
+        progress=progress and main,
+        console=console,
+    )
+    walked = scheduler.run(poll_s=poll_s)
+    summary = WorkerSummary(
+        worker=name,
+        trained=walked.trained,
+        cells=walked.cells,
+        seconds=time.perf_counter() - started,
+    )
     logger.info(
         "worker %s: trained %d, evaluated %d cells in %.1f s",
         name,

@@ -1,0 +1,111 @@
+"""A bench config made ready to run: components checked, splits built, cache keys known."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import torch
+
+from robustseg.bench._data import InMemoryDataset, build_split
+from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.bench.gallery_data import main_eps
+from robustseg.bench.identity import CacheKeys, config_hash
+from robustseg.datasets.base import SegDataset
+from robustseg.engine import distributed as _dist
+from robustseg.registry import DATASETS, MODELS, check_arguments
+
+__all__ = ["PreparedGrid", "prepare"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class PreparedGrid:
+    """What every worker of one bench config builds first: splits, cache keys, device.
+
+    The test split is described at once (its description is part of every cell key) but
+    loaded into memory only when a cell is evaluated, so a fully cached rerun never renders
+    or reads a test image.
+
+    Attributes:
+        config: the bench config.
+        train_set: the training split.
+        val_set: the validation split, or ``None``.
+        test_split: the test split as built (not loaded).
+        keys: the :class:`~robustseg.bench.identity.CacheKeys` of the grid.
+        config_hash: the hash of the config (without ``out``).
+        device: this process's device.
+    """
+
+    config: BenchConfig
+    train_set: SegDataset
+    val_set: SegDataset | None
+    test_split: SegDataset
+    keys: CacheKeys
+    config_hash: str
+    device: torch.device
+    _test_set: InMemoryDataset | None = field(default=None, repr=False)
+
+    @property
+    def test_set(self) -> InMemoryDataset:
+        """The test split, loaded into memory on first use (shared by every cell)."""
+        if self._test_set is None:
+            self._test_set = InMemoryDataset.from_dataset(self.test_split)
+        return self._test_set
+
+    def blocks(self) -> list[tuple[ComponentSpec, ComponentSpec]]:
+        """The (model, defense) trainings in grid order."""
+        return [(m, d) for m in self.config.models for d in self.config.defenses]
+
+    def cell_plan(self) -> list[tuple[ComponentSpec | None, float]]:
+        """The cells of one training: clean first, then every (attack, eps > 0)."""
+        return [(None, 0.0)] + [
+            (a, e) for a in self.config.attacks for e in self.config.eps if e > 0
+        ]
+
+    def is_gallery_cell(self, attack: ComponentSpec | None, eps: float) -> bool:
+        """Whether the report's gallery is captured with this cell: the first attack at the
+        main eps (:func:`~robustseg.bench.gallery_data.main_eps`)."""
+        return (
+            attack is not None
+            and attack == self.config.attacks[0]
+            and eps == main_eps(self.config.eps)
+        )
+
+
+def prepare(config: BenchConfig) -> PreparedGrid:
+    """Check names and arguments, build the splits and the cache keys of a bench config.
+
+    Every component is created (every attack at every eps) before any work starts, so bad
+    arguments (``steps=0``, ``lam=-1``, ...) fail now, not hours later.
+
+    Raises:
+        ConfigError: unknown names or bad arguments.
+        DataError: unreadable data.
+    """
+    from robustseg.engine import resolve_device
+
+    _dist.init()
+    device = _dist.resolve_device(resolve_device(config.device))
+    for spec in config.models:
+        kwargs = {"num_classes": 2, **spec.args}  # the dataset's num_classes comes later
+        check_arguments(MODELS.get(spec.name), kwargs, what=f"model '{spec.name}'")
+    train_set = build_split(config, config.train_split, train=True)
+    val_set = None
+    if config.val_split and config.val_split in getattr(DATASETS.get(config.dataset), "splits", ()):
+        val_set = build_split(config, config.val_split, train=False)
+    elif config.val_split:
+        logger.warning(
+            "dataset %s has no split '%s': training without validation (no early stopping)",
+            config.dataset,
+            config.val_split,
+        )
+    test_split = build_split(config, config.test_split, train=False)
+    keys = CacheKeys(config, train_set, val_set, test_split)
+    prep = PreparedGrid(config, train_set, val_set, test_split, keys, config_hash(config), device)
+    for model_spec, defense_spec in prep.blocks():  # creates (checks) every component
+        train_hash = keys.train_hash(model_spec, defense_spec)
+        for attack_spec, eps in prep.cell_plan():
+            keys.cell_hash(train_hash, attack_spec, eps)
+    return prep

@@ -1,0 +1,259 @@
+"""The identity of bench results: cache keys built from what runs, not from what was typed.
+
+A training is keyed on the resolved description of each component that determines it:
+
+- the model: its registry entry's signature bound to the given arguments with every default
+  applied, a content digest of any local file or directory argument (``pretrained=DIR``),
+  and a digest of the source files that define it;
+- the data: the ``describe()`` of the built training and validation splits (dataset class,
+  size, transforms, augmentation, generator version, files...);
+- the defense: its ``describe()`` (parameters with their defaults, the training attack's
+  ``describe()``, the distance's) and the source files of the defense, its attack and its
+  distance;
+- the training settings (the engine's ``TrainConfig`` with its defaults), the seed;
+- the library versions and a digest of the shared pipeline's source (engine, metrics,
+  datasets).
+
+A cell adds the test split's description and the attack's ``describe()`` and source.
+Source files are read only when robustseg is not a release build (a release's version
+stands for its source); a plugin's files are always read. So a default changed in a source
+checkout invalidates exactly the trainings and cells of the component that changed, and a
+results directory stays valid when it is copied or moved: no key holds the output path.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from robustseg._provenance import (
+    defining_files,
+    library_versions,
+    path_digest,
+    source_digest,
+    stable_hash,
+)
+from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.datasets.base import SegDataset
+from robustseg.registry import ATTACKS, DEFENSES, MODELS
+
+__all__ = [
+    "CacheKeys",
+    "attack_identity",
+    "config_hash",
+    "defense_identity",
+    "model_identity",
+    "pipeline_digest",
+]
+
+_ROOT = Path(__file__).resolve().parents[1]
+#: The shared code every training and cell runs through (relative to the package).
+_PIPELINE = ("engine", "datasets", "metrics.py", "seeding.py", "_modes.py", "bench/_data.py")
+
+
+def versions_key() -> dict[str, Any]:
+    """The library versions every key holds (torchattacks only where an attack uses it)."""
+    return {k: v for k, v in library_versions().items() if k != "torchattacks"}
+
+
+@functools.lru_cache(maxsize=1)
+def _pipeline_files() -> tuple[Path, ...]:
+    files: list[Path] = []
+    for part in _PIPELINE:
+        path = _ROOT / part
+        files += sorted(path.rglob("*.py")) if path.is_dir() else [path]
+    return tuple(files)
+
+
+def pipeline_digest() -> str:
+    """The digest of the shared pipeline's source (see :func:`source_digest`)."""
+    return source_digest(_pipeline_files())
+
+
+def _files_of(*objects: Any) -> list[Path]:
+    """The defining files of ``objects`` and of the robustseg modules they import from their
+    own sub-package (``pgd.py`` -> ``attacks/losses.py``, ``attacks/_steps.py``, ...)."""
+    seen: list[Path] = []
+    pending = [f for obj in objects if obj is not None for f in defining_files(obj)]
+    while pending:
+        file = pending.pop()
+        if file in seen:
+            continue
+        seen.append(file)
+        pending += _sibling_imports(file)
+    return seen
+
+
+@functools.lru_cache(maxsize=512)
+def _sibling_imports(file: Path) -> tuple[Path, ...]:
+    import sys
+
+    module = next(
+        (m for m in list(sys.modules.values()) if _module_file(m) == file),
+        None,
+    )
+    if module is None or not module.__name__.startswith("robustseg."):
+        return ()
+    package = module.__name__.rsplit(".", 1)[0] + "."
+    found: list[Path] = []
+    for value in vars(module).values():
+        name = value.__name__ if inspect.ismodule(value) else getattr(value, "__module__", None)
+        if not isinstance(name, str) or not name.startswith(package):
+            continue
+        other = _module_file(sys.modules.get(name))
+        if other is not None and other.name != "__init__.py" and other != file:
+            found.append(other)
+    return tuple(found)
+
+
+def _module_file(module: Any) -> Path | None:
+    path = getattr(module, "__file__", None)
+    return Path(path).resolve() if isinstance(path, str) else None
+
+
+def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
+    """The resolved model: bound arguments with defaults, local-file digests, source digest."""
+    entry = MODELS.get(spec.name)
+    args: dict[str, Any] = {"num_classes": num_classes, **spec.args}
+    try:
+        bound = inspect.signature(entry).bind_partial(**args)
+        bound.apply_defaults()
+        args = dict(bound.arguments)
+    except (TypeError, ValueError):
+        pass  # no signature (a builtin) or arguments check_arguments already refused
+    files = {
+        key: digest
+        for key, value in args.items()
+        if isinstance(value, (str, os.PathLike)) and (digest := path_digest(value)) is not None
+    }
+    return {
+        "name": spec.name,
+        "args": args,
+        "files": files,
+        "source": source_digest(_files_of(entry)),
+    }
+
+
+def defense_identity(spec: ComponentSpec) -> dict[str, Any]:
+    """The resolved defense: ``describe()`` and the source of it, its attack and distance."""
+    defense = DEFENSES.create(spec.name, **spec.args)
+    parts = (defense, getattr(defense, "attack", None), getattr(defense, "distance", None))
+    return {
+        "name": spec.name,
+        "describe": defense.describe(),
+        "source": source_digest(_files_of(*parts)),
+    }
+
+
+def attack_identity(spec: ComponentSpec, eps: float, seed: int) -> dict[str, Any]:
+    """The resolved attack at ``eps``: ``describe()`` and its source (torchattacks' version
+    for the adapter)."""
+    attack = ATTACKS.create(spec.name, **{"seed": seed, **spec.args, "eps": eps})
+    identity: dict[str, Any] = {
+        "name": spec.name,
+        "describe": attack.describe(),
+        "source": source_digest(_files_of(attack)),
+    }
+    if type(attack).__module__.endswith("torchattacks_adapter"):
+        identity["torchattacks"] = library_versions().get("torchattacks")
+    return identity
+
+
+def _train_settings(config: BenchConfig, *, device: str) -> dict[str, Any]:
+    from robustseg.engine import TrainConfig
+
+    train = TrainConfig(
+        **{"epochs": config.epochs, "seed": config.seed, "device": device, **config.train}
+    )
+    hashed = getattr(train, "hashed", None)
+    if callable(hashed):
+        return dict(hashed())
+    dump = train.model_dump() if hasattr(train, "model_dump") else vars(train)
+    return {k: v for k, v in dump.items() if k not in ("device", "progress")}
+
+
+def config_hash(config: BenchConfig) -> str:
+    """The hash of a bench config: every key but ``out`` (where results are written is no
+    part of what they are), with the library versions."""
+    typed = {k: v for k, v in config.to_dict().items() if k != "out"}
+    return stable_hash({"config": typed, "versions": versions_key()})
+
+
+class CacheKeys:
+    """Builds the cache keys (hashes) of a grid's trainings and cells.
+
+    Args:
+        config: the bench config.
+        train_set, val_set, test_set: the built splits (only described, never loaded).
+
+    Raises:
+        ConfigError: a component's arguments are invalid.
+    """
+
+    def __init__(
+        self,
+        config: BenchConfig,
+        train_set: SegDataset,
+        val_set: SegDataset | None,
+        test_set: SegDataset,
+    ) -> None:
+        self.config = config
+        self.versions = versions_key()
+        self.pipeline = pipeline_digest()
+        self.data_key = {
+            "dataset": config.dataset,
+            "dataset_args": dict(config.dataset_args),
+            "train": train_set.describe(),
+            "val": val_set.describe() if val_set is not None else None,
+        }
+        self.test_key = test_set.describe()
+        self.train_settings = _train_settings(config, device=config.device)
+        self.num_classes = train_set.num_classes
+        self._train: dict[tuple[str, str], str] = {}
+        self._attacks: dict[tuple[str, float], dict[str, Any]] = {}
+
+    def train_hash(self, model: ComponentSpec, defense: ComponentSpec) -> str:
+        """The key of the training of ``model`` with ``defense``."""
+        memo = (_spec_key(model), _spec_key(defense))
+        if memo not in self._train:
+            self._train[memo] = stable_hash(
+                {
+                    "data": self.data_key,
+                    "model": model_identity(model, self.num_classes),
+                    "defense": defense_identity(defense),
+                    "train": self.train_settings,
+                    "seed": self.config.seed,
+                    "versions": self.versions,
+                    "pipeline": self.pipeline,
+                }
+            )
+        return self._train[memo]
+
+    def cell_hash(self, train_hash: str, attack: ComponentSpec | None, eps: float) -> str:
+        """The key of one cell: a training scored clean (``attack=None``) or attacked."""
+        identity = None
+        if attack is not None:
+            memo = (_spec_key(attack), float(eps))
+            if memo not in self._attacks:
+                self._attacks[memo] = attack_identity(attack, eps, self.config.seed)
+            identity = self._attacks[memo]
+        return stable_hash(
+            {
+                "train_hash": train_hash,
+                "test": self.test_key,
+                "attack": identity,
+                "eps": eps,
+                "seed": self.config.seed,
+                "versions": self.versions,
+                "pipeline": self.pipeline,
+            }
+        )
+
+
+def _spec_key(spec: ComponentSpec) -> str:
+    args: Mapping[str, Any] = spec.args
+    return stable_hash({"name": spec.name, "args": dict(args)})

@@ -1,0 +1,268 @@
+"""The one walker of a bench grid: every training, then its cells, over one claim board.
+
+:class:`Scheduler` walks ``blocks() x cell_plan()`` and computes whatever is neither cached
+nor claimed: a training first (its cells wait until it is done, by whichever worker trains
+it), then its cells; the gallery of the gallery cell comes with that cell (and is added to
+a cached cell that lacks it). Every unit is claimed on a board before it is computed and
+its result is in the cache before the claim is released:
+
+- :class:`SoleBoard` for a single process (``run_bench``): every claim succeeds and nothing
+  is written, so one pass computes everything missing;
+- :class:`~robustseg.bench.claims.ClaimBoard` for workers sharing an output directory
+  (``--workers``, ``--shard``): claim files, stale claims taken over; a worker walks again
+  while units it needs are claimed by others.
+
+Under ``torchrun`` rank 0 reads the cache and takes the claims, and every rank follows its
+broadcast decisions (trainings use DDP, evaluations are sharded).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from rich.console import Console
+
+from robustseg.bench.config import ComponentSpec
+from robustseg.bench.gallery_data import gallery_path
+from robustseg.bench.grid import PreparedGrid
+from robustseg.bench.store import BenchStore
+from robustseg.bench.units import capture_gallery, eval_cell, load_trained, train_one
+from robustseg.engine import distributed as _dist
+
+__all__ = ["Board", "Scheduler", "SoleBoard", "WalkSummary"]
+
+
+class Board(Protocol):
+    """Where units of work are claimed (see :class:`~robustseg.bench.claims.ClaimBoard`)."""
+
+    def try_claim(self, key: str) -> bool:
+        """Claim ``key``; ``True`` when this process now holds it."""
+
+    def release(self, key: str) -> None:
+        """Give ``key`` back."""
+
+    def close(self) -> None:
+        """Release everything held."""
+
+
+class SoleBoard:
+    """The board of a process that is alone on its output directory: it never contends."""
+
+    def try_claim(self, key: str) -> bool:
+        """Always ``True``: nobody else computes."""
+        return True
+
+    def release(self, key: str) -> None:
+        """Nothing to give back."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+@dataclass
+class WalkSummary:
+    """What a walk computed.
+
+    Attributes:
+        trained: train hashes trained here.
+        cells: cell hashes evaluated here.
+        galleries: cell hashes whose gallery was added to an already cached cell.
+        seconds: time spent training (``train``) and evaluating (``eval``).
+    """
+
+    trained: list[str] = field(default_factory=list)
+    cells: list[str] = field(default_factory=list)
+    galleries: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=lambda: {"train": 0.0, "eval": 0.0})
+
+
+class Scheduler:
+    """Computes the uncached units of ``blocks`` (default: all) of a prepared grid.
+
+    Args:
+        prep: the prepared grid.
+        store: the output directory's cache.
+        board: where units are claimed (the main rank's; ``None`` on other ranks).
+        worker: the worker's name, recorded with what it computed and in
+            ``OUT/cache/workers/<worker>.jsonl``; ``None`` records nothing.
+        blocks: the (model, defense) trainings to walk (a shard's share).
+        progress: progress bars.
+        console: where to print.
+        on_block: called on the main rank after each training's cells were walked.
+    """
+
+    def __init__(
+        self,
+        prep: PreparedGrid,
+        store: BenchStore,
+        board: Board | None,
+        *,
+        worker: str | None = None,
+        blocks: Sequence[tuple[ComponentSpec, ComponentSpec]] | None = None,
+        progress: bool = False,
+        console: Console | None = None,
+        on_block: Callable[[], None] | None = None,
+    ) -> None:
+        self.prep, self.store, self.board, self.worker = prep, store, board, worker
+        self.blocks = list(prep.blocks() if blocks is None else blocks)
+        self.progress = progress
+        self.console = console or Console(quiet=not progress)
+        self.on_block = on_block
+        self.summary = WalkSummary()
+        self._log: Path | None = None
+        if worker is not None:
+            self._log = store.root / "cache" / "workers" / f"{worker.replace('/', '_')}.jsonl"
+
+    def run(self, *, poll_s: float = 1.0) -> WalkSummary:
+        """Walk until every unit of the blocks is cached (waiting ``poll_s`` between walks
+        while others hold what is left), then release the board."""
+        try:
+            while True:
+                waiting, worked = self.walk()
+                if not waiting:
+                    return self.summary
+                if not worked:
+                    time.sleep(poll_s)
+        finally:
+            if self.board is not None:
+                self.board.close()
+
+    def walk(self) -> tuple[bool, bool]:
+        """One pass over the blocks: ``(waiting for others, computed something)``."""
+        done = len(self.summary.trained) + len(self.summary.cells) + len(self.summary.galleries)
+        waiting = False
+        for model_spec, defense_spec in self.blocks:
+            record = self._training(model_spec, defense_spec)
+            if record is None:
+                waiting = True  # another worker trains it: its cells wait
+                continue
+            waiting = self._cells(record) or waiting
+            if self.on_block is not None and _dist.is_main():
+                self.on_block()
+        worked = len(self.summary.trained) + len(self.summary.cells) + len(self.summary.galleries)
+        return waiting, worked > done
+
+    # ------------------------------------------------------------------ units
+    def _training(self, model_spec: ComponentSpec, defense_spec: ComponentSpec) -> Any:
+        train_hash = self.prep.keys.train_hash(model_spec, defense_spec)
+        done = partial(self.store.training_record, train_hash)
+        record = _dist.run_on_main(done)
+        if record is not None:
+            return record
+        key = f"train-{train_hash}"
+        if not self._claim(key, done):
+            return _dist.run_on_main(done)  # finished meanwhile, or still another's (None)
+        with self._released_on_error(key):
+            record = train_one(
+                self.prep,
+                self.store,
+                model_spec,
+                defense_spec,
+                progress=self.progress,
+                console=self.console,
+                worker=self.worker,
+            )
+        self._finish(key, "train", train_hash)
+        self.summary.trained.append(train_hash)
+        self.summary.seconds["train"] += record["seconds"]
+        return record
+
+    def _cells(self, record: dict[str, Any]) -> bool:
+        """Evaluate the uncached cells of a training; ``True`` while some are another's."""
+        model: torch.nn.Module | None = None
+        waiting = False
+        for attack_spec, eps in self.prep.cell_plan():
+            cell_hash = self.prep.keys.cell_hash(record["train_hash"], attack_spec, eps)
+            gallery = self.prep.is_gallery_cell(attack_spec, eps)
+            if self._claim(f"cell-{cell_hash}", partial(self._cell_done, cell_hash)):
+                model = model or load_trained(self.prep, self.store, record)
+                with self._released_on_error(f"cell-{cell_hash}"):
+                    info, _ = eval_cell(
+                        self.prep,
+                        self.store,
+                        record,
+                        model,
+                        attack_spec,
+                        eps,
+                        progress=self.progress,
+                        console=self.console,
+                        worker=self.worker,
+                    )
+                self._finish(f"cell-{cell_hash}", "cell", cell_hash)
+                self.summary.cells.append(cell_hash)
+                self.summary.seconds["eval"] += info["seconds"]
+            elif not _dist.run_on_main(partial(self._cell_done, cell_hash)):
+                waiting = True
+            elif gallery and self._claim(
+                f"gallery-{cell_hash}", partial(self._has_gallery, cell_hash)
+            ):
+                model = model or load_trained(self.prep, self.store, record)
+                self._add_gallery(record, model, attack_spec, eps, cell_hash)
+        return waiting
+
+    def _add_gallery(
+        self,
+        record: dict[str, Any],
+        model: torch.nn.Module,
+        attack_spec: ComponentSpec | None,
+        eps: float,
+        cell_hash: str,
+    ) -> None:
+        """Capture the gallery of a cell cached without one (a cache of an older run)."""
+        key = f"gallery-{cell_hash}"
+        with self._released_on_error(key):
+            cached = self.store.cell(cell_hash) if _dist.is_main() else None
+            if cached is not None and attack_spec is not None:
+                capture_gallery(self.prep, self.store, record, model, attack_spec, eps, cached[1])
+        self._finish(key, "gallery", cell_hash)
+        self.summary.galleries.append(cell_hash)
+
+    # ------------------------------------------------------------------ claims
+    def _cell_done(self, cell_hash: str) -> bool | None:
+        return True if self.store.has_cell(cell_hash) else None
+
+    def _has_gallery(self, cell_hash: str) -> bool | None:
+        return True if gallery_path(self.store.root, cell_hash).is_file() else None
+
+    def _claim(self, key: str, done: Callable[[], Any]) -> bool:
+        """The main rank claims ``key`` unless ``done()``; every rank gets the decision."""
+
+        def decide() -> bool:
+            board = self.board
+            if board is None or done() is not None or not board.try_claim(key):
+                return False
+            if done() is not None:  # finished between the check and the claim
+                board.release(key)
+                return False
+            return True
+
+        return _dist.run_on_main(decide)
+
+    def _finish(self, key: str, unit: str, unit_hash: str) -> None:
+        if not _dist.is_main():
+            return
+        if self._log is not None:
+            self._log.parent.mkdir(parents=True, exist_ok=True)
+            entry = {"unit": unit, "hash": unit_hash, "worker": self.worker}
+            with self._log.open("a", encoding="utf-8") as handle:
+                handle.write(json.dumps(entry) + "\n")
+        if self.board is not None:
+            self.board.release(key)
+
+    @contextlib.contextmanager
+    def _released_on_error(self, key: str) -> Iterator[None]:
+        """Give the claim ``key`` back when the work under it fails (or is interrupted)."""
+        try:
+            yield
+        except BaseException:
+            if self.board is not None:
+                self.board.release(key)
+            raise

@@ -1,0 +1,224 @@
+"""The two units of bench work: one training and one cell (with the gallery it carries).
+
+Under torch.distributed every rank calls these (DDP training, sharded evaluation); rank 0
+alone writes the cache.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+
+from robustseg._modes import eval_mode
+from robustseg.bench.config import ComponentSpec
+from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst
+from robustseg.bench.grid import PreparedGrid
+from robustseg.bench.store import BenchStore
+from robustseg.engine import distributed as _dist
+from robustseg.metrics import per_image_confusion
+from robustseg.registry import ATTACKS, DEFENSES
+
+__all__ = ["Cell", "build_attack", "capture_gallery", "eval_cell", "train_one"]
+
+logger = logging.getLogger(__name__)
+
+#: A cached cell: its record and its per-image confusion matrices ``[N, C, C]``.
+Cell = tuple[dict[str, Any], np.ndarray]
+
+
+def build_attack(prep: PreparedGrid, spec: ComponentSpec | None, eps: float) -> Any:
+    """The attack of a cell (``None`` for the clean cell), seeded with the bench's seed."""
+    if spec is None:
+        return None
+    return ATTACKS.create(spec.name, **{"seed": prep.config.seed, **spec.args, "eps": eps})
+
+
+def train_one(
+    prep: PreparedGrid,
+    store: BenchStore,
+    model_spec: ComponentSpec,
+    defense_spec: ComponentSpec,
+    *,
+    progress: bool,
+    console: Console,
+    worker: str | None = None,
+) -> dict[str, Any]:
+    """Train one (model, defense) into the cache and mark it done.
+
+    Returns:
+        The training record (as stored in ``done.json``; its checkpoint path is relative
+        to the output directory).
+    """
+    from robustseg.engine import TrainConfig, build_model, train
+    from robustseg.engine.training import BEST
+
+    config = prep.config
+    train_hash = prep.keys.train_hash(model_spec, defense_spec)
+    console.print(f"[bold]train[/bold] {model_spec.display} / {defense_spec.display}")
+    t0 = time.perf_counter()
+    # Seeded initialisation: the same training in any process gives the same model.
+    model = build_model(
+        model_spec.name, num_classes=prep.train_set.num_classes, seed=config.seed, **model_spec.args
+    )
+    settings = {"epochs": config.epochs, "seed": config.seed, "device": str(prep.device)}
+    outcome = train(
+        model,
+        DEFENSES.create(defense_spec.name, **defense_spec.args),
+        prep.train_set,
+        val_set=prep.val_set,
+        config=TrainConfig(**{**settings, **config.train, "progress": progress}),
+        out_dir=store.train_dir(train_hash),
+    )
+    record = {
+        "model": model_spec.display,
+        "defense": defense_spec.display,
+        "train_hash": train_hash,
+        "seconds": time.perf_counter() - t0,
+        "epochs": outcome.epochs_completed,
+        "best_val_miou": outcome.best_metric,
+        "checkpoint": (store.train_dir(train_hash).relative_to(store.root) / BEST).as_posix(),
+    }
+    if worker is not None:
+        record["worker"] = worker
+    if _dist.is_main():
+        store.finish_training(train_hash, record)
+    _dist.barrier()
+    return record
+
+
+def load_trained(prep: PreparedGrid, store: BenchStore, record: dict[str, Any]) -> torch.nn.Module:
+    """The best checkpoint of a finished training, on this process's device."""
+    from robustseg.engine import load_model
+
+    model, _ = load_model(store.root / record["checkpoint"], map_location=prep.device)
+    return model
+
+
+def eval_cell(
+    prep: PreparedGrid,
+    store: BenchStore,
+    record: dict[str, Any],
+    model: torch.nn.Module,
+    attack_spec: ComponentSpec | None,
+    eps: float,
+    *,
+    progress: bool,
+    console: Console,
+    worker: str | None = None,
+) -> Cell:
+    """Evaluate one cell with the training's best checkpoint and cache it.
+
+    The gallery cell (:meth:`PreparedGrid.is_gallery_cell`) also captures the report's
+    gallery (:func:`capture_gallery`), written just before the cell itself.
+
+    Returns:
+        ``(record, per-image matrices)``.
+    """
+    from robustseg.engine import evaluate
+
+    what = "clean" if attack_spec is None else f"{attack_spec.display} eps={eps:g}"
+    console.print(f"  eval {record['model']} / {record['defense']}: {what}")
+    t0 = time.perf_counter()
+    evaluation = evaluate(
+        model,
+        prep.test_set,
+        attack=build_attack(prep, attack_spec, eps),
+        batch_size=prep.config.eval_batch_size,
+        device=prep.device,
+        progress=progress,
+    )
+    matrices = evaluation.per_image_confusion.cpu().numpy().astype(np.int64)
+    info: dict[str, Any] = {
+        "seconds": time.perf_counter() - t0,
+        "num_images": int(matrices.shape[0]),
+    }
+    if worker is not None:
+        info["worker"] = worker
+    if _dist.is_main():
+        # The gallery first: a cell in the cache always has its gallery with it.
+        if prep.is_gallery_cell(attack_spec, eps) and attack_spec is not None:
+            capture_gallery(prep, store, record, model, attack_spec, eps, matrices)
+        store.write_cell(
+            prep.keys.cell_hash(record["train_hash"], attack_spec, eps), info, matrices
+        )
+    _dist.barrier()
+    return info, matrices
+
+
+def capture_gallery(
+    prep: PreparedGrid,
+    store: BenchStore,
+    record: dict[str, Any],
+    model: torch.nn.Module,
+    attack_spec: ComponentSpec,
+    eps: float,
+    matrices: np.ndarray,
+) -> GalleryData | None:
+    """Cache the gallery of an attacked cell: the images it hurt most, attacked again.
+
+    The images with the largest drop of per-image mIoU from the clean cell (read from the
+    cache) are attacked again with the same attack and ``sample_ids`` = their dataset
+    indices, so the adversarial images are the evaluated ones; a recomputed per-image
+    confusion that differs from the cached one is logged as a warning.
+
+    Returns:
+        The gallery written, or ``None`` when the clean cell is not cached.
+    """
+    clean_hash = prep.keys.cell_hash(record["train_hash"], None, 0.0)
+    clean = store.cell(clean_hash)
+    if clean is None:
+        return None
+    chosen = select_worst(clean[1], matrices, GALLERY_SIZE)
+    indices = [i for i, _, _ in chosen]
+    test_set = prep.test_set
+    images = test_set.images[indices].to(prep.device)
+    labels = test_set.masks[indices].to(prep.device)
+    adv, clean_pred, adv_pred = _predict(
+        model, build_attack(prep, attack_spec, eps), images, labels, indices
+    )
+    for name, pred, cached in (("clean", clean_pred, clean[1]), ("attacked", adv_pred, matrices)):
+        again = per_image_confusion(pred, labels, test_set.num_classes, test_set.ignore_index)
+        if not np.array_equal(again.cpu().numpy(), cached[indices]):
+            logger.warning(
+                "gallery of %s / %s, %s eps=%g: the recomputed %s predictions of images %s "
+                "differ from the evaluated ones (a nondeterministic model or attack)",
+                record["model"],
+                record["defense"],
+                attack_spec.display,
+                eps,
+                name,
+                indices,
+            )
+    data = GalleryData(
+        attack=attack_spec.display,
+        eps=float(eps),
+        indices=np.asarray(indices, dtype=np.int64),
+        images=images.cpu().numpy().astype(np.float32),
+        adv_images=adv.detach().cpu().numpy().astype(np.float32),
+        labels=labels.cpu().numpy().astype(np.int64),
+        clean_pred=clean_pred.cpu().numpy().astype(np.int64),
+        adv_pred=adv_pred.cpu().numpy().astype(np.int64),
+        clean_miou=np.asarray([c for _, c, _ in chosen], dtype=np.float64),
+        adv_miou=np.asarray([a for _, _, a in chosen], dtype=np.float64),
+    )
+    save_gallery(store.root, prep.keys.cell_hash(record["train_hash"], attack_spec, eps), data)
+    return data
+
+
+def _predict(
+    model: torch.nn.Module,
+    attack: Any,
+    images: torch.Tensor,
+    labels: torch.Tensor,
+    indices: list[int],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(adversarial images, clean prediction, adversarial prediction)`` in eval mode."""
+    with eval_mode(model):
+        adv = attack(model, images, labels, sample_ids=indices) if indices else images
+        with torch.no_grad():
+            return adv.detach(), model(images).argmax(dim=1), model(adv).argmax(dim=1)
