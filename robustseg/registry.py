@@ -516,9 +516,10 @@ def _bool_annotation(annotation: Any) -> tuple[bool, bool]:
     Annotations may be strings (``from __future__ import annotations``).
     """
     if isinstance(annotation, str):
+        annotation = annotation.strip().strip("'\"")  # also a quoted annotation
         text = annotation.replace("Optional[", "").replace("Union[", "").replace("]", "")
         names = {part.strip() for part in re.split(r"[|,]", text)}
-        if annotation.strip().startswith("Optional["):
+        if annotation.startswith("Optional["):
             names.add("None")
     elif annotation is bool:
         names = {"bool"}
@@ -538,6 +539,8 @@ def _parse_bools(
         if param.name not in parsed:
             continue
         is_bool, optional = _bool_annotation(param.annotation)
+        if param.annotation is inspect.Parameter.empty:  # unannotated: a bool default says so
+            is_bool, optional = isinstance(param.default, bool), False
         if not is_bool or (optional and parsed[param.name] is None):
             continue
         try:
@@ -559,7 +562,8 @@ def check_arguments(
 
     Returns:
         The arguments to call ``factory`` with: ``kwargs`` with every argument annotated
-        ``bool`` (or ``bool | None``) parsed strictly (true/false, 1/0, yes/no, on/off).
+        ``bool`` (or ``bool | None``), or unannotated with a bool default, parsed strictly
+        (true/false, 1/0, yes/no, on/off).
 
     Raises:
         ConfigError: an unknown or missing argument, naming it and listing the accepted ones;

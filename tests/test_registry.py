@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,7 +13,13 @@ from plugin_fixture import install_broken_plugin
 
 from robustseg import ATTACKS, DATASETS, DEFENSES, DISTANCES, MODELS
 from robustseg.errors import ConfigError, DuplicateNameError, UnknownNameError
-from robustseg.registry import REGISTRIES, Registry
+from robustseg.registry import (
+    REGISTRIES,
+    SPEC_ATTRIBUTE,
+    Registry,
+    _bool_annotation,
+    check_arguments,
+)
 
 
 def make_registry() -> Registry:
@@ -221,3 +228,128 @@ def test_single_plugin_can_be_disabled(with_plugins: Path, monkeypatch: pytest.M
     assert {p.name: p.status for p in attacks.plugins()}["fixture-ok"] == "disabled"
     with pytest.raises(UnknownNameError, match="is disabled"):
         attacks.get("fixture-ok")
+
+
+# --------------------------------------------------------------------------- strict booleans
+def _bool_parameters() -> list[tuple[str, str, str]]:
+    """``(kind, name, parameter)`` for every boolean parameter of every registered entry."""
+    found = []
+    for kind, reg in REGISTRIES.items():
+        for name in reg.list():
+            try:
+                params = inspect.signature(reg.get(name)).parameters.values()
+            except (TypeError, ValueError):
+                continue
+            found += [(kind, name, p.name) for p in params if _bool_annotation(p.annotation)[0]]
+    return found
+
+
+BOOL_PARAMETERS = _bool_parameters()
+
+
+def test_every_kind_with_booleans_is_covered() -> None:
+    kinds = {kind for kind, _, _ in BOOL_PARAMETERS}
+    # distances take no boolean today; test_scoped_distance_booleans covers that kind.
+    assert {"models", "datasets", "attacks", "defenses"} <= kinds
+    assert ("datasets", "freespace-folder", "threshold") in BOOL_PARAMETERS
+    assert ("datasets", "folder", "strict") in BOOL_PARAMETERS
+
+
+@pytest.mark.parametrize(("kind", "name", "param"), BOOL_PARAMETERS)
+@pytest.mark.parametrize("value", ["nope", "2", 2, "", [True], 0.5])
+def test_non_boolean_values_are_refused(kind: str, name: str, param: str, value: object) -> None:
+    reg = REGISTRIES[kind]
+    with pytest.raises(ConfigError) as info:
+        reg.create(name, **{param: value})
+    message = str(info.value)
+    assert f"{reg.singular} '{name}'" in message and f"`{param}`" in message
+    assert repr(value) in message
+
+
+def test_string_booleans_mean_what_they_say() -> None:
+    for text, expected in [("false", False), ("no", False), ("0", False), ("off", False)]:
+        data = DATASETS.create("synthetic-indoor", num_items=1, image_size=8, cache=text)
+        assert data.cache is expected
+        model = MODELS.create("module", num_classes=2, check_inputs=text, **_tiny("module"))
+        assert model.check_inputs is expected
+    for text in ("true", "Yes", "1", "ON", 1, True):
+        assert DATASETS.create("synthetic-indoor", num_items=1, image_size=8, cache=text).cache
+
+
+def test_attack_and_defense_booleans_are_parsed() -> None:
+    attack = ATTACKS.create("pgd", eps=0.01, steps=1, targeted="no", random_start="false")
+    assert attack.targeted is False and attack.random_start is False
+    attack = ATTACKS.create("pgd", eps=0.01, steps=1, targeted="yes", random_start="off")
+    assert attack.targeted is True and attack.random_start is False
+    assert DEFENSES.create("hidden-at", detach_clean="false").detach_clean is False
+    assert DEFENSES.create("hidden-at", detach_clean="on").detach_clean is True
+
+
+def test_scoped_distance_booleans() -> None:
+    class Flagged:
+        """A distance with a boolean and an optional boolean."""
+
+        def __init__(self, squared: bool = True, mean: bool | None = None) -> None:
+            self.squared, self.mean = squared, mean
+
+    with DISTANCES.scope():
+        DISTANCES.register("flagged", obj=Flagged)
+        made = DISTANCES.create("flagged", squared="no", mean="yes")
+        assert made.squared is False and made.mean is True
+        assert DISTANCES.create("flagged", mean=None).mean is None
+        assert not hasattr(made, "_robustseg_spec")  # only models record their spec
+        with pytest.raises(ConfigError, match=r"distance 'flagged'.*`squared`.*'nope'"):
+            DISTANCES.create("flagged", squared="nope")
+        with pytest.raises(ConfigError, match=r"`squared`.*None"):
+            DISTANCES.create("flagged", squared=None)
+
+
+def test_unannotated_bool_defaults_and_string_annotations() -> None:
+    # This module uses `from __future__ import annotations`: every annotation is a string.
+    def make(a="x", b=False, c: bool | None = None, d: bool = True, e: bool | str = "k"):  # type: ignore[no-untyped-def]
+        return a, b, c, d, e
+
+    assert _bool_annotation("'bool'") == (True, False)  # a quoted annotation
+
+    reg = make_registry()
+    reg.register("make", obj=make)
+    assert reg.create("make", a="no", b="yes", c="off", d="0", e="no") == (
+        "no",
+        True,
+        False,
+        False,
+        "no",
+    )
+    with pytest.raises(ConfigError, match="`b`"):
+        reg.create("make", b="maybe")
+    assert _bool_annotation("Optional[bool]") == (True, True)
+    assert _bool_annotation("list[bool]") == (False, False)
+
+
+def test_check_arguments_returns_parsed_arguments() -> None:
+    factory = DATASETS.get("freespace-folder")
+    parsed = check_arguments(factory, {"root": "r", "threshold": "no"}, what="dataset 'x'")
+    assert parsed == {"root": "r", "threshold": False}
+    with pytest.raises(ConfigError, match=r"dataset 'x'.*`strict`.*'nope'"):
+        check_arguments(factory, {"root": "r", "strict": "nope"}, what="dataset 'x'")
+
+
+# --------------------------------------------------------------------------- creation spec
+def _tiny(name: str) -> dict[str, object]:
+    return dict(getattr(MODELS.get(name), "tiny_kwargs", {}))
+
+
+def test_models_record_the_spec_they_were_created_from() -> None:
+    model = MODELS.create("segformer", variant="tiny", num_classes=3)
+    assert model._robustseg_spec == {
+        "name": "segformer",
+        "args": {"variant": "tiny", "num_classes": 3},
+    }
+    again = MODELS.create(model._robustseg_spec["name"], **model._robustseg_spec["args"])
+    assert again._robustseg_spec == model._robustseg_spec
+    # What ran is recorded: the parsed boolean, not the string typed.
+    wrapped = MODELS.create("module", num_classes=2, check_inputs="off", **_tiny("module"))
+    assert wrapped._robustseg_spec["args"]["check_inputs"] is False
+    assert SPEC_ATTRIBUTE == "_robustseg_spec"
+    data = DATASETS.create("synthetic-indoor", num_items=1, image_size=8)
+    assert not hasattr(data, SPEC_ATTRIBUTE)
