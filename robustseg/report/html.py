@@ -65,10 +65,9 @@ def grid_charts(results: BenchResults) -> dict[str, tuple[plots.Chart, bytes]]:
         ("curves.png", plots.curves_figure, "mIoU against eps, one line per defense"),
     ):
         fig = draw(results)
-        drawn[name] = (
-            plots.chart(fig, f"{alt} (the values are in the tables)"),
-            plots.png_bytes(fig),
-        )
+        chart = plots.chart(fig, f"{alt} (the values are in the tables)")
+        fig.set_layout_engine("none")  # keep the layout of the SVG: not computed twice
+        drawn[name] = (chart, plots.png_bytes(fig))
     return drawn
 
 

@@ -134,7 +134,7 @@ def curves_figure(results: BenchResults) -> Figure:
 def line_figure(
     series: Mapping[str, Sequence[tuple[float, float]]], *, title: str, x_label: str, y_label: str
 ) -> Figure:
-    """One panel of lines with markers (training curves).
+    """One panel of lines with markers (training curves: whole-number x ticks).
 
     Args:
         series: ``{label: [(x, y), ...]}``; empty series are left out.
@@ -147,9 +147,13 @@ def line_figure(
     """
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(5.6, 3.4), layout="constrained")
+    fig = Figure(figsize=(5.6, 3.4))
+    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.15, top=0.9)  # fixed: fast to draw
+    from matplotlib.ticker import MaxNLocator
+
     ax = fig.subplots()
     _draw_lines(ax, series)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set(xlabel=x_label, ylabel=y_label)
     ax.set_title(_plain(title))
     return fig

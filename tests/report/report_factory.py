@@ -5,6 +5,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
+from robustseg.bench.gallery_data import GalleryData
 from robustseg.bench.results import WORST_CASE, BenchResults, CellResult, TrainingRecord
 
 CLASS_NAMES = ("obstacle", "free")
@@ -78,4 +81,25 @@ def _cell(model: str, defense: str, attack: str, eps: float, miou: float) -> Cel
         train_hash=f"t-{model}-{defense}",
         cell_hash=f"c-{model}-{defense}-{attack}-{eps:g}",
         seed=7,
+    )
+
+
+def make_gallery(count: int = 3, side: int = 8, seed: int = 0) -> GalleryData:
+    """A gallery of ``count`` random images (two classes, some ignored pixels), worst first."""
+    rng = np.random.default_rng(seed)
+    images = rng.random((count, 3, side, side), dtype=np.float32)
+    delta = rng.uniform(-0.01, 0.01, images.shape).astype(np.float32)
+    labels = rng.integers(0, 2, (count, side, side)).astype(np.int64)
+    labels[:, 0, :2] = 255
+    return GalleryData(
+        attack="pgd",
+        eps=0.01,
+        indices=np.array([5, 2, 7][:count], dtype=np.int64),
+        images=images,
+        adv_images=np.clip(images + delta, 0, 1),
+        labels=labels,
+        clean_pred=rng.integers(0, 2, (count, side, side)).astype(np.int64),
+        adv_pred=rng.integers(0, 2, (count, side, side)).astype(np.int64),
+        clean_miou=np.array([0.9, 0.8, 0.7][:count]),
+        adv_miou=np.array([0.1, 0.3, 0.6][:count]),
     )
