@@ -1,8 +1,7 @@
-"""Strict JSON, safetensors with embedded metadata (written atomically), config hashes."""
+"""Strict JSON, and safetensors files with embedded metadata (written atomically)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from collections.abc import Mapping
@@ -18,7 +17,6 @@ __all__ = [
     "METADATA_KEY",
     "atomic_write_bytes",
     "atomic_write_text",
-    "config_hash",
     "dumps",
     "jsonable",
     "read_json",
@@ -48,13 +46,8 @@ def jsonable(value: Any) -> Any:
 
 
 def dumps(value: Any, *, indent: int | None = None) -> str:
-    """Strict JSON text (no NaN), keys sorted, for files and hashes."""
+    """Strict JSON text (no NaN), keys sorted, for files."""
     return json.dumps(jsonable(value), indent=indent, sort_keys=True, allow_nan=False)
-
-
-def config_hash(value: Any) -> str:
-    """The first 16 hex digits of the SHA-256 of ``dumps(value)``."""
-    return hashlib.sha256(dumps(value).encode()).hexdigest()[:16]
 
 
 def _unshare(tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

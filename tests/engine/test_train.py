@@ -12,7 +12,11 @@ import torch
 from torch import nn
 
 from robustseg import DATASETS, DEFENSES
+from robustseg._provenance import stable_hash
 from robustseg.engine import TrainConfig, build_model, load_model, read_metadata, train
+from robustseg.engine._early_stopping import EarlyStopping
+from robustseg.engine._io import read_safetensors, write_safetensors
+from robustseg.engine._optimization import ClosedFormPolynomialLR
 from robustseg.errors import CheckpointError, ConfigError
 
 ATTACK = {"name": "pgd", "eps": 0.02, "steps": 1, "seed": 0}
@@ -314,3 +318,135 @@ def test_every_defense_trains_and_reloads(name: str, tmp_path: Path) -> None:
     result.model.eval()
     with torch.no_grad():
         assert torch.equal(result.model(x), again(x))
+
+
+def poly(step: int, total: int, lr: float = 0.05, power: float = 0.9) -> float:
+    """The poly learning rate of optimiser step ``step`` (0-based) of ``total``."""
+    return lr * (1.0 - step / total) ** power
+
+
+def test_poly_schedule_is_the_formula_at_every_step() -> None:
+    param = nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.SGD([param], lr=0.05, momentum=0.9)
+    scheduler = ClosedFormPolynomialLR(optimizer, total_iters=1000, power=0.9)
+    assert isinstance(scheduler, torch.optim.lr_scheduler.PolynomialLR)
+    for step in range(1000):
+        # Exactly the formula (torch's recursive update drifts from it by rounding).
+        assert optimizer.param_groups[0]["lr"] == poly(step, 1000), step
+        optimizer.step()
+        scheduler.step()
+    assert optimizer.param_groups[0]["lr"] == 0.0
+    # Restored from its state_dict, a fresh schedule continues where the old one was.
+    again = torch.optim.SGD([param], lr=0.05, momentum=0.9)
+    other = ClosedFormPolynomialLR(again, total_iters=1000, power=0.9)
+    saved = ClosedFormPolynomialLR(optimizer, total_iters=1000, power=0.9)
+    for _ in range(10):
+        optimizer.step()
+        saved.step()
+    other.load_state_dict(json.loads(json.dumps(saved.state_dict())))  # it is stored as JSON
+    other.step()
+    saved.step()
+    assert again.param_groups[0]["lr"] == optimizer.param_groups[0]["lr"] == poly(11, 1000)
+
+
+def test_learning_rate_of_every_epoch_follows_the_poly_formula(tmp_path: Path) -> None:
+    data = dataset(num_items=8)
+    result = train(
+        tiny_model(),
+        DEFENSES.create("none"),
+        data,
+        config=config(epochs=3, batch_size=2, steps_per_epoch=2),
+        out_dir=tmp_path,
+    )
+    # Each record holds the rate of the epoch's last step: steps 1, 3, 5 of 6.
+    assert [r["lr"] for r in result.history] == [poly(1, 6), poly(3, 6), poly(5, 6)]
+    _, state = read_safetensors(tmp_path / "last.state.safetensors")
+    assert state["scheduler"]["last_epoch"] == 6
+    assert state["scheduler"]["total_iters"] == 6
+
+
+def test_resumed_run_continues_the_schedule(tmp_path: Path) -> None:
+    def run(data: Any, out: Path | None, epochs: int = 3) -> Any:
+        return train(
+            tiny_model(),
+            DEFENSES.create("none"),
+            data,
+            config=config(epochs=epochs, batch_size=2, steps_per_epoch=2),
+            out_dir=out,
+        )
+
+    reference = run(dataset(), None)
+    with pytest.raises(KeyboardInterrupt):
+        run(Interrupting(dataset(), epoch=2), tmp_path)
+    resumed = run(dataset(), tmp_path)
+    assert resumed.resumed_from == 2
+    assert [r["lr"] for r in resumed.history] == [r["lr"] for r in reference.history]
+    assert [r["train"] for r in resumed.history] == [r["train"] for r in reference.history]
+    for key, value in parameters(reference.model).items():
+        assert torch.equal(value, parameters(resumed.model)[key]), key
+
+
+def test_resume_hash_is_the_library_hash_of_what_the_checkpoint_records(tmp_path: Path) -> None:
+    data = dataset(num_items=4)
+    cfg = config(epochs=1)
+    result = train(tiny_model(), DEFENSES.create("none"), data, config=cfg, out_dir=tmp_path)
+    meta = read_metadata(tmp_path / "last.safetensors")
+    recorded = {
+        key: meta[key] for key in ("training_format", "model", "defense", "dataset", "val_dataset")
+    }
+    recorded["train_config"] = cfg.hashed()
+    assert result.config_hash == meta["config_hash"] == stable_hash(recorded)
+
+
+def test_folder_of_another_training_format_is_refused(tmp_path: Path) -> None:
+    data = dataset(num_items=4)
+    train(tiny_model(), DEFENSES.create("none"), data, config=config(), out_dir=tmp_path)
+    # A folder written before the format existed (other seeds, no schedule state).
+    last = tmp_path / "last.safetensors"
+    tensors, meta = read_safetensors(last)
+    del meta["training_format"]
+    meta["config_hash"] = "0123456789abcdef"
+    write_safetensors(last, tensors, meta)
+    with pytest.raises(CheckpointError, match=r"training_format: None -> \d"):
+        train(tiny_model(), DEFENSES.create("none"), data, config=config(), out_dir=tmp_path)
+
+
+def test_training_state_without_schedule_is_refused_as_corrupt(tmp_path: Path) -> None:
+    with pytest.raises(KeyboardInterrupt):
+        train(
+            tiny_model(),
+            DEFENSES.create("none"),
+            Interrupting(dataset(num_items=4), epoch=1),
+            config=config(),
+            out_dir=tmp_path,
+        )
+    path = tmp_path / "last.state.safetensors"
+    tensors, state = read_safetensors(path)
+    del state["scheduler"]
+    write_safetensors(path, tensors, state)
+    with pytest.raises(CheckpointError, match=r"last\.state\.safetensors' is corrupt"):
+        train(
+            tiny_model(),
+            DEFENSES.create("none"),
+            dataset(num_items=4),
+            config=config(),
+            out_dir=tmp_path,
+        )
+
+
+@pytest.mark.parametrize(
+    ("metrics", "best", "stopped"),
+    [
+        ([0.5, 0.4, 0.3], [True, False, False], True),  # patience 2: stop after epoch 3
+        ([math.nan, 0.1, 0.1], [True, True, False], False),  # NaN first epoch is still best
+        ([0.5, 0.55, 0.5], [True, False, False], True),  # +0.05 is not > min_delta 0.1
+        ([None, None, None], [True, True, True], False),  # no validation set: never stops
+    ],
+)
+def test_early_stopping_rules(metrics: list[Any], best: list[bool], stopped: bool) -> None:
+    stopping = EarlyStopping(patience=2, min_delta=0.1)
+    assert [stopping.update(e + 1, m) for e, m in enumerate(metrics)] == best
+    assert stopping.stopped is stopped
+    again = EarlyStopping(patience=2, min_delta=0.1)
+    again.restore(json.loads(json.dumps(stopping.state())))
+    assert again == stopping

@@ -1,0 +1,98 @@
+"""What identifies a training run: the fingerprint a resumed run must match, and its hash."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from torch import nn
+
+from robustseg._provenance import stable_hash
+from robustseg.engine._io import jsonable
+from robustseg.engine.checkpoint import model_metadata
+from robustseg.engine.config import TrainConfig
+
+__all__ = ["TRAINING_FORMAT", "describe_dataset", "fingerprint", "mismatch", "run_hash"]
+
+#: What a saved training state means (seeding, schedule, state layout). Changed whenever a
+#: resumed run would continue differently than the run that wrote it, so that such a folder
+#: is refused instead of being continued into a mixture. 2: seeds from
+#: :func:`robustseg.seeding.derive_seed`, the schedule's state in the training state.
+TRAINING_FORMAT = 2
+
+
+def describe_dataset(dataset: Any) -> dict[str, Any] | None:
+    """``dataset.describe()`` when it has one, else its class and length (``None``: no set)."""
+    if dataset is None:
+        return None
+    describe = getattr(dataset, "describe", None)
+    if callable(describe):
+        return dict(describe())
+    return {"class": type(dataset).__name__, "num_items": len(dataset)}
+
+
+def fingerprint(
+    model: nn.Module, defense: Any, train_set: Any, val_set: Any, config: TrainConfig
+) -> dict[str, Any]:
+    """Everything that determines a run's result (not the device, workers or logging).
+
+    Args:
+        model: the model (its spec; the parameter shapes of a model without one).
+        defense: the defense (its ``describe()``, with its training attack).
+        train_set: the training split.
+        val_set: the validation split or ``None``.
+        config: the train config (its ``hashed()`` fields).
+
+    Returns:
+        A JSON-serialisable mapping; checkpoints record it next to its :func:`run_hash`.
+    """
+    meta = model_metadata(model)
+    if meta.get("name") is None:
+        # Not built through MODELS: identify it by its parameter shapes instead.
+        meta["parameter_shapes"] = [list(p.shape) for p in model.state_dict().values()]
+    return {
+        "training_format": TRAINING_FORMAT,
+        "model": meta,
+        "defense": defense.describe(),
+        "dataset": describe_dataset(train_set),
+        "val_dataset": describe_dataset(val_set),
+        "train_config": config.hashed(),
+    }
+
+
+def run_hash(value: Mapping[str, Any]) -> str:
+    """The hash of a :func:`fingerprint` (the library's one stable hash)."""
+    return stable_hash(dict(value))
+
+
+def mismatch(recorded: Mapping[str, Any], expected: Mapping[str, Any], *, limit: int = 5) -> str:
+    """The entries in which a checkpoint's metadata differs from a fingerprint, for people.
+
+    Args:
+        recorded: the metadata of a checkpoint (a superset of a fingerprint's entries; its
+            ``train_config`` holds every field).
+        expected: the fingerprint of the run asked for.
+        limit: how many differences to name.
+
+    Returns:
+        ``"train_config.lr: 0.05 -> 0.02; ..."`` (``""`` when nothing differs).
+    """
+    # Compare what is written with what was written (tuples become lists, NaN null, ...).
+    new = jsonable(expected)
+    old = {key: recorded.get(key) for key in new}
+    stored = old.get("train_config")
+    if isinstance(stored, Mapping):
+        old["train_config"] = {k: v for k, v in stored.items() if k in new["train_config"]}
+    diffs = _differences(old, new)
+    more = f"; and {len(diffs) - limit} more" if len(diffs) > limit else ""
+    return "; ".join(diffs[:limit]) + more
+
+
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, Mapping) and isinstance(new, Mapping):
+        out: list[str] = []
+        for key in sorted(set(old) | set(new), key=str):
+            where = f"{prefix}.{key}" if prefix else str(key)
+            out.extend(_differences(old.get(key), new.get(key), where))
+        return out
+    return [] if old == new else [f"{prefix}: {old!r} -> {new!r}"]
