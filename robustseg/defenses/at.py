@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense, check_batch
+from robustseg.defenses.base import Defense
 from robustseg.registry import DEFENSES
 
 __all__ = ["AdversarialTraining"]
@@ -34,17 +32,9 @@ class AdversarialTraining(Defense):
 
     name = "at"
 
-    def loss(
-        self,
-        model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         """``CE(f(x_adv), y)``; logs ``ce_adv`` and ``total`` (see :meth:`Defense.loss`)."""
-        check_batch(images, labels)
-        adv = self.adversarial(model, images, labels, sample_ids=sample_ids)
-        with self.train_mode(model):
-            ce_adv = self.ce(model(adv), labels)
-        return ce_adv, self.logs({"ce_adv": ce_adv, "total": ce_adv})
+        ce_adv = self.ce(model(adv), labels)
+        return {"ce_adv": ce_adv, "total": ce_adv}

@@ -19,17 +19,18 @@ al. 2018) in the L-inf ball of radius 0.01 in pixel space [0, 1], 3 steps, step 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
+from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from robustseg.defenses._modes import module_mode
+from robustseg import _modes
 from robustseg.errors import ConfigError
 from robustseg.registry import ATTACKS
+from robustseg.validation import check_int
 
 if TYPE_CHECKING:
     from robustseg.attacks.base import Attack
@@ -39,7 +40,6 @@ __all__ = [
     "Defense",
     "build_attack",
     "check_batch",
-    "check_weight",
     "segmentation_ce",
 ]
 
@@ -132,33 +132,15 @@ def segmentation_ce(
     return total / count
 
 
-def _check_ignore_index(value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"Expected argument `ignore_index` to be an int, but got {value!r}")
-    return value
-
-
-def check_weight(value: Any, name: str, *, low: float = 0.0, high: float | None = None) -> float:
-    """Check a real-valued hyper-parameter (finite, ``>= low``, ``<= high`` when given).
-
-    Raises:
-        ConfigError: naming the argument and the accepted range.
-    """
-    bounds = f"[{low:g}, {high:g}]" if high is not None else f">= {low:g}"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"Expected argument `{name}` to be a float {bounds}, but got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value < low or (high is not None and value > high):
-        raise ConfigError(f"Expected argument `{name}` to be a float {bounds}, but got {value:g}")
-    return value
-
-
 class Defense:
     """Base class of defenses (training objectives).
 
-    Subclasses implement :meth:`loss` and extend :meth:`params`. Use :meth:`adversarial`
-    to run the training attack (in eval mode), :meth:`train_mode` around the loss forward
-    passes and :meth:`eval_mode` around an attack of the defense's own.
+    :meth:`loss` is the one implementation of the contract: it checks the batch and the
+    model (:meth:`check_model`), runs the training attack in eval mode (:meth:`adversarial`)
+    when :attr:`uses_attack`, and evaluates :meth:`objective` in train mode. A subclass
+    implements :meth:`objective` (the loss terms by name, ``"total"`` included) and extends
+    :meth:`params`; a defense with its own way of making adversarial examples overrides
+    :meth:`adversarial`. Use :meth:`eval_mode` around an attack of the defense's own.
 
     Args:
         attack: the training attack: an attack object, a registry name, a dict
@@ -170,6 +152,9 @@ class Defense:
         name: the registry name.
         uses_attack: whether the objective needs adversarial examples.
         attack: the training attack (``None`` when ``uses_attack`` is false).
+
+    Raises:
+        ConfigError: a bad ``ignore_index`` or ``attack``.
     """
 
     name: str = ""
@@ -181,7 +166,7 @@ class Defense:
         attack: Attack | Mapping[str, Any] | str | None = None,
         ignore_index: int = 255,
     ) -> None:
-        self.ignore_index = _check_ignore_index(ignore_index)
+        self.ignore_index = check_int("ignore_index", ignore_index)
         self.attack: Attack | None = build_attack(attack) if self.uses_attack else None
 
     # ------------------------------------------------------------------ the contract
@@ -206,13 +191,40 @@ class Defense:
         Returns:
             ``(loss, logs)``: a scalar tensor to back-propagate and a dict of floats with each
             loss term by name, ``"total"`` included.
+
+        Raises:
+            ConfigError: a malformed batch, or a model the defense cannot work with.
+        """
+        check_batch(images, labels)
+        self.check_model(model)
+        adv = images
+        if self.uses_attack:
+            adv = self.adversarial(model, images, labels, sample_ids=sample_ids)
+        with _modes.train_mode(model):
+            terms = self.objective(model, images, labels, adv)
+        return terms["total"], self.logs(terms)
+
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """The loss terms of one checked batch, computed in train mode (subclasses).
+
+        Args:
+            model: the model, in train mode.
+            images: the clean images.
+            labels: their labels.
+            adv: the adversarial images (detached); the clean images when the defense uses
+                no attack.
+
+        Returns:
+            Scalar tensors by name; ``"total"`` is the loss to back-propagate.
         """
         raise NotImplementedError
 
     def check_model(self, model: nn.Module) -> None:
-        """Check, before training starts, that the defense can work with ``model``.
+        """Check that the defense can work with ``model`` (before training, and per batch).
 
-        The default accepts any model; ``hidden-at`` checks its layer names here.
+        The default accepts any model; ``hidden-at`` resolves its layer names here.
 
         Raises:
             ConfigError: the model lacks something the defense needs.
@@ -223,7 +235,11 @@ class Defense:
         return {"ignore_index": self.ignore_index}
 
     def describe(self) -> dict[str, Any]:
-        """Name, parameters and the training attack's ``describe()`` (used in cache hashes)."""
+        """What determines the training: name, every parameter as resolved (defaults
+        included) and the training attack's own ``describe()`` (``None`` without one).
+
+        The bench keys its cache on this, so a changed default gives a new training.
+        """
         attack = self.attack.describe() if self.attack is not None else None
         return {"name": self.name, **self.params(), "attack": attack}
 
@@ -243,7 +259,7 @@ class Defense:
         """
         if self.attack is None:
             raise ConfigError(f"Defense '{self.name}' has no training attack")
-        with module_mode(model, training=False):
+        with _modes.eval_mode(model):
             adv = self.attack(model, images, labels, sample_ids=sample_ids)
         return adv.detach()
 
@@ -252,14 +268,14 @@ class Defense:
         return segmentation_ce(logits, labels, ignore_index=self.ignore_index)
 
     @staticmethod
-    def train_mode(model: nn.Module) -> Any:
+    def train_mode(model: nn.Module) -> AbstractContextManager[None]:
         """Context manager: ``model`` in train mode for the block, modes restored after."""
-        return module_mode(model, training=True)
+        return _modes.train_mode(model)
 
     @staticmethod
-    def eval_mode(model: nn.Module) -> Any:
+    def eval_mode(model: nn.Module) -> AbstractContextManager[None]:
         """Context manager: ``model`` in eval mode for the block (e.g. for an own attack)."""
-        return module_mode(model, training=False)
+        return _modes.eval_mode(model)
 
     @staticmethod
     def logs(terms: Mapping[str, torch.Tensor]) -> dict[str, float]:

@@ -21,7 +21,7 @@ Example:
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -29,6 +29,7 @@ import torch.nn.functional as F
 
 from robustseg.errors import ConfigError
 from robustseg.registry import DISTANCES
+from robustseg.validation import check_positive_float
 
 __all__ = ["L1", "MSE", "Cosine", "Distance", "InfoNCE", "KLSoftmax", "check_feature_pair"]
 
@@ -60,19 +61,6 @@ def check_feature_pair(clean: Any, adv: Any, *, what: str = "distance") -> None:
             f"Expected `clean_feat` and `adv_feat` of {what} to have the same shape, but got "
             f"{list(clean.shape)} and {list(adv.shape)}"
         )
-
-
-def _positive_float(value: Any, name: str, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(
-            f"Expected argument `{name}` of {what} to be a positive float, but got {value!r}"
-        )
-    value = float(value)
-    if not math.isfinite(value) or value <= 0:
-        raise ConfigError(
-            f"Expected argument `{name}` of {what} to be a positive float, but got {value}"
-        )
-    return value
 
 
 class Distance:
@@ -121,6 +109,26 @@ class Distance:
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.params().items())
         return f"{type(self).__name__}({args})"
+
+    def checked(self, check: Callable[..., Any], name: str, value: Any, **options: Any) -> Any:
+        """``check(name, value, **options)`` (a :mod:`robustseg.validation` check), with the
+        distance named in its message: "Expected argument `eps` of distance 'cosine' ..."."""
+        try:
+            return check(name, value, **options)
+        except ConfigError as exc:
+            where = f"`{name}` of distance '{self.name}'"
+            raise ConfigError(exc.message.replace(f"`{name}`", where, 1), hint=exc.hint) from None
+
+
+class _Tempered(Distance):
+    """A distance with one parameter, a temperature ``T > 0`` (each subclass sets the default)."""
+
+    def __init__(self, temperature: float) -> None:
+        self.temperature = self.checked(check_positive_float, "temperature", temperature)
+
+    def params(self) -> dict[str, Any]:
+        """``temperature``."""
+        return {"temperature": self.temperature}
 
 
 @DISTANCES.register("mse", description="Mean squared error between features.")
@@ -178,7 +186,7 @@ class Cosine(Distance):
                 f"but got {over!r}"
             )
         self.over = over
-        self.eps = _positive_float(eps, "eps", "distance 'cosine'")
+        self.eps = self.checked(check_positive_float, "eps", eps)
 
     def params(self) -> dict[str, Any]:
         """``over`` and ``eps``."""
@@ -203,7 +211,7 @@ class Cosine(Distance):
 @DISTANCES.register(
     "kl", description="KL divergence of softmax over the flattened feature map (authors' code)."
 )
-class KLSoftmax(Distance):
+class KLSoftmax(_Tempered):
     """KL divergence between softmax distributions over each sample's flattened features.
 
     As in the authors' code of the hidden-loss paper (An et al. 2024): each sample's feature
@@ -223,11 +231,7 @@ class KLSoftmax(Distance):
     symmetric = False
 
     def __init__(self, temperature: float = 1.0) -> None:
-        self.temperature = _positive_float(temperature, "temperature", "distance 'kl'")
-
-    def params(self) -> dict[str, Any]:
-        """``temperature``."""
-        return {"temperature": self.temperature}
+        super().__init__(temperature)
 
     def compute(self, clean_feat: torch.Tensor, adv_feat: torch.Tensor) -> torch.Tensor:
         """``mean_i KL(softmax(a_i / T) || softmax(b_i / T))``."""
@@ -239,7 +243,7 @@ class KLSoftmax(Distance):
 @DISTANCES.register(
     "infonce", description="Symmetric InfoNCE on pooled features (clean/adv pairs as positives)."
 )
-class InfoNCE(Distance):
+class InfoNCE(_Tempered):
     """A mutual-information style contrastive loss (InfoNCE, van den Oord et al. 2018).
 
     Features are global-average-pooled over their spatial dimensions and L2-normalised:
@@ -265,11 +269,7 @@ class InfoNCE(Distance):
     zero_on_identical = False
 
     def __init__(self, temperature: float = 0.1) -> None:
-        self.temperature = _positive_float(temperature, "temperature", "distance 'infonce'")
-
-    def params(self) -> dict[str, Any]:
-        """``temperature``."""
-        return {"temperature": self.temperature}
+        super().__init__(temperature)
 
     def compute(self, clean_feat: torch.Tensor, adv_feat: torch.Tensor) -> torch.Tensor:
         """Symmetric InfoNCE of the pooled, normalised features."""

@@ -10,9 +10,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense, check_batch, check_weight
+from robustseg.defenses.base import Defense
 from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES, DISTANCES
+from robustseg.validation import check_float, parse_bool
 
 if TYPE_CHECKING:
     from robustseg.attacks.base import Attack
@@ -40,7 +41,7 @@ def normalize_layers(layers: str | Sequence[str] | Mapping[str, float]) -> dict[
     elif isinstance(layers, Mapping):
         selection = {}
         for key, weight in layers.items():
-            selection[key] = check_weight(weight, f"layers[{key!r}]", low=0.0)
+            selection[key] = check_float(f"layers[{key!r}]", weight, low=0.0)
     elif isinstance(layers, Sequence):
         selection = {item: 1.0 for item in layers}
     else:
@@ -73,14 +74,9 @@ class HiddenAdversarialTraining(Defense):
     ``lambda <= 1`` helps and ``lambda = 10`` over-smooths.
 
     Defaults: every encoder stage, ``mse``, ``lambda = 1``, the mixed base and the clean
-    features detached (a fixed target), the setting chosen by robustseg's hidden-loss study
-    (docs/study-hidden.md, ``benchmarks/study_hidden.py``): SegFormer-B0 from scratch, one
-    factor at a time around the previous default, strong evaluation (PGD 20 steps x 2
-    restarts, SegPGD, CosPGD and the per-image worst case at eps 0.005, 0.01, 0.02), 3
-    seeds. Detaching the clean features was the only change in the top three on both data
-    sets: robust mIoU 0.810 +- 0.016 against AT's 0.775 +- 0.024 on synthetic-indoor (3/3
-    seeds), 0.739 +- 0.005 against 0.738 +- 0.002 on CamVid (no difference; mixed-at
-    0.723 +- 0.016), and a far smaller spread over seeds than without detaching.
+    features detached (a fixed target): the setting chosen by robustseg's hidden-loss study,
+    whose protocol and current numbers are in docs/study-hidden.md (reproduced by
+    ``benchmarks/study_hidden.py``).
 
     Cost: the features are captured by forward hooks in the same two forward passes (clean
     and adversarial) that give the CE terms, through ``model.forward_features``: no extra
@@ -102,7 +98,8 @@ class HiddenAdversarialTraining(Defense):
         base: ``"mixed"`` or ``"adv"``.
         clean_weight: ``w`` of the mixed objective, in [0, 1] (default 0.5).
         detach_clean: stop gradients through the clean features (they become a fixed
-            target; default ``True``, see above).
+            target; default ``True``, see above). Text is parsed strictly (``"no"`` is
+            false, ``"nope"`` an error).
         distance_kwargs: parameters of the distance, e.g. ``{"temperature": 0.5}``.
         attack: the training attack (see :class:`~robustseg.defenses.base.Defense`).
         ignore_index: label of unlabeled pixels.
@@ -135,19 +132,15 @@ class HiddenAdversarialTraining(Defense):
         ignore_index: int = 255,
     ) -> None:
         self.layers = normalize_layers(layers)
-        self.lam = check_weight(lam, "lam", low=0.0)
+        self.lam = check_float("lam", lam, low=0.0)
         if base not in _BASES:
             raise ConfigError(
                 f"Expected argument `base` to be one of {', '.join(repr(b) for b in _BASES)}, "
                 f"but got {base!r}"
             )
         self.base = base
-        self.clean_weight = check_weight(clean_weight, "clean_weight", low=0.0, high=1.0)
-        if not isinstance(detach_clean, bool):
-            raise ConfigError(
-                f"Expected argument `detach_clean` to be a bool, but got {detach_clean!r}"
-            )
-        self.detach_clean = detach_clean
+        self.clean_weight = check_float("clean_weight", clean_weight, low=0.0, high=1.0)
+        self.detach_clean = parse_bool("detach_clean", detach_clean)
         kwargs = dict(distance_kwargs or {})
         if isinstance(distance, str):
             self.distance = DISTANCES.create(distance, **kwargs)
@@ -213,46 +206,32 @@ class HiddenAdversarialTraining(Defense):
         """Resolve the layers against ``model`` (raises ConfigError for unknown layers)."""
         self.resolve(model)
 
-    def loss(
-        self,
-        model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """The objective; logs ``ce_clean``, ``ce_adv``, ``hidden``, ``hidden/<layer>``, ``total``.
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """The terms ``ce_clean``, ``ce_adv``, ``hidden``, ``hidden/<layer>`` and ``total``.
 
         ``hidden`` is the weighted sum over layers before multiplying by ``lambda``.
         """
-        check_batch(images, labels)
         weights = self.resolve(model)
         names = list(weights)
-        adv = self.adversarial(model, images, labels, sample_ids=sample_ids)
-        no_clean_graph = self.base == "adv" and self.detach_clean
         forward_features: Any = model.forward_features
-        with self.train_mode(model):
-            with torch.no_grad() if no_clean_graph else contextlib.nullcontext():
-                logits_clean, feats_clean = forward_features(images, names)
-            logits_adv, feats_adv = forward_features(adv, names)
+        no_clean_graph = self.base == "adv" and self.detach_clean
+        with torch.no_grad() if no_clean_graph else contextlib.nullcontext():
+            logits_clean, feats_clean = forward_features(images, names)
+        logits_adv, feats_adv = forward_features(adv, names)
         ce_clean = self.ce(logits_clean, labels)
         ce_adv = self.ce(logits_adv, labels)
         terms: dict[str, torch.Tensor] = {}
         hidden = ce_adv.new_zeros(())
         for name in names:
-            clean = feats_clean[name]
-            if self.detach_clean:
-                clean = clean.detach()
+            clean = feats_clean[name].detach() if self.detach_clean else feats_clean[name]
             value = torch.as_tensor(self.distance(clean, feats_adv[name]))
             terms[f"hidden/{name}"] = value
             hidden = hidden + weights[name] * value
         if self.base == "mixed":
-            w = self.clean_weight
-            base_loss = w * ce_clean + (1.0 - w) * ce_adv
+            base_loss = self.clean_weight * ce_clean + (1.0 - self.clean_weight) * ce_adv
         else:
             base_loss = ce_adv
         total = base_loss + self.lam * hidden
-        logs = self.logs(
-            {"ce_clean": ce_clean, "ce_adv": ce_adv, "hidden": hidden, **terms, "total": total}
-        )
-        return total, logs
+        return {"ce_clean": ce_clean, "ce_adv": ce_adv, "hidden": hidden, **terms, "total": total}

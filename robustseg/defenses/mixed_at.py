@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense, check_batch, check_weight
+from robustseg.defenses.base import Defense
 from robustseg.registry import DEFENSES
+from robustseg.validation import check_float
 
 if TYPE_CHECKING:
     from robustseg.attacks.base import Attack
@@ -49,27 +50,18 @@ class MixedAdversarialTraining(Defense):
         attack: Attack | Mapping[str, Any] | str | None = None,
         ignore_index: int = 255,
     ) -> None:
-        self.clean_weight = check_weight(clean_weight, "clean_weight", low=0.0, high=1.0)
+        self.clean_weight = check_float("clean_weight", clean_weight, low=0.0, high=1.0)
         super().__init__(attack=attack, ignore_index=ignore_index)
 
     def params(self) -> dict[str, Any]:
         """``clean_weight`` and ``ignore_index``."""
         return {"clean_weight": self.clean_weight, **super().params()}
 
-    def loss(
-        self,
-        model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         """``w CE(clean) + (1-w) CE(adv)``; logs ``ce_clean``, ``ce_adv``, ``total``."""
-        check_batch(images, labels)
-        adv = self.adversarial(model, images, labels, sample_ids=sample_ids)
-        with self.train_mode(model):
-            ce_clean = self.ce(model(images), labels)
-            ce_adv = self.ce(model(adv), labels)
-        w = self.clean_weight
-        total = w * ce_clean + (1.0 - w) * ce_adv
-        return total, self.logs({"ce_clean": ce_clean, "ce_adv": ce_adv, "total": total})
+        ce_clean = self.ce(model(images), labels)
+        ce_adv = self.ce(model(adv), labels)
+        total = self.clean_weight * ce_clean + (1.0 - self.clean_weight) * ce_adv
+        return {"ce_clean": ce_clean, "ce_adv": ce_adv, "total": total}

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense, check_batch
+from robustseg.defenses.base import Defense
 from robustseg.registry import DEFENSES
 
 __all__ = ["NoDefense"]
@@ -34,16 +32,9 @@ class NoDefense(Defense):
     name = "none"
     uses_attack = False
 
-    def loss(
-        self,
-        model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         """``CE(f(x), y)``; logs ``ce_clean`` and ``total`` (see :meth:`Defense.loss`)."""
-        check_batch(images, labels)
-        with self.train_mode(model):
-            ce_clean = self.ce(model(images), labels)
-        return ce_clean, self.logs({"ce_clean": ce_clean, "total": ce_clean})
+        ce_clean = self.ce(model(images), labels)
+        return {"ce_clean": ce_clean, "total": ce_clean}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 from collections.abc import Iterator
 
@@ -10,6 +11,7 @@ import torch
 from torch import nn
 
 from robustseg import DATASETS, DEFENSES
+from robustseg.defenses import Defense, MixedAdversarialTraining
 from robustseg.engine import build_model
 from robustseg.errors import ConfigError, UnknownNameError
 
@@ -312,8 +314,14 @@ def test_bad_arguments() -> None:
         DEFENSES.create("hidden-at", layers={"encoder.stage4": -1.0})
     with pytest.raises(ConfigError, match="at least one layer"):
         DEFENSES.create("hidden-at", layers=[])
-    with pytest.raises(ConfigError, match="detach_clean"):
-        DEFENSES.create("hidden-at", detach_clean="yes")
+    with pytest.raises(ConfigError, match="`detach_clean` to be a bool"):
+        DEFENSES.create("hidden-at", detach_clean="nope")
+    with pytest.raises(ConfigError, match="`detach_clean` to be a bool"):
+        DEFENSES.create("hidden-at", detach_clean=2)
+    with pytest.raises(ConfigError, match="`ignore_index` to be an int"):
+        DEFENSES.create("none", ignore_index=255.0)
+    with pytest.raises(ConfigError, match=r"`lam` to be a finite float >= 0, but got '1'"):
+        DEFENSES.create("hidden-at", lam="1")
     with pytest.raises(ConfigError, match="Unknown argument `lamda`"):
         DEFENSES.create("hidden-at", lamda=1.0)
 
@@ -335,3 +343,106 @@ def test_batch_checks(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
     images, labels = batch
     with pytest.raises(ConfigError, match="labels"):
         DEFENSES.create("none").loss(tiny_model(), images, labels[:2])
+
+
+@pytest.mark.parametrize(("text", "value"), [("no", False), ("false", False), ("yes", True)])
+def test_string_booleans_are_parsed_strictly(text: str, value: bool) -> None:
+    """``--defense-arg detach_clean=no`` arrives as text: it must mean False, not True."""
+    defense = DEFENSES.create("hidden-at", detach_clean=text)
+    assert defense.detach_clean is value and defense.describe()["detach_clean"] is value
+
+
+# --------------------------------------------------------------------------- describe()
+def _keys(value: object) -> set[str]:
+    if isinstance(value, dict):
+        return set(value) | {k for v in value.values() for k in _keys(v)}
+    return set()
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_describe_names_every_argument_resolved(name: str) -> None:
+    """The bench keys its cache on describe(): every argument, defaults included, and the
+    training attack's own describe() must be in it."""
+    defense = DEFENSES.create(name)
+    described = defense.describe()
+    arguments = inspect.signature(type(defense).__init__).parameters
+    missing = [
+        a
+        for a in arguments
+        if a != "self" and not a.endswith("_kwargs") and a not in _keys(described)
+    ]
+    assert not missing, f"describe() of '{name}' lacks {missing}"
+    if defense.attack is not None:
+        assert described["attack"] == defense.attack.describe()
+    json.dumps(described, allow_nan=False)
+
+
+def test_describe_is_resolved_not_as_typed() -> None:
+    from robustseg import ATTACKS
+
+    # Spelling a default out, or leaving it to the default, is the same training ...
+    implicit = DEFENSES.create("hidden-at").describe()
+    explicit = DEFENSES.create(
+        "hidden-at", lam=1.0, base="mixed", detach_clean="true", distance="mse", attack=None
+    ).describe()
+    assert implicit == explicit
+    # ... and the training attack is described with its own defaults (alpha, seed, ...).
+    attack = implicit["attack"]
+    assert (
+        attack == ATTACKS.create("pgd", eps=0.01, norm="linf", steps=3, alpha=0.025 / 3).describe()
+    )
+    assert {"alpha", "seed", "restarts", "random_start"} <= set(attack)
+    assert implicit["distance"] == {"name": "mse"}
+
+    # A changed default changes the description (so the bench trains again).
+    class Softer(MixedAdversarialTraining):
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**{"clean_weight": 0.7, **kwargs})  # type: ignore[arg-type]
+
+    softer = Softer()
+    softer.name = "mixed-at"
+    assert softer.describe() != DEFENSES.create("mixed-at").describe()
+    assert softer.describe()["clean_weight"] == 0.7
+    fgsm = DEFENSES.create("at", attack={"name": "fgsm", "eps": 0.02}).describe()["attack"]
+    assert fgsm == ATTACKS.create("fgsm", eps=0.02).describe()
+
+
+# --------------------------------------------------------------------------- the template
+class ScaledCE(Defense):
+    """A plugin-style defense that implements only ``objective``."""
+
+    name = "scaled-ce"
+    uses_attack = False
+
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        self.seen = (model.training, adv is images)
+        ce = self.ce(model(images), labels)
+        return {"ce_clean": ce, "total": 2 * ce}
+
+
+def test_objective_is_all_a_defense_needs(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
+    images, labels = batch
+    model = tiny_model().eval()
+    defense = ScaledCE()
+    loss, logs = defense.loss(model, images, labels)
+    assert defense.seen == (True, True)  # train mode inside; the clean images as `adv`
+    assert not model.training  # mode restored
+    assert logs["total"] == pytest.approx(2 * logs["ce_clean"], rel=1e-6)
+    assert float(loss.detach()) == pytest.approx(logs["total"], rel=1e-6)
+    with pytest.raises(ConfigError, match="labels"):
+        defense.loss(model, images, labels[:1])
+
+
+def test_mode_helpers_restore_every_submodule() -> None:
+    model = tiny_model()
+    frozen = model.net.decode_head.batch_norm
+    frozen.eval()
+    with Defense.eval_mode(model):
+        assert not any(m.training for m in model.modules())
+    assert model.training and not frozen.training
+    model.eval()
+    with Defense.train_mode(model):
+        assert model.training and frozen.training
+    assert not any(m.training for m in model.modules())

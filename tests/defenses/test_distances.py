@@ -133,3 +133,23 @@ def test_bad_temperature(name: str, bad: object) -> None:
 def test_unknown_distance_suggests() -> None:
     with pytest.raises(UnknownNameError, match="Did you mean 'mse'"):
         DISTANCES.create("mes")
+
+
+@pytest.mark.parametrize(
+    ("name", "arguments", "message"),
+    [
+        ("kl", {"temperature": 0.0}, "`temperature` of distance 'kl' to be a finite float > 0"),
+        ("infonce", {"temperature": True}, "`temperature` of distance 'infonce' to be a float"),
+        ("cosine", {"eps": -1.0}, "`eps` of distance 'cosine' to be a finite float > 0"),
+    ],
+)
+def test_bad_parameters_name_the_distance(
+    name: str, arguments: dict[str, object], message: str
+) -> None:
+    with pytest.raises(ConfigError, match=message):
+        DISTANCES.create(name, **arguments)
+
+
+def test_temperature_defaults_are_described() -> None:
+    assert DISTANCES.create("kl").describe() == {"name": "kl", "temperature": 1.0}
+    assert DISTANCES.create("infonce").describe() == {"name": "infonce", "temperature": 0.1}
