@@ -285,6 +285,59 @@ def test_non_utf8_names(layout: Layout) -> None:
     message.encode("utf-8")  # printable: no lone surrogates
 
 
+def test_every_bad_file_is_reported_in_one_error(layout: Layout) -> None:
+    write(layout.images / "broken.png", BAD_IMAGES["corrupt.png"])
+    write(layout.masks / "broken.png", _png(_mask(layout)))
+    write(layout.images / "big.png", _png(np.zeros((20, 30, 3), np.uint8)))
+    write(layout.masks / "big.png", _png(_mask(layout, 20, 31)))
+    odd = _mask(layout)
+    odd[0, 0] = layout.bad_value
+    write(layout.images / "odd.png", _png(NOISE[:H, :W]))
+    write(layout.masks / "odd.png", _png(odd))
+    data = layout.make()
+    data[_index(data, "ok1")]  # good items still load
+    with pytest.raises(DataError) as err:
+        data[_index(data, "odd")]
+    first, *rest = str(err.value).splitlines()
+    assert "odd.png" in first and str(layout.bad_value) in first  # the item asked for first
+    assert "2 more of the 5 pairs" in rest[0]
+    assert any("Cannot read image file" in line and "broken.png" in line for line in rest)
+    assert any("big.png' is 31x20" in line for line in rest)
+    with pytest.raises(DataError) as checked:
+        data.check_files()
+    listed = str(checked.value)
+    assert listed.startswith("3 of the 5 pairs")
+    assert all(name in listed for name in ("broken.png", "big.png", "odd.png"))
+
+
+def test_many_bad_files_are_listed_up_to_a_limit(layout: Layout) -> None:
+    for i in range(24):
+        write(layout.images / f"bad{i:02d}.png", b"")
+        write(layout.masks / f"bad{i:02d}.png", _png(_mask(layout)))
+    data = layout.make()
+    with pytest.raises(DataError) as err:
+        data[_index(data, "bad00")]
+    lines = str(err.value).splitlines()
+    assert "23 more of the 26 pairs" in lines[1]
+    assert len([line for line in lines if line.startswith("  - ")]) == 20
+    assert lines[-1] == "  ... and 3 more"
+    with pytest.raises(DataError, match=r"(?m)^  \.\.\. and 19 more$"):
+        data.check_files(limit=5)
+    with pytest.raises(ConfigError, match="limit"):
+        data.check_files(limit=0)
+    layout.make(strict=False)  # pairing is fine: only contents are bad
+
+
+def test_every_file_sharing_a_stem_is_reported(layout: Layout) -> None:
+    for stem in ("twin", "other"):
+        write(layout.images / f"{stem}.png", _png(NOISE))
+        write(layout.images / f"{stem}.jpg", _jpeg(NOISE))
+    with pytest.raises(DataError) as err:
+        layout.make()
+    message = str(err.value)
+    assert "'twin'" in message and "'other'" in message and "share the stem" in message
+
+
 @pytest.mark.parametrize("name", sorted(LAYOUTS))
 def test_missing_root_names_it(name: str, tmp_path: Path) -> None:
     with pytest.raises(DataError, match="nowhere"):
@@ -373,6 +426,99 @@ def test_cli_errors_are_one_clear_line(case: str, tmp_path: Path) -> None:
     assert proc.returncode in (1, 2), proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     assert culprit in proc.stderr, proc.stderr
+
+
+# --------------------------------------------------------------------------- strict booleans
+def _grey_label_layout(root: Path) -> Path:
+    """freespace-folder data whose labels hold a JPEG-like grey fringe (value 128)."""
+    label = _mask(_freespace(root))
+    label[0, :4] = 128
+    for split_dir in ("positive", "challenging"):
+        for i in range(2):
+            base = root / "lab" / split_dir
+            write(base / "images" / f"x{i}.png", _png(np.full((H, W, 3), 90, np.uint8)))
+            write(base / "labels" / f"x{i}.png", _png(label))
+    return root
+
+
+def _robustseg(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "robustseg", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "ROBUSTSEG_NO_PLUGINS": "1"},
+    )
+
+
+def _one_clear_error(proc: subprocess.CompletedProcess[str], *culprits: str) -> None:
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("Error: ")]
+    assert len(errors) == 1, proc.stderr
+    for culprit in culprits:  # in the error (which may list several files) or its hint
+        assert culprit in proc.stderr.split("Hint: ")[0], proc.stderr
+
+
+TRAIN = ["train", "--dataset", "freespace-folder", "--model-arg", "variant=tiny"]
+TRAIN_RUN = ["--image-size", "16", "--epochs", "1", "--batch-size", "2", "--no-progress"]
+
+
+@pytest.mark.parametrize(
+    ("value", "culprits"), [("no", ("labels/x", "128")), ("nope", ("threshold", "'nope'"))]
+)
+def test_cli_dataset_arg_booleans_are_strict(
+    tmp_path: Path, value: str, culprits: tuple[str, ...]
+) -> None:
+    # "no" used to act as True: the grey labels were binarised and the run went ahead.
+    root = _grey_label_layout(tmp_path / "data")
+    proc = _robustseg(
+        *TRAIN,
+        "--data-root",
+        root,
+        "--dataset-arg",
+        f"threshold={value}",
+        "--out",
+        tmp_path / "t",
+        *TRAIN_RUN,
+    )
+    _one_clear_error(proc, *culprits)
+
+
+@pytest.mark.parametrize(
+    ("line", "culprits"),
+    [
+        ('threshold = "false"', ("labels/x", "128")),
+        ('threshold = "nope"', ("threshold", "'nope'")),
+        ('strict = "nope"', ("strict", "'nope'")),
+    ],
+)
+def test_toml_dataset_booleans_are_strict(
+    tmp_path: Path, line: str, culprits: tuple[str, ...]
+) -> None:
+    root = _grey_label_layout(tmp_path / "data")
+    config = tmp_path / "bench.toml"
+    config.write_text(
+        f'out = "{tmp_path / "out"}"\ndataset = "freespace-folder"\nimage_size = 16\n'
+        "epochs = 1\neps = [0, 0.01]\n"
+        'models = [{ name = "segformer", args = { variant = "tiny" } }]\n'
+        f'defenses = ["none"]\nattacks = ["fgsm"]\n\n[dataset_args]\nroot = "{root}"\n{line}\n'
+    )
+    _one_clear_error(_robustseg("bench", config), *culprits)
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"), [("false", False), ("no", False), ("1", True), ("on", True)]
+)
+def test_dataset_booleans_parsed_at_creation(tmp_path: Path, value: str, expected: bool) -> None:
+    root = _grey_label_layout(tmp_path / "data")
+    data = DATASETS.create("freespace-folder", root=root, threshold=value, strict=value)
+    assert data.threshold is expected and data.strict is expected
+    if expected:
+        assert int(data[0][1].max()) == 1  # binarised, as asked
+    else:
+        with pytest.raises(DataError, match=r"x0\.png.*128"):
+            data[0]
 
 
 # --------------------------------------------------------------------------- models
