@@ -9,6 +9,9 @@ from typing import Any
 
 __all__ = ["EarlyStopping"]
 
+# The entries of the state that checkpoints record (and a resumed run restores).
+_STATE = ("best_epoch", "best_metric", "bad_epochs", "stopped_early")
+
 
 @dataclass
 class EarlyStopping:
@@ -25,7 +28,7 @@ class EarlyStopping:
         best_epoch: the best epoch (1-based) so far, ``None`` before the first.
         best_metric: its metric (``None`` without a validation set).
         bad_epochs: epochs since the best one.
-        stopped: whether the run should stop.
+        stopped_early: whether the run should stop.
     """
 
     patience: int | None
@@ -33,7 +36,7 @@ class EarlyStopping:
     best_epoch: int | None = None
     best_metric: float | None = None
     bad_epochs: int = 0
-    stopped: bool = False
+    stopped_early: bool = False
 
     def update(self, epoch: int, metric: float | None) -> bool:
         """Take the metric of a completed epoch; whether that epoch is the new best.
@@ -60,21 +63,18 @@ class EarlyStopping:
         else:
             self.bad_epochs += 1
         if metric is not None and self.patience is not None and self.bad_epochs >= self.patience:
-            self.stopped = True
+            self.stopped_early = True
         return improved
 
     def state(self) -> dict[str, Any]:
-        """The state as checkpoints record it (``best_epoch``, ..., ``stopped_early``)."""
-        return {
-            "best_epoch": self.best_epoch,
-            "best_metric": self.best_metric,
-            "bad_epochs": self.bad_epochs,
-            "stopped_early": self.stopped,
-        }
+        """The state as checkpoints record it: ``best_epoch``, ..., ``stopped_early``."""
+        return {key: getattr(self, key) for key in _STATE}
 
     def restore(self, state: Mapping[str, Any]) -> None:
-        """Continue from a checkpoint's :meth:`state` (missing entries: the initial state)."""
-        self.best_epoch = state.get("best_epoch")
-        self.best_metric = state.get("best_metric")
-        self.bad_epochs = int(state.get("bad_epochs", 0))
-        self.stopped = bool(state.get("stopped_early", False))
+        """Continue from a checkpoint's :meth:`state`.
+
+        Raises:
+            KeyError: an entry of the state is missing.
+        """
+        for key in _STATE:
+            setattr(self, key, state[key])

@@ -24,18 +24,7 @@ from robustseg.engine._optimization import Optimization
 from robustseg.engine.checkpoint import load_state, read_metadata, save_model
 from robustseg.errors import CheckpointError
 
-__all__ = [
-    "BEST",
-    "LAST",
-    "METRICS",
-    "PREVIOUS_STATE",
-    "STATE",
-    "read_state",
-    "resume",
-    "write_epoch",
-    "write_metrics",
-]
-
+# The file names (re-exported by robustseg.engine.training, which documents them).
 LAST = "last.safetensors"
 STATE = "last.state.safetensors"
 PREVIOUS_STATE = "previous.state.safetensors"

@@ -116,8 +116,18 @@ class _Totals:
 class Trainer:
     """One training run of ``model`` with ``defense``'s objective (see :func:`train`).
 
-    Build it, then call :meth:`run` once. The arguments are those of
-    :func:`~robustseg.engine.train`, which is ``Trainer(...).run()``.
+    Build it, then call :meth:`run` once. :func:`~robustseg.engine.train` is
+    ``Trainer(model, defense, config or TrainConfig(), train_set, val_set, ...).run()``.
+
+    Args:
+        model: the model to train (a SegModel).
+        defense: the defense whose ``loss`` is the objective.
+        config: the :class:`TrainConfig`.
+        train_set: the training split.
+        val_set: the validation split (early stopping, ``best.safetensors``) or ``None``.
+        out_dir: the run folder (resumed when it holds this run), or ``None``.
+        progress: show a progress bar; ``None`` follows ``config.progress``.
+        metadata: extra entries for the checkpoints' metadata (not hashed).
 
     Raises:
         ConfigError: a config that is not a TrainConfig, a model and dataset that do not
@@ -129,20 +139,20 @@ class Trainer:
         self,
         model: nn.Module,
         defense: Any,
+        config: TrainConfig,
         train_set: Dataset[Any],
-        *,
         val_set: Dataset[Any] | None = None,
-        config: TrainConfig | None = None,
+        *,
         out_dir: str | Path | None = None,
         progress: bool | None = None,
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
         self.start_time = time.perf_counter()
-        self.config = config if config is not None else TrainConfig()
-        if not isinstance(self.config, TrainConfig):
+        if not isinstance(config, TrainConfig):
             raise ConfigError(
                 f"Expected `config` to be a TrainConfig, but got {type(config).__name__}"
             )
+        self.config = config
         _check_compatible(model, train_set, val_set)
         defense.check_model(model)
         self.defense, self.train_set, self.val_set = defense, train_set, val_set
@@ -188,7 +198,7 @@ class Trainer:
             write_metrics(self.folder, self.history)
         # After the resume: DDP's initial broadcast gives every rank rank 0's loaded weights.
         self.objective = self._objective()
-        while not self.stopping.stopped and self.completed < self.config.epochs:
+        while not self.stopping.stopped_early and self.completed < self.config.epochs:
             self._run_epoch(self.completed)
         _dist.barrier()  # rank 0's files exist when train returns on any rank
         return TrainResult(
@@ -197,7 +207,7 @@ class Trainer:
             epochs_completed=self.completed,
             best_epoch=self.stopping.best_epoch,
             best_metric=self.stopping.best_metric,
-            stopped_early=self.stopping.stopped,
+            stopped_early=self.stopping.stopped_early,
             resumed_from=self.resumed_from,
             config_hash=self.run_hash,
             out_dir=self.folder,
@@ -279,7 +289,7 @@ class Trainer:
         logger.info("epoch %d done: %s", self.completed, dumps(record))
         if self.writes:
             self._write(best=improved)
-        if self.stopping.stopped:
+        if self.stopping.stopped_early:
             logger.info(
                 "early stopping after epoch %d: no val mIoU gain for %d epochs",
                 self.completed,

@@ -116,9 +116,9 @@ def train(
     trainer = Trainer(
         model,
         defense,
+        config if config is not None else TrainConfig(),
         train_set,
-        val_set=val_set,
-        config=config,
+        val_set,
         out_dir=out_dir,
         progress=progress,
         metadata=metadata,

@@ -21,7 +21,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from robustseg import ATTACKS, DEFENSES
-from robustseg.engine import TrainConfig, distributed, evaluate, train
+from robustseg.engine import TrainConfig, _runtime, distributed, evaluate, resolve_device, train
 from robustseg.engine._runtime import make_loader
 from robustseg.errors import ConfigError
 from robustseg.models import wrap_module
@@ -121,6 +121,19 @@ def test_single_process_helpers_without_group() -> None:
     distributed.barrier()
 
 
+def test_one_resolve_device() -> None:
+    assert distributed.resolve_device is resolve_device is _runtime.resolve_device
+    assert resolve_device("cpu") == resolve_device(torch.device("cpu")) == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    # Without a group a device is kept as it is (LOCAL_RANK only counts under torchrun).
+    assert resolve_device(torch.device("cuda")) == torch.device("cuda")
+    with pytest.raises(ConfigError, match=r"`device`.*'tpu:x'"):
+        resolve_device("tpu:x")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="CUDA is not available"):
+            resolve_device("cuda:0")
+
+
 def test_shard_batches_cover_the_batches_in_order() -> None:
     for n, batch, world in [(7, 2, 2), (7, 3, 2), (1, 4, 2), (10, 1, 3), (5, 2, 4)]:
         shards = [distributed.shard_batches(n, batch, rank=r, world=world) for r in range(world)]
@@ -180,6 +193,8 @@ def _sharded_eval(rank: int) -> dict[str, Any]:
         "attacked": attacked.per_image_confusion,
         "attacked_miou": attacked.miou,
         "n": attacked.n_images,
+        # In a group a CUDA device without index is this rank's GPU (no GPU needed to say so).
+        "devices": [resolve_device(torch.device("cuda")), resolve_device("cpu")],
     }
 
 
@@ -189,7 +204,8 @@ def test_sharded_evaluation_is_exact_clean_and_under_pgd() -> None:
     clean = evaluate(model, data, batch_size=2, keep_predictions=True)
     attacked = evaluate(model, data, attack=_attack(), batch_size=2)
     assert not torch.equal(clean.per_image_confusion, attacked.per_image_confusion)
-    for result in ranks:  # every rank holds the full, dataset-ordered result
+    for rank, result in enumerate(ranks):  # every rank holds the full, dataset-ordered result
+        assert result["devices"] == [torch.device("cuda", rank), torch.device("cpu")]
         assert result["n"] == 7
         assert torch.equal(result["clean"], clean.per_image_confusion)
         assert torch.equal(result["clean_total"], clean.confusion)
@@ -264,6 +280,7 @@ def test_ddp_training_equals_one_process_on_the_whole_batch(tmp_path: Path) -> N
         # The logged loss is the mean over the ranks: the single-process mean.
         for got, want in zip(ranks[0][name]["history"], single.history, strict=True):
             assert got["train"]["total"] == pytest.approx(want["train"]["total"], rel=1e-4)
+            assert got["lr"] == want["lr"]  # the resumed schedule continued exactly
         # Rank 0 alone wrote the run: one metrics line per epoch, checkpoints present.
         folder = tmp_path / name
         lines = (folder / "metrics.jsonl").read_text().splitlines()

@@ -446,7 +446,7 @@ def test_training_state_without_schedule_is_refused_as_corrupt(tmp_path: Path) -
 def test_early_stopping_rules(metrics: list[Any], best: list[bool], stopped: bool) -> None:
     stopping = EarlyStopping(patience=2, min_delta=0.1)
     assert [stopping.update(e + 1, m) for e, m in enumerate(metrics)] == best
-    assert stopping.stopped is stopped
+    assert stopping.stopped_early is stopped
     again = EarlyStopping(patience=2, min_delta=0.1)
     again.restore(json.loads(json.dumps(stopping.state())))
     assert again == stopping
