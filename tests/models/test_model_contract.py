@@ -18,7 +18,9 @@ from robustseg.errors import ConfigError
 from robustseg.models import SegModel
 
 NUM_CLASSES = 3
-NAMES = MODELS.list()
+#: The built-in models: a missing one fails every contract test (it is never skipped).
+BUILTIN = ("deeplabv3", "module", "pspnet", "segformer", "smp")
+NAMES = sorted({*BUILTIN, *MODELS.list()})
 SIZES = [(64, 64), (50, 70)]
 STAGE = re.compile(r"^encoder\.stage(\d+)$")
 
@@ -43,6 +45,13 @@ def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
 
 def stage_aliases(model: SegModel) -> list[str]:
     return [a for a in model.layer_aliases() if STAGE.match(a)]
+
+
+def test_builtin_models_are_registered() -> None:
+    missing = [name for name in BUILTIN if name not in MODELS.list()]
+    assert not missing, f"built-in models missing from MODELS: {missing}"
+    for name in BUILTIN:
+        assert MODELS.entry(name).source == "robustseg"
 
 
 def test_every_factory_has_tiny_kwargs() -> None:
