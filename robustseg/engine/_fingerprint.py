@@ -61,8 +61,13 @@ def fingerprint(
 
 
 def run_hash(value: Mapping[str, Any]) -> str:
-    """The hash of a :func:`fingerprint` (the library's one stable hash)."""
-    return stable_hash(dict(value))
+    """The hash of a :func:`fingerprint` as checkpoints record it (the library's one hash).
+
+    Hashed in the form the checkpoint's JSON holds (:func:`~robustseg.engine._io.jsonable`:
+    a value that is not JSON is written as its ``repr``), so the hash is that of what the
+    checkpoint records.
+    """
+    return stable_hash(jsonable(value))
 
 
 def mismatch(recorded: Mapping[str, Any], expected: Mapping[str, Any], *, limit: int = 5) -> str:
