@@ -84,24 +84,28 @@ def test_run_stopped_before_any_result(tmp_path: Path) -> None:
         rebuild_report(tmp_path)
 
 
+def _cli(*args: str) -> int:
+    """Run the CLI in this process; its exit status."""
+    from robustseg.cli.app import main
+
+    try:
+        main(list(args))
+    except SystemExit as exc:
+        return 0 if exc.code is None else int(exc.code)
+    return 0
+
+
 def test_report_and_show_commands_take_results_json(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from robustseg.cli.app import main
-
     _saved(tmp_path)
-    with pytest.raises(SystemExit) as exit_info:
-        main(["report", str(tmp_path / "results.json"), "--gallery", "0"])
-    assert exit_info.value.code == 0
+    assert _cli("report", str(tmp_path / "results.json"), "--gallery", "0") == 0
     out = capsys.readouterr().out
     assert f"Wrote {tmp_path / 'report.html'}" in out and "matrix.md" in out
     assert "The gallery was turned off." in (tmp_path / "report.html").read_text()
-    with pytest.raises(SystemExit):
-        main(["show", str(tmp_path / "results.json")])
+    assert _cli("show", str(tmp_path / "results.json")) == 0
     assert "segformer / pgd: mIoU" in capsys.readouterr().out
-    with pytest.raises(SystemExit) as exit_info:
-        main(["report", str(tmp_path / "matrix.md")])
-    assert exit_info.value.code == 1
+    assert _cli("report", str(tmp_path / "matrix.md")) == 1
     err = capsys.readouterr().err
     assert err.splitlines()[0].startswith("Error: Expected argument `directory`")
     assert "Traceback" not in err

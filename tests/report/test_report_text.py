@@ -133,3 +133,12 @@ def test_headline_without_baseline_or_attacked_cells() -> None:
     assert headline(clean_only, M) == "On segformer, no attacked cell is in this grid (no eps > 0)."
     unfinished = make_results({(M, "none", "pgd", 0.0): 0.8})
     assert headline(unfinished, M) == ("On segformer, no cell under pgd at eps 0.01 is finished.")
+
+
+def test_docstring_examples_of_the_report_run() -> None:
+    import doctest
+
+    import robustseg.report.best
+
+    result = doctest.testmod(robustseg.report.best, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
