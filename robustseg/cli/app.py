@@ -9,7 +9,7 @@ import importlib
 import logging
 import os
 import sys
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -17,6 +17,8 @@ from robustseg._version import __version__
 from robustseg.errors import RobustSegError
 
 DEBUG_ENV = "ROBUSTSEG_DEBUG"
+#: The exit status of a run stopped with Ctrl-C.
+INTERRUPTED = 130
 
 # Sub-command modules, in the order `robustseg --help` lists them.
 _COMMANDS = (
@@ -83,17 +85,42 @@ def debug_enabled() -> bool:
     return os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "false", "no")
 
 
+def _fail(message: str, hint: str) -> NoReturn:
+    """One ``Error:`` line and one ``Hint:`` line on stderr, exit status 1."""
+    typer.secho(f"Error: {message}", fg=typer.colors.RED, err=True)
+    typer.echo(f"Hint: {hint}", err=True)
+    sys.exit(1)
+
+
+def _usage_error(exc: typer.TyperException) -> NoReturn:
+    """A command line that does not parse (typer's own errors), as one ``Error:`` line."""
+    if type(exc).__name__ == "NoArgsIsHelpError":  # the help is already printed
+        sys.exit(2)
+    ctx = getattr(exc, "ctx", None)
+    path = ctx.command_path if ctx is not None else "robustseg"
+    format_message = getattr(exc, "format_message", None)
+    message = format_message() if callable(format_message) else str(exc)
+    _fail(message, f"see `{path} --help` for the options")
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Run the CLI; a :class:`RobustSegError` prints one line and a hint and exits 1."""
+    """Run the CLI: bad input prints one ``Error:`` line and a ``Hint:`` line and exits 1.
+
+    Bad input is a :class:`RobustSegError` (a bad value, file or name) or a command line
+    that does not parse (an unknown option, a missing value, a value of the wrong type).
+    """
     try:
-        app(args=argv, standalone_mode=True)
+        code = app(args=argv, standalone_mode=False)
+    except typer.TyperException as exc:
+        _usage_error(exc)
+    except typer.Abort:
+        typer.echo("Aborted.", err=True)
+        sys.exit(1)
     except RobustSegError as exc:
         if debug_enabled():
             raise
-        typer.secho(f"Error: {exc.message}", fg=typer.colors.RED, err=True)
-        hint = exc.hint or "run again with --debug for the full traceback"
-        typer.echo(f"Hint: {hint}", err=True)
-        sys.exit(1)
-    except KeyboardInterrupt:
+        _fail(exc.message, exc.hint or "run again with --debug for the full traceback")
+    if code == INTERRUPTED:  # typer turns KeyboardInterrupt into this exit status
         typer.echo("Interrupted; finished work is kept and a rerun resumes.", err=True)
-        sys.exit(130)
+    if isinstance(code, int) and code:
+        sys.exit(code)

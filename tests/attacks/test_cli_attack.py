@@ -108,3 +108,38 @@ def test_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "--num-images" in capsys.readouterr().err
     assert run([*FRESH, "--model-arg", "num_classes=5", "--out", out]) == 1
     assert "predicts 5 classes" in capsys.readouterr().err
+    assert run([*FRESH, "--attack-arg", "eps=0.5", "--out", out]) == 1  # the same in eval
+    err = capsys.readouterr().err
+    assert "Expected `eps` through `--eps`" in err and "Hint: use --eps for eps" in err
+    assert run([*FRESH, "--attack-arg", "steps=4", "--out", out]) == 1
+    assert "Expected `steps` through `--steps`" in capsys.readouterr().err
+    assert run([*FRESH, "--batch-size", "-1", "--out", out]) == 1
+    assert "`--batch-size` to be an int >= 1" in capsys.readouterr().err
+    assert run([*FRESH, "--image-size", "40,40", "--out", out]) == 1
+    assert "`--image-size` as SIDE or HxW" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_image_size_h_x_w_and_model_arg_with_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "hw"
+    args = [
+        "attack", "--model-arg", "variant=tiny", "--attack", "fgsm",
+        "--image-size", "32x40", "--dataset-arg", "num_items=1", "--no-progress",
+    ]  # fmt: skip
+    assert run([*args, "--out", str(out)]) == 0
+    with Image.open(out / "adversarial" / "00000.png") as adv:
+        assert adv.size == (40, 32)  # width, height
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["dataset"]["kwargs"]["image_size"] == [32, 40]
+    capsys.readouterr()
+
+    from robustseg.engine import build_model, save_model
+
+    net = build_model("segformer", variant="tiny", num_classes=2, seed=1)
+    checkpoint = save_model(net, tmp_path / "model.safetensors")
+    code = run(["attack", "--checkpoint", str(checkpoint), "--model-arg", "variant=b0",
+                "--out", str(tmp_path / "y")])  # fmt: skip
+    assert code == 1
+    assert "`--model-arg` only for a fresh --model" in capsys.readouterr().err

@@ -87,3 +87,20 @@ def test_broken_plugin_shown_while_everything_else_works(tmp_path: Path) -> None
     assert "broken plugin" in listing.stdout
     off = run_cli("plugins", extra_path=site, ROBUSTSEG_NO_PLUGINS="1")
     assert "autoload is off" in off.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "first"),
+    [
+        (["eval", "--checkpoint", "x", "--max-images", "abc"], "Invalid value for '--max-images'"),
+        (["eval", "--checkpoint", "x", "--bogus"], "No such option: --bogus"),
+        (["eval"], "Missing option '--checkpoint'"),
+    ],
+)
+def test_command_line_that_does_not_parse_is_one_error_line(args: list[str], first: str) -> None:
+    out = run_cli(*args)
+    assert out.returncode == 1, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 2, out.stderr
+    assert lines[0].startswith("Error: ") and first in lines[0]
+    assert lines[1].startswith("Hint: see `") and "eval --help" in lines[1]

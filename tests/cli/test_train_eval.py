@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from robustseg.cli.app import main
-from robustseg.engine import read_metadata
+from robustseg.engine import build_model, read_metadata, save_model
+from robustseg.engine.checkpoint_data import training_data_metadata
 
 TRAIN = [
     "train",
@@ -82,3 +83,60 @@ def test_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert not (out / "last.safetensors").exists()
     assert run(["eval", "--checkpoint", str(tmp_path / "none.safetensors")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.fixture
+def checkpoint(tmp_path: Path) -> Path:
+    """A fresh tiny model saved as `robustseg train` saves one (its data recorded)."""
+    net = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    meta = training_data_metadata("synthetic-indoor", {"image_size": 32, "num_items": 3})
+    return save_model(net, tmp_path / "model.safetensors", metadata=meta)
+
+
+EVAL_ERRORS = {
+    "eps-in-attack-arg": (["--attack-arg", "eps=0.5"], "Expected `eps` through `--eps`"),
+    "steps-in-attack-arg": (["--attack-arg", "steps=2"], "Expected `steps` through `--steps`"),
+    "seed-in-attack-arg": (["--attack-arg", "seed=2"], "Expected `seed` through `--seed`"),
+    "max-images-negative": (["--max-images", "-3"], "Expected `--max-images` to be an int >= 1"),
+    "max-images-zero": (["--max-images", "0"], "Expected `--max-images` to be an int >= 1"),
+    "batch-size-zero": (["--batch-size", "0"], "Expected `--batch-size` to be an int >= 1"),
+    "image-size-comma": (["--image-size", "32,32"], "`--image-size` as SIDE or HxW"),
+    "unknown-attack": (["--attack", "pdg"], "Did you mean 'pgd'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(EVAL_ERRORS))
+def test_eval_bad_input_is_one_error_line(
+    case: str, checkpoint: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    extra, message = EVAL_ERRORS[case]
+    args = ["eval", "--checkpoint", str(checkpoint), "--eps", "0,0.01", "--no-progress"]
+    assert run([*args, *extra]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("Error: ") and message in err, err
+    assert err.count("\n") == 2 and "\nHint: " in err
+
+
+def test_eval_image_size_target_and_max_images(
+    checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    results = tmp_path / "eval.json"
+    args = [
+        "eval", "--checkpoint", str(checkpoint),
+        "--image-size", "32x40",
+        "--eps", "0,0.02",
+        "--attack", "segpgd", "--steps", "1", "--target", "obstacle-to-free",
+        "--attack-arg", "norm=linf",
+        "--max-images", "2",
+        "--out", str(results),
+        "--no-progress",
+    ]  # fmt: skip
+    assert run(args) == 0
+    assert "(2 images)" in capsys.readouterr().out
+    document = json.loads(results.read_text())
+    assert document["dataset"]["kwargs"] == {"image_size": [32, 40], "num_items": 3}
+    assert document["dataset"]["subset"] == 2
+    attacked = document["results"][1]["attack"]
+    assert attacked["target"] == "obstacle-to-free" and attacked["free_class"] == 1
+    assert attacked["steps"] == 1 and attacked["eps"] == 0.02
+    assert all(row["n_images"] == 2 for row in document["results"])

@@ -123,3 +123,34 @@ def test_bad_arguments(data: Any, model: Any) -> None:
         evaluate(model, data, batch_size=0)
     with pytest.raises(ConfigError, match="device"):
         evaluate(model, data, device="gpu?")
+
+
+def test_limit_evaluates_the_first_items(data: Any, model: Any) -> None:
+    attack = ATTACKS.create("pgd", eps=0.05, steps=1, seed=0)
+    full = evaluate(model, data, attack=attack, batch_size=2)
+    first = evaluate(model, data, attack=attack, batch_size=2, limit=3)
+    assert first.n_images == 3
+    # The sample ids stay the dataset indices: the first three images are attacked alike.
+    assert torch.equal(first.per_image_confusion, full.per_image_confusion[:3])
+    assert evaluate(model, data, batch_size=2, limit=50).n_images == 5
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ConfigError, match="`limit` to be an int >= 1"):
+            evaluate(model, data, limit=bad)
+
+
+def test_keep_inputs_keeps_what_the_model_was_scored_on(data: Any, model: Any) -> None:
+    attack = ATTACKS.create("pgd", eps=0.05, steps=1, seed=0)
+    result = evaluate(
+        model, data, attack=attack, batch_size=2, keep_inputs=True, keep_predictions=True
+    )
+    images = torch.stack([data[i][0] for i in range(5)])
+    masks = torch.stack([data[i][1] for i in range(5)])
+    expected = attack(model, images, masks, sample_ids=list(range(5)))
+    assert result.inputs is not None and result.inputs.dtype == torch.float32
+    assert torch.allclose(result.inputs, expected, atol=1e-6)
+    assert result.predictions is not None
+    with torch.no_grad():
+        assert torch.equal(result.predictions.long(), model(result.inputs).argmax(1))
+    clean = evaluate(model, data, batch_size=2, keep_inputs=True)
+    assert clean.inputs is not None and torch.equal(clean.inputs, images)
+    assert evaluate(model, data, batch_size=2).inputs is None
