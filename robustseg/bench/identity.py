@@ -92,10 +92,9 @@ def _files_of(*objects: Any) -> list[Path]:
 def _sibling_imports(file: Path) -> tuple[Path, ...]:
     import sys
 
-    module = next(
-        (m for m in list(sys.modules.values()) if _module_file(m) == file),
-        None,
-    )
+    if not file.is_relative_to(_ROOT) or file.name == "__init__.py":
+        return ()  # only robustseg's own modules are followed
+    module = sys.modules.get(".".join(file.relative_to(_ROOT.parent).with_suffix("").parts))
     if module is None or not module.__name__.startswith("robustseg."):
         return ()
     package = module.__name__.rsplit(".", 1)[0] + "."

@@ -19,6 +19,9 @@
       "sanity": [{"level", "check", "message"}]
     }
 
+Files are standard JSON: an undefined score (NaN, e.g. the IoU of a class absent from both
+the labels and the predictions) is written as ``null`` and read back as NaN.
+
 ``kind`` is ``clean`` (eps 0: no attack; repeated under every attack so each attack's row is
 whole), ``attack``, or ``worst-case`` (attack ``"worst-case"``: per image, the prediction under
 whichever listed attack hurt that image most).
@@ -192,7 +195,7 @@ class BenchResults:
         return cls(
             config=data["config"],
             config_hash=data["config_hash"],
-            cells=[CellResult(**c) for c in data.get("cells", [])],
+            cells=[_cell_from_dict(c) for c in data.get("cells", [])],
             trainings=[TrainingRecord(**t) for t in data.get("trainings", [])],
             missing=list(data.get("missing", [])),
             versions=data.get("versions", {}),
@@ -223,6 +226,21 @@ class BenchResults:
             return cls.from_dict(data)
         except (KeyError, TypeError) as exc:
             raise ConfigError(f"{file} is not a valid bench result: {exc}") from None
+
+
+def _undefined_as_nan(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _cell_from_dict(data: dict[str, Any]) -> CellResult:
+    """A cell read back: JSON ``null`` (how NaN is written) is NaN again for the scores that
+    always exist; ``obstacle_as_free`` / ``free_as_obstacle`` stay ``None`` (undefined or
+    not applicable)."""
+    cell = dict(data)
+    for name in ("miou", "pixel_accuracy"):
+        cell[name] = _undefined_as_nan(cell.get(name))
+    cell["per_class_iou"] = {k: _undefined_as_nan(v) for k, v in cell["per_class_iou"].items()}
+    return CellResult(**cell)
 
 
 def _metric(cell: CellResult, metric: str) -> float | None:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -11,12 +13,17 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
+from robustseg.bench.gallery_data import GALLERY_SIZE, gallery_path, load_gallery, select_worst
 from robustseg.bench.results import WORST_CASE, BenchResults
 from robustseg.cli import main
 from robustseg.errors import ConfigError, UnknownNameError
+from robustseg.metrics import per_image_confusion
 
 
 def tiny_config(out: Path, **changes: object) -> BenchConfig:
@@ -123,6 +130,71 @@ def test_rerun_redoes_nothing_and_gives_the_same_results(
     again = run_bench(config, progress=False)
     assert snapshot(config.out) == before
     assert [c.miou for c in again.cells] == [c.miou for c in results.cells]
+
+
+def test_a_copied_directory_rerun_from_elsewhere_reuses_everything(
+    finished: tuple[BenchConfig, BenchResults], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config, results = finished
+    copy = tmp_path / "moved" / "r"
+    shutil.copytree(config.out, copy)
+    before = snapshot(copy)
+    for path in (copy / "cache").rglob("*.json"):  # no record names where it was written
+        assert str(config.out) not in path.read_text(), path
+    monkeypatch.chdir(copy.parent)
+    printed = io.StringIO()
+    again = run_bench(replace(config, out=Path("r")), progress=False, console=Console(file=printed))
+    assert snapshot(copy) == before
+    assert "all 2 trainings and 10 cells reused from the cache" in printed.getvalue()
+    assert [c.miou for c in again.cells] == [c.miou for c in results.cells]
+
+
+def test_the_gallery_is_cached_with_its_cell(finished: tuple[BenchConfig, BenchResults]) -> None:
+    config, results = finished
+    from robustseg.engine import load_model
+
+    for training in results.trainings:
+        clean = results.cell(training.model, training.defense, "pgd", 0.0)
+        cell = results.cell(training.model, training.defense, "pgd", 0.02)  # main eps
+        assert clean is not None and cell is not None
+        gallery = load_gallery(config.out, cell.cell_hash)
+        assert gallery is not None and gallery.attack == "pgd" and gallery.eps == 0.02
+        assert 0 < len(gallery) <= GALLERY_SIZE
+        # The worst-hit images, chosen from the cached per-image matrices.
+        cached = [
+            np.load(config.out / "cache" / "cells" / f"{c.cell_hash}.npy") for c in (clean, cell)
+        ]
+        assert gallery.indices.tolist() == [i for i, _, _ in select_worst(*cached, GALLERY_SIZE)]
+        # The stored adversarial images are the evaluated ones: the checkpoint predicts on
+        # them exactly the cached per-image confusion.
+        model, _ = load_model(config.out / training.checkpoint)
+        with torch.no_grad():
+            pred = model(torch.from_numpy(gallery.adv_images)).argmax(1)
+        again = per_image_confusion(pred, torch.from_numpy(gallery.labels), 2, 255).numpy()
+        np.testing.assert_array_equal(again, cached[1][gallery.indices])
+        np.testing.assert_array_equal(pred.numpy(), gallery.adv_pred)
+        assert np.abs(gallery.adv_images - gallery.images).max() <= 0.02 + 1e-6
+    # Only the first attack's main-eps cell carries a gallery.
+    others = [c for c in results.cells if c.attack != "pgd" or c.eps != 0.02]
+    assert not any(gallery_path(config.out, c.cell_hash).exists() for c in others)
+
+
+def test_a_cached_cell_without_its_gallery_gets_one_and_nothing_else_changes(
+    finished: tuple[BenchConfig, BenchResults],
+) -> None:
+    config, results = finished
+    cell = results.cell("segformer", "at", "pgd", 0.02)
+    assert cell is not None
+    path = gallery_path(config.out, cell.cell_hash)
+    stored = load_gallery(config.out, cell.cell_hash)
+    path.unlink()
+    before = snapshot(config.out)
+    run_bench(config, progress=False)
+    after = snapshot(config.out)
+    assert {k for k in after if after[k] != before.get(k)} == {str(path.relative_to(config.out))}
+    again = load_gallery(config.out, cell.cell_hash)
+    assert stored is not None and again is not None
+    np.testing.assert_array_equal(again.adv_images, stored.adv_images)
 
 
 def test_missing_cell_is_recomputed_identically(

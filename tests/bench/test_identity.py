@@ -1,0 +1,253 @@
+"""Cache identity: keys follow what runs (resolved defaults, source), never the output path."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+import robustseg
+from robustseg._atomic import atomic_write_json, json_ready
+from robustseg._provenance import path_digest, stable_hash
+from robustseg.bench import BenchConfig, ComponentSpec
+from robustseg.bench.grid import PreparedGrid, prepare
+from robustseg.bench.identity import config_hash
+from robustseg.registry import DEFENSES
+
+
+def keys_config(out: Path, **changes: object) -> BenchConfig:
+    base = BenchConfig(
+        out=out,
+        image_size=32,
+        max_train_items=4,
+        max_test_items=4,
+        epochs=1,
+        models=(ComponentSpec("segformer", {"variant": "tiny"}),),
+        defenses=(ComponentSpec("none"), ComponentSpec("at"), ComponentSpec("hidden-at")),
+        attacks=(ComponentSpec("pgd", {"steps": 2}), ComponentSpec("fgsm")),
+        eps=(0.0, 0.02),
+        dataset_args={"num_items": 4},
+    )
+    return replace(base, **changes)  # type: ignore[arg-type]
+
+
+def grid_keys(prep: PreparedGrid) -> dict[str, dict[str, str]]:
+    """Per defense label: its train hash and every cell hash (``train`` + ``attack@eps``)."""
+    out: dict[str, dict[str, str]] = {}
+    for model, defense in prep.blocks():
+        train_hash = prep.keys.train_hash(model, defense)
+        keys = {"train": train_hash}
+        for attack, eps in prep.cell_plan():
+            name = "clean" if attack is None else f"{attack.display}@{eps:g}"
+            keys[name] = prep.keys.cell_hash(train_hash, attack, eps)
+        out[defense.display] = keys
+    return out
+
+
+def changed(before: dict[str, dict[str, str]], after: dict[str, dict[str, str]]) -> set[str]:
+    return {f"{d}/{k}" for d, keys in before.items() for k, v in keys.items() if after[d][k] != v}
+
+
+def all_of(defense: str, prep: PreparedGrid) -> set[str]:
+    return {f"{defense}/{k}" for k in grid_keys(prep)[defense]}
+
+
+# ---------------------------------------------------------------------- resolved arguments
+def test_explicit_defaults_give_the_same_keys_as_omitted_ones(tmp_path: Path) -> None:
+    prep = prepare(keys_config(tmp_path / "a"))
+    explicit = keys_config(
+        tmp_path / "b",
+        models=(ComponentSpec("segformer", {"variant": "tiny", "pretrained": None}),),
+        defenses=(
+            ComponentSpec("none", {"ignore_index": 255}),
+            ComponentSpec("at", {"attack": {"name": "pgd", "eps": 0.01, "steps": 3}}),
+            ComponentSpec("hidden-at", {"lam": 1.0, "detach_clean": True}),
+        ),
+        train={"lr": prep.keys.train_settings["lr"]},
+    )
+    assert grid_keys(prepare(explicit)) == grid_keys(prep)
+
+
+def test_a_registered_variant_with_another_default_invalidates_only_its_entries(
+    tmp_path: Path,
+) -> None:
+    config = keys_config(tmp_path / "out")
+    before = grid_keys(prepare(config))
+
+    hidden_at = DEFENSES.get("hidden-at")
+
+    class LooseHiddenAT(hidden_at):  # type: ignore[misc, valid-type]
+        """hidden-at whose clean branch is not detached by default."""
+
+        def __init__(self, **kwargs: object) -> None:
+            super().__init__(**{"detach_clean": False, **kwargs})  # type: ignore[arg-type]
+
+    with DEFENSES.scope():
+        DEFENSES.register("hidden-at", obj=LooseHiddenAT, override=True)
+        after = grid_keys(prepare(config))
+    assert changed(before, after) == all_of("hidden-at", prepare(config))
+
+
+def test_a_local_pretrained_directory_is_keyed_on_its_content(tmp_path: Path) -> None:
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    (weights / "config.json").write_text("{}")
+    model = ComponentSpec("segformer", {"variant": "tiny", "pretrained": str(weights)})
+    config = keys_config(tmp_path / "out", models=(model,), defenses=(ComponentSpec("none"),))
+    first = grid_keys(prepare(config))
+    (weights / "config.json").write_text('{"hidden_sizes": [8]}')
+    assert changed(first, grid_keys(prepare(config))) == {f"none/{k}" for k in first["none"]}
+    assert path_digest(tmp_path / "no-such-dir") is None
+
+
+# ---------------------------------------------------------------------- source fingerprints
+PLUGIN = textwrap.dedent(
+    '''
+    from robustseg.registry import DEFENSES
+
+    SCALE = 1.0
+
+
+    class ScratchAT(DEFENSES.get("at")):
+        """AT whose loss is scaled (a scratch plugin)."""
+
+        name = "scratch-at"
+
+        def __init__(self, *, weight: float = 0.5, **kwargs):
+            super().__init__(**kwargs)
+            self.weight = weight
+
+        def params(self):
+            return {"weight": self.weight, **super().params()}
+
+        def loss(self, model, images, labels, *, sample_ids=None):
+            loss, logs = super().loss(model, images, labels, sample_ids=sample_ids)
+            return loss * SCALE * self.weight, logs
+    '''
+)
+
+
+def load_plugin(path: Path, text: str) -> type:
+    path.write_text(text)
+    os.utime(path, ns=(path.stat().st_atime_ns, path.stat().st_mtime_ns + 1_000_000))
+    spec = importlib.util.spec_from_file_location("scratch_plugin", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["scratch_plugin"] = module
+    spec.loader.exec_module(module)
+    return module.ScratchAT  # type: ignore[no-any-return]
+
+
+def test_editing_a_plugin_file_invalidates_exactly_its_entries(tmp_path: Path) -> None:
+    file = tmp_path / "scratch_plugin.py"
+    config = keys_config(
+        tmp_path / "out",
+        defenses=(ComponentSpec("none"), ComponentSpec("at"), ComponentSpec("scratch-at")),
+    )
+    edits = [
+        PLUGIN,
+        PLUGIN.replace("SCALE = 1.0", "SCALE = 2.0"),  # code only: describe() is the same
+        PLUGIN.replace("weight: float = 0.5", "weight: float = 0.25"),  # a default
+    ]
+    seen = []
+    try:
+        with DEFENSES.scope():
+            for text in edits:
+                DEFENSES.register("scratch-at", obj=load_plugin(file, text), override=True)
+                prep = prepare(config)
+                seen.append(grid_keys(prep))
+    finally:
+        sys.modules.pop("scratch_plugin", None)
+    for before, after in itertools.pairwise(seen):
+        assert changed(before, after) == all_of("scratch-at", prep)
+
+
+SCRIPT = """
+import json, sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from test_identity import grid_keys, keys_config
+from robustseg.bench.grid import prepare
+import robustseg
+assert robustseg.__file__.startswith({src!r}), robustseg.__file__
+print(json.dumps(grid_keys(prepare(keys_config(Path({out!r}))))))
+"""
+
+
+def keys_of_copy(src: Path, out: Path) -> dict[str, dict[str, str]]:
+    script = SCRIPT.format(tests=str(Path(__file__).parent), out=str(out), src=str(src))
+    env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        env=env,
+        cwd=src,  # not the checkout: its robustseg would come first on sys.path
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
+
+
+@pytest.mark.slow
+def test_a_default_changed_in_a_scratch_copy_invalidates_exactly_the_affected_entries(
+    tmp_path: Path,
+) -> None:
+    src = tmp_path / "src"
+    shutil.copytree(
+        Path(robustseg.__file__).parent,
+        src / "robustseg",
+        ignore=shutil.ignore_patterns("__pycache__"),
+    )
+    before = keys_of_copy(src, tmp_path / "out")
+    assert before == grid_keys(prepare(keys_config(tmp_path / "out")))  # a copy is the same
+    hidden_at = src / "robustseg" / "defenses" / "hidden_at.py"
+    text = hidden_at.read_text()
+    assert text.count("detach_clean: bool = True") == 1
+    hidden_at.write_text(text.replace("detach_clean: bool = True", "detach_clean: bool = False"))
+    after = keys_of_copy(src, tmp_path / "out")
+    assert changed(before, after) == {f"hidden-at/{k}" for k in before["hidden-at"]}
+    pgd = src / "robustseg" / "attacks" / "pgd.py"
+    pgd.write_text(pgd.read_text() + "\n# an edit of the PGD source\n")
+    edited = keys_of_copy(src, tmp_path / "out")
+    # at and hidden-at train with PGD (all their entries); none is only evaluated with it,
+    # and with FGSM, whose module uses pgd.py's loss resolution; none's training stays
+    trained_with_pgd = {f"{d}/{k}" for d in ("at", "hidden-at") for k in before[d]}
+    assert changed(after, edited) == trained_with_pgd | {"none/pgd@0.02", "none/fgsm@0.02"}
+
+
+# ---------------------------------------------------------------------- the output path
+def test_the_output_path_is_no_part_of_the_config_hash(tmp_path: Path) -> None:
+    here = keys_config(tmp_path / "a" / "out")
+    there = keys_config(Path("out"))
+    assert config_hash(here) == config_hash(there)
+    assert config_hash(replace(here, seed=1)) != config_hash(here)
+    assert grid_keys(prepare(here)) == grid_keys(prepare(there))
+
+
+# ---------------------------------------------------------------------- one JSON policy
+def test_stable_hash_is_canonical_and_strict() -> None:
+    assert stable_hash({"a": (1, 2.5), "b": Path("x/y")}) == stable_hash(
+        {"b": "x/y", "a": [1, 2.5]}
+    )
+    assert stable_hash([math.nan]) == stable_hash([None]) == stable_hash([math.inf])
+    with pytest.raises(TypeError, match=r"value\['bad'\] is a object"):
+        stable_hash({"bad": object()})
+
+
+def test_json_files_are_standard_json(tmp_path: Path) -> None:
+    path = atomic_write_json(tmp_path / "x.json", {"miou": math.nan, "eps": (0.0, math.inf)})
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"miou": None, "eps": [0.0, None]}
+    assert json_ready({"p": Path("a") / "b"}) == {"p": "a/b"}
