@@ -57,12 +57,12 @@ class FreeSpaceFolder(FilePairsDataset):
         scenes: which scenes: ``None`` for all, a name or fnmatch glob (``"lab*"``), or a
             list of names / globs. A scene is a direct sub-directory of ``root`` holding a
             ``positive`` or ``challenging`` folder.
-        image_size: resize to this size (int or ``(H, W)``); ``None`` keeps each image's size.
-        augment: train-time augmentation (``True`` or a ``SegTransform``).
-        seed: the augmentation seed.
         threshold: binarise labels at 128 instead of requiring exactly 0/255.
         strict: images without a label (or labels without an image) are an error;
             otherwise they are skipped with a logged warning.
+        image_size: resize to this size (int or ``(H, W)``); ``None`` keeps each image's size.
+        augment: train-time augmentation (``True`` or a ``SegTransform``).
+        seed: the augmentation seed.
 
     Raises:
         DataError: the root is missing, a requested scene does not exist, no pairs were
@@ -84,11 +84,11 @@ class FreeSpaceFolder(FilePairsDataset):
         *,
         root: str | os.PathLike[str],
         scenes: str | Sequence[str] | None = None,
+        threshold: bool = False,
+        strict: bool = True,
         image_size: int | Sequence[int] | None = None,
         augment: bool | SegTransform = False,
         seed: int = 0,
-        threshold: bool = False,
-        strict: bool = True,
     ) -> None:
         super().__init__(split, image_size=image_size, augment=augment, seed=seed, **FREE_SPACE)
         self.threshold = parse_bool("threshold", threshold)

@@ -168,8 +168,20 @@ class SMPModel(SegModel):
                 f"Expected argument `encoder_weights` to be None or a str, but got "
                 f"{encoder_weights!r}"
             )
+        self.net = self._build(cls, num_classes, encoder_weights, kwargs)
+        self.encoder_weights = encoder_weights
+        self._stages = [
+            i for i, channels in enumerate(self.net.encoder.out_channels) if i >= 1 and channels > 0
+        ]
+        stride = getattr(self.net.encoder, "output_stride", 32)
+        self.output_stride = int(stride) if isinstance(stride, int) else 32
+        self.needs_padding = bool(getattr(self.net, "requires_divisible_input_shape", True))
+
+    def _build(
+        self, cls: type, num_classes: int, encoder_weights: str | None, kwargs: dict[str, Any]
+    ) -> Any:
         try:
-            self.net = cls(
+            return cls(
                 encoder_name=self.encoder_name,
                 encoder_weights=encoder_weights,
                 in_channels=3,
@@ -189,13 +201,6 @@ class SMPModel(SegModel):
                 f"Could not build smp.{self.arch} with encoder '{self.encoder_name}' and "
                 f"arguments {kwargs}: {type(exc).__name__}: {message}"
             ) from exc
-        self.encoder_weights = encoder_weights
-        self._stages = [
-            i for i, channels in enumerate(self.net.encoder.out_channels) if i >= 1 and channels > 0
-        ]
-        stride = getattr(self.net.encoder, "output_stride", 32)
-        self.output_stride = int(stride) if isinstance(stride, int) else 32
-        self.needs_padding = bool(getattr(self.net, "requires_divisible_input_shape", True))
 
     def _check_arch_kwargs(
         self, cls: type, arch_kwargs: dict[str, Any], encoder_depth: int | None
@@ -316,15 +321,10 @@ class DeepLabV3(SMPModel):
                 f"{encoder_output_stride!r}"
             )
         arch_kwargs["decoder_channels"] = check_positive_int(decoder_channels, "decoder_channels")
+        encoder = {"encoder_name": encoder_name, "encoder_weights": encoder_weights}
+        arch_kwargs.update(encoder, encoder_depth=encoder_depth, pad_mode=pad_mode)
         super().__init__(
-            num_classes,
-            "DeepLabV3",
-            encoder_name=encoder_name,
-            encoder_weights=encoder_weights,
-            encoder_depth=encoder_depth,
-            pad_mode=pad_mode,
-            encoder_output_stride=encoder_output_stride,
-            **arch_kwargs,
+            num_classes, "DeepLabV3", encoder_output_stride=encoder_output_stride, **arch_kwargs
         )
 
 
@@ -368,14 +368,12 @@ class PSPNet(SMPModel):
         encoder_weights: str | None = None,
         **arch_kwargs: Any,
     ) -> None:
-        channels = check_positive_int(psp_out_channels, "psp_out_channels")
+        arch_kwargs["psp_out_channels"] = check_positive_int(psp_out_channels, "psp_out_channels")
         super().__init__(
             num_classes,
             "PSPNet",
-            encoder_name=encoder_name,
-            encoder_weights=encoder_weights,
-            encoder_depth=encoder_depth,
             pad_mode=pad_mode,
-            psp_out_channels=channels,
+            encoder_depth=encoder_depth,
+            **{"encoder_name": encoder_name, "encoder_weights": encoder_weights},
             **arch_kwargs,
         )
