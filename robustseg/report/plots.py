@@ -180,7 +180,8 @@ def svg_text(fig: Figure) -> str:
     """The figure as an ``<svg>`` element to inline in HTML5.
 
     Text stays text (searchable, readable by screen readers); the XML prolog, the DOCTYPE,
-    the namespace declarations and the metadata are dropped, so the page names no URL.
+    the namespace declarations and the metadata are dropped, so the page names no URL, and
+    so are the ids of groups, which would repeat from one chart to the next.
     """
     import matplotlib
 
@@ -190,6 +191,8 @@ def svg_text(fig: Figure) -> str:
     text = buffer.getvalue()
     text = text[text.index("<svg") :]
     text = re.sub(r'\s+xmlns(:\w+)?="[^"]*"', "", text, count=2)
+    # Group ids (figure_1, axes_1, ...) repeat in every chart and nothing refers to them.
+    text = re.sub(r'<g id="[^"]*"', "<g", text)
     return re.sub(r"<metadata>.*?</metadata>\s*", "", text, flags=re.DOTALL).strip()
 
 

@@ -313,3 +313,19 @@ def test_partial_run_lists_missing_cells_and_trainings(tmp_path: Path) -> None:
         assert [c["text"] for c in at_row[1:]] == ["missing", "missing"]
         assert at_row[0]["text"] != "missing"
     assert "not trained yet" in body
+
+
+def test_main_eps_and_worst_first_selection() -> None:
+    from robustseg.bench.gallery_data import main_eps, select_worst
+
+    assert main_eps([0.0, 0.005, 0.02, 0.05]) == 0.005
+    assert main_eps([0.0, 0.03, 0.011]) == 0.011
+    assert main_eps([0.0]) is None
+    eye = np.stack([np.eye(2, dtype=np.int64) * 10] * 4)  # 4 perfect images
+    adv = eye.copy()
+    adv[1] = [[5, 5], [0, 10]]  # drop 1 - mean(5/10, 10/15)
+    adv[2] = [[0, 10], [10, 0]]  # drop 1 (worst)
+    adv[3] = 0  # only ignored pixels: undefined, left out
+    chosen = select_worst(eye, adv, 5)
+    assert [i for i, _, _ in chosen] == [2, 1, 0]
+    assert chosen[0][1:] == (1.0, 0.0)
