@@ -22,6 +22,7 @@ __all__ = [
     "check_bool",
     "check_eps",
     "check_int",
+    "check_nonnegative_float",
     "check_norm",
     "check_positive_float",
     "check_positive_int",
@@ -72,17 +73,39 @@ def check_eps(eps: Any, *, norm: str) -> float:
     return value
 
 
+def _finite_float(name: str, value: Any, bound: str) -> float:
+    """``value`` as a finite float; the messages name ``bound`` (``"> 0"``, ``">= 0"``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"Expected argument `{name}` to be a float {bound}, but got {value!r}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise ConfigError(
+            f"Expected argument `{name}` to be a finite float {bound}, but got {value}"
+        )
+    return out
+
+
 def check_positive_float(name: str, value: Any) -> float:
     """``value`` as a finite float > 0.
 
     Raises:
         ConfigError: naming ``name``.
     """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"Expected argument `{name}` to be a float > 0, but got {value!r}")
-    out = float(value)
-    if not math.isfinite(out) or out <= 0.0:
+    out = _finite_float(name, value, "> 0")
+    if out <= 0.0:
         raise ConfigError(f"Expected argument `{name}` to be a finite float > 0, but got {value}")
+    return out
+
+
+def check_nonnegative_float(name: str, value: Any) -> float:
+    """``value`` as a finite float >= 0 (a weight, a standard deviation ...).
+
+    Raises:
+        ConfigError: naming ``name``.
+    """
+    out = _finite_float(name, value, ">= 0")
+    if out < 0.0:
+        raise ConfigError(f"Expected argument `{name}` to be a finite float >= 0, but got {value}")
     return out
 
 

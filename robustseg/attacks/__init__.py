@@ -12,6 +12,10 @@ such an entry is created). Every attack is an :class:`Attack`::
 
 Losses are a registry of their own, :data:`~robustseg.attacks.losses.LOSSES`
 (``ce``, ``segpgd``, ``cospgd``); targeted goals are in :mod:`robustseg.attacks.targets`.
+The building blocks of attack and defense plugins are public and stable: the step loop
+(:mod:`robustseg.attacks.steps`), the input checks (:mod:`robustseg.attacks.checks`),
+the random source (:mod:`robustseg.seeding`) and the argument checks
+(:mod:`robustseg.validation`).
 """
 
 from robustseg.attacks.base import Attack

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
@@ -41,12 +42,22 @@ def as_logits(output: Any, x: torch.Tensor) -> torch.Tensor:
     return output
 
 
+def _floating_dtype(model: nn.Module) -> torch.dtype | None:
+    """The dtype of the model's first floating-point parameter or buffer, if any."""
+    for tensor in itertools.chain(model.parameters(), model.buffers()):
+        if tensor.is_floating_point():
+            return tensor.dtype
+    return None
+
+
 class CheckedForward:
     """``model(x)`` as logits; the first call also validates the output and the labels.
 
     The checks run once per attack call (they synchronise with the device): NaN or
     constant logits raise :class:`AttackError`, label or target values the model cannot
-    predict raise :class:`ConfigError`.
+    predict raise :class:`ConfigError`. An iterate whose dtype differs from the model's
+    (float64 images, float32 weights) is cast to the model's dtype for the forward; the
+    gradient flows back to the iterate's dtype.
 
     Args:
         model: the attacked model.
@@ -62,9 +73,11 @@ class CheckedForward:
         self.labels = dict(labels)
         self.ignore_index = ignore_index
         self.num_classes: int | None = None
+        self.dtype = _floating_dtype(model)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        logits = as_logits(self.model(x), x)
+        model_input = x if self.dtype in (None, x.dtype) else x.to(self.dtype)
+        logits = as_logits(self.model(model_input), x)
         if self.num_classes is None:
             self._check(logits)
         return logits

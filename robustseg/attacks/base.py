@@ -5,7 +5,8 @@ An attack is built with its parameters and called on a model and a batch::
     adv = attack(model, images, labels)          # images [B,3,H,W] in [0,1], labels [B,H,W]
 
 It returns detached adversarial images in [0, 1] inside the ``eps`` ball of its norm
-around ``images`` (DESIGN.md §1: pixel space, L-inf by default, L2 optional).
+around ``images``: the threat model is pixel space, L-inf by default, L2 optional (see
+docs/concepts.md).
 
 Guarantees every attack of robustseg keeps (and the contract tests check for every
 entry of ``ATTACKS``, plugins included):
@@ -16,7 +17,9 @@ entry of ``ATTACKS``, plugins included):
 - the same seed and the same input give the same output; with ``sample_ids`` an image's
   random start comes from a generator seeded by ``(seed, sample_id)``, so its result does
   not depend on its batch-mates or on the batch order (in eval mode);
-- ``eps = 0`` returns the input.
+- ``eps = 0`` returns the input;
+- float32 and float64 images are attacked in their own dtype (the model sees its own),
+  half-precision images are refused with a :class:`~robustseg.errors.ConfigError`.
 
 The attack runs the model in whatever mode it is given. A model in train mode with
 BatchNorm updates its running statistics on every attack forward and couples the images
@@ -29,26 +32,19 @@ from __future__ import annotations
 import hashlib
 import logging
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from robustseg.attacks._forward import CheckedForward, attack_guard, no_valid_pixels
-from robustseg.attacks._seeding import RandomSource
-from robustseg.attacks._validation import (
-    NORMS,
-    check_bool,
-    check_eps,
-    check_int,
-    check_labels,
-    check_norm,
-    check_sample_ids,
-)
+from robustseg.attacks._signature import fixing_init, public_signature
+from robustseg.attacks.checks import check_attack_images, check_labels, check_sample_ids
 from robustseg.attacks.targets import check_target, make_target
 from robustseg.errors import AttackError, ConfigError
-from robustseg.models.base import check_images
+from robustseg.seeding import RandomSource
+from robustseg.validation import NORMS, check_bool, check_eps, check_int, check_norm
 
 __all__ = ["Attack"]
 
@@ -59,7 +55,11 @@ class Attack(ABC):
     """Base class of robustseg's attacks (pixel space [0, 1]).
 
     Subclasses implement :meth:`_perturb`; :meth:`__call__` does the validation, the
-    target, the random source, the model guard and the final checks.
+    target, the random source, the model guard and the final checks. A subclass's
+    ``__init__`` takes its own parameters and ``**common`` for these (passed on with
+    ``super().__init__(**common)``), or sets :attr:`fixed_parameters` and has no
+    ``__init__``; its public signature (what ``ATTACKS.create`` checks arguments
+    against) lists both, so each parameter is written once.
 
     Args:
         eps: radius of the threat ball in pixel space (L-inf: in [0, 1]; 0.01 = 2.55/255).
@@ -81,6 +81,16 @@ class Attack(ABC):
     name: str = "attack"
     #: The norms this attack supports.
     norms: ClassVar[tuple[str, ...]] = NORMS
+    #: Parent parameters this subclass fixes (left out of its signature, refused when
+    #: given): BIM fixes ``random_start=False, restarts=1``, SegPGD ``loss="segpgd"``.
+    fixed_parameters: ClassVar[Mapping[str, Any]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        parent = cls.__mro__[1]
+        if "fixed_parameters" in cls.__dict__ and "__init__" not in cls.__dict__:
+            cls.__init__ = fixing_init(cls, parent)  # type: ignore[method-assign]
+        cls.__signature__ = public_signature(cls, parent)  # type: ignore[attr-defined]
 
     def __init__(
         self,
@@ -104,12 +114,8 @@ class Attack(ABC):
     # ------------------------------------------------------------------ to implement
     @abstractmethod
     def _perturb(
-        self,
-        forward: CheckedForward,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        rng: RandomSource,
-    ) -> torch.Tensor:
+        self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
+    ) -> Tensor:
         """The adversarial images (called with gradients enabled and the model guarded).
 
         Args:
@@ -128,18 +134,18 @@ class Attack(ABC):
     def __call__(
         self,
         model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
+        images: Tensor,
+        labels: Tensor,
         *,
-        target_mask: torch.Tensor | None = None,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> torch.Tensor:
+        target_mask: Tensor | None = None,
+        sample_ids: Sequence[int] | Tensor | None = None,
+    ) -> Tensor:
         """Attack a batch.
 
         Args:
             model: a :class:`~robustseg.models.SegModel` or any module returning dense
                 logits (a tensor, ``.logits`` or ``{"out": ...}``), in train or eval mode.
-            images: ``[B, 3, H, W]`` floats in [0, 1].
+            images: ``[B, 3, H, W]`` float32 or float64 in [0, 1].
             labels: ``[B, H, W]`` integer class indices or ``ignore_index``.
             target_mask: for targeted attacks, the target ``[B, H, W]`` (overrides the
                 ``target`` given at construction).
@@ -153,23 +159,13 @@ class Attack(ABC):
             and within ``eps`` of ``images`` in the attack's norm.
 
         Raises:
-            ConfigError: bad images, labels, target or sample ids; label values the
-                model cannot predict (checked after the first forward).
+            ConfigError: bad images (float16 / bfloat16 included), labels, target or
+                sample ids; label values the model cannot predict (checked after the
+                first forward).
             AttackError: the model outputs NaN or constant logits.
         """
-        if not isinstance(model, nn.Module):
-            raise ConfigError(
-                f"Expected `model` to be a torch.nn.Module, but got {type(model).__name__}"
-            )
-        check_images(images)
-        labels = check_labels(labels, images)
-        ids = check_sample_ids(sample_ids, images.shape[0])
-        goal = self._resolve_target(labels, target_mask, images)
-        images = images.detach()
-        checks = {"labels": labels}
-        if goal is not None:
-            checks["target_mask" if target_mask is not None else "target"] = goal
-        loss_labels = labels if goal is None else goal
+        images, checks, ids = self._check_call(model, images, labels, target_mask, sample_ids)
+        loss_labels = checks.get("target_mask", checks.get("target", checks["labels"]))
         if self.eps == 0.0 or images.numel() == 0:
             return images.clone()
         if no_valid_pixels(loss_labels, self.ignore_index):
@@ -181,8 +177,7 @@ class Attack(ABC):
         with attack_guard(model), torch.inference_mode(False), torch.enable_grad():
             if images.is_inference() or loss_labels.is_inference():
                 images, loss_labels = images.clone(), loss_labels.clone()
-            adv = self._perturb(forward, images, loss_labels, rng)
-        adv = adv.detach()
+            adv = self._perturb(forward, images, loss_labels, rng).detach()
         if bool(torch.isnan(adv).any()):
             raise AttackError(
                 "model output is NaN (the attack's gradient became NaN)",
@@ -190,9 +185,35 @@ class Attack(ABC):
             )
         return adv
 
+    def _check_call(
+        self,
+        model: Any,
+        images: Any,
+        labels: Any,
+        target_mask: Any,
+        sample_ids: Any,
+    ) -> tuple[Tensor, dict[str, Tensor], list[int] | None]:
+        """The detached images, the label tensors by name, and the sample ids.
+
+        The label tensors are ``labels`` and, for targeted attacks, the goal under
+        ``"target_mask"`` (given at call time) or ``"target"``.
+        """
+        if not isinstance(model, nn.Module):
+            raise ConfigError(
+                f"Expected `model` to be a torch.nn.Module, but got {type(model).__name__}"
+            )
+        check_attack_images(images)
+        labels = check_labels(labels, images)
+        ids = check_sample_ids(sample_ids, images.shape[0])
+        goal = self._resolve_target(labels, target_mask, images)
+        checks = {"labels": labels}
+        if goal is not None:
+            checks["target_mask" if target_mask is not None else "target"] = goal
+        return images.detach(), checks, ids
+
     def _resolve_target(
-        self, labels: torch.Tensor, target_mask: torch.Tensor | None, images: torch.Tensor
-    ) -> torch.Tensor | None:
+        self, labels: Tensor, target_mask: Tensor | None, images: Tensor
+    ) -> Tensor | None:
         if target_mask is not None:
             if not self.targeted:
                 raise ConfigError(

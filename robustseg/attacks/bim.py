@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
-import torch
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 from robustseg.attacks.pgd import PGD, default_alpha
 from robustseg.registry import ATTACKS
@@ -28,52 +27,12 @@ class BIM(PGD):
     ``alpha = 1.25 * eps / steps`` (Kurakin et al.'s ``steps = 1.25 eps / alpha``),
     ``loss = "ce"``.
 
-    Args:
-        eps: radius of the ball in pixel space.
-        norm: ``"linf"`` or ``"l2"``.
-        steps: number of iterations (>= 1).
-        alpha: step size (> 0); ``None`` for ``1.25 * eps / steps``.
-        loss: a :data:`~robustseg.attacks.losses.LOSSES` name or a loss callable.
-        ignore_index: label value of unlabelled pixels.
-        seed: kept for a uniform interface; BIM is deterministic.
-        targeted: attack towards a target; implied by ``target``.
-        target: a target mask or a named goal (``"obstacle-to-free"``, ...).
-        free_class: free-space class index for the named goals.
-
-    Raises:
-        ConfigError: an invalid argument, naming it.
+    Arguments: those of :class:`~robustseg.attacks.pgd.PGD` except ``random_start`` and
+    ``restarts``, which BIM fixes to ``False`` and 1.
     """
 
     name = "bim"
-
-    def __init__(
-        self,
-        *,
-        eps: float = 0.01,
-        norm: str = "linf",
-        steps: int = 10,
-        alpha: float | None = None,
-        loss: str | Callable[..., torch.Tensor] = "ce",
-        ignore_index: int = 255,
-        seed: int = 0,
-        targeted: bool = False,
-        target: str | torch.Tensor | None = None,
-        free_class: int = 1,
-    ) -> None:
-        super().__init__(
-            eps=eps,
-            norm=norm,
-            steps=steps,
-            alpha=alpha,
-            random_start=False,
-            restarts=1,
-            loss=loss,
-            ignore_index=ignore_index,
-            seed=seed,
-            targeted=targeted,
-            target=target,
-            free_class=free_class,
-        )
+    fixed_parameters: ClassVar[Mapping[str, Any]] = {"random_start": False, "restarts": 1}
 
     def _default_alpha(self) -> float:
         return default_alpha(self.eps, self.steps, BIM_ALPHA_FACTOR)

@@ -6,12 +6,14 @@ from collections.abc import Callable
 from typing import Any, ClassVar
 
 import torch
+from torch import Tensor
 
 from robustseg.attacks._forward import CheckedForward
-from robustseg.attacks._seeding import RandomSource
 from robustseg.attacks.base import Attack
 from robustseg.attacks.pgd import resolve_loss
+from robustseg.attacks.steps import clean_logits_for, loss_gradient
 from robustseg.registry import ATTACKS
+from robustseg.seeding import RandomSource
 
 __all__ = ["FGSM"]
 
@@ -29,14 +31,9 @@ class FGSM(Attack):
     ``step = steps = 1``).
 
     Args:
-        eps: step size and L-inf radius, in [0, 1].
-        norm: ``"linf"`` only.
         loss: a :data:`~robustseg.attacks.losses.LOSSES` name or a loss callable.
-        ignore_index: label value of unlabelled pixels.
-        seed: kept for a uniform interface; FGSM is deterministic.
-        targeted: attack towards a target; implied by ``target``.
-        target: a target mask or a named goal (``"obstacle-to-free"``, ...).
-        free_class: free-space class index for the named goals.
+        **common: ``eps`` (the step size and L-inf radius), ``norm`` (``"linf"`` only)
+            and the other arguments of :class:`~robustseg.attacks.Attack`.
 
     Raises:
         ConfigError: an invalid argument, naming it.
@@ -45,49 +42,27 @@ class FGSM(Attack):
     name = "fgsm"
     norms: ClassVar[tuple[str, ...]] = ("linf",)
 
-    def __init__(
-        self,
-        *,
-        eps: float = 0.01,
-        norm: str = "linf",
-        loss: str | Callable[..., torch.Tensor] = "ce",
-        ignore_index: int = 255,
-        seed: int = 0,
-        targeted: bool = False,
-        target: str | torch.Tensor | None = None,
-        free_class: int = 1,
-    ) -> None:
-        super().__init__(
-            eps=eps,
-            norm=norm,
-            ignore_index=ignore_index,
-            seed=seed,
-            targeted=targeted,
-            target=target,
-            free_class=free_class,
-        )
+    def __init__(self, *, loss: str | Callable[..., Tensor] = "ce", **common: Any) -> None:
+        super().__init__(**common)
         self.loss_fn, self.loss = resolve_loss(loss)
 
     def _parameters(self) -> dict[str, Any]:
         return {"loss": self.loss}
 
     def _perturb(
-        self,
-        forward: CheckedForward,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        rng: RandomSource,
-    ) -> torch.Tensor:
-        x = images.clone().requires_grad_(True)
-        loss = self.loss_fn(
-            forward(x),
+        self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
+    ) -> Tensor:
+        grad = loss_gradient(
+            forward,
+            self.loss_fn,
+            images.clone(),
             labels,
             step=1,
             steps=1,
             ignore_index=self.ignore_index,
             targeted=self.targeted,
+            clean_logits=clean_logits_for(forward, self.loss_fn, images),
         )
-        (grad,) = torch.autograd.grad(loss, x)
         with torch.no_grad():
             # The same arithmetic as torchattacks.FGSM: x + eps * sign(g), then clip.
             return (images + self.eps * grad.sign_()).clamp_(0.0, 1.0)

@@ -1,24 +1,30 @@
 """Attack losses: named, replaceable per-pixel objectives; registry :data:`LOSSES`.
 
-Every loss has the signature::
+Every loss is called as::
 
     loss(logits, labels, *, step, steps, ignore_index, targeted) -> scalar tensor
 
 - ``logits`` ``[B, C, H, W]``; ``labels`` ``[B, H, W]`` int64: the ground truth, or the
   target mask for targeted attacks; pixels equal to ``ignore_index`` do not count.
 - ``step`` is the 1-based iteration (``1 .. steps``); FGSM calls with ``step = steps = 1``.
+- A loss that declares a ``clean_logits`` parameter also receives the model's logits on
+  the clean images (the reference prediction, computed once per batch without
+  gradients by :func:`~robustseg.attacks.steps.iterate` and FGSM), e.g. for a KL
+  divergence to the clean prediction as in TRADES. Losses that do not declare it are
+  never passed it (and cost no extra forward).
 - The result is the per-pixel loss reduced (summed, then divided by the number of valid
   pixels of the batch) to a scalar the attack *ascends*. Targeted losses are negated, so
   ascending them moves predictions towards the target.
 
-A plugin adds a loss without re-implementing any step, either with the decorator or
-with an entry point in group ``robustseg.attack_losses``::
+A loss may take the arguments it does not use as ``**unused``. A plugin adds a loss
+without re-implementing any step, either with the decorator or with an entry point in
+group ``robustseg.attack_losses``::
 
     >>> import torch
     >>> from robustseg.attacks.losses import LOSSES
     >>> with LOSSES.scope():
     ...     @LOSSES.register("ce-sum")
-    ...     def ce_sum(logits, labels, *, step, steps, ignore_index, targeted):
+    ...     def ce_sum(logits, labels, *, ignore_index, targeted, **unused):
     ...         '''Summed cross-entropy.'''
     ...         loss = torch.nn.functional.cross_entropy(
     ...             logits, labels, ignore_index=ignore_index, reduction="sum")
@@ -32,7 +38,7 @@ and then ``ATTACKS.create("pgd", loss="ce-sum")``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
@@ -43,7 +49,10 @@ __all__ = ["LOSSES", "AttackLoss", "cospgd_loss", "cross_entropy_loss", "segpgd_
 
 
 class AttackLoss(Protocol):
-    """The call signature of an attack loss (see the module docstring)."""
+    """The call signature of an attack loss (see the module docstring).
+
+    ``clean_logits`` is passed only to losses that declare it.
+    """
 
     def __call__(
         self,
@@ -54,6 +63,7 @@ class AttackLoss(Protocol):
         steps: int,
         ignore_index: int,
         targeted: bool,
+        clean_logits: torch.Tensor | None = None,
     ) -> torch.Tensor: ...
 
 
@@ -67,13 +77,7 @@ def _valid_count(labels: torch.Tensor, ignore_index: int) -> torch.Tensor:
 
 @LOSSES.register("ce", description="Pixel-wise cross-entropy, mean over valid pixels.")
 def cross_entropy_loss(
-    logits: torch.Tensor,
-    labels: torch.Tensor,
-    *,
-    step: int,
-    steps: int,
-    ignore_index: int,
-    targeted: bool,
+    logits: torch.Tensor, labels: torch.Tensor, *, ignore_index: int, targeted: bool, **unused: Any
 ) -> torch.Tensor:
     """Pixel-wise cross-entropy averaged over the valid pixels of the batch.
 
@@ -83,10 +87,9 @@ def cross_entropy_loss(
     Args:
         logits: ``[B, C, H, W]``.
         labels: ``[B, H, W]`` ground truth (or target, when ``targeted``).
-        step: unused.
-        steps: unused.
         ignore_index: label value excluded from the mean.
         targeted: return ``-CE`` (ascending it descends CE towards the target).
+        **unused: ``step`` and ``steps``, which CE does not use.
 
     Returns:
         A scalar tensor.
@@ -106,6 +109,7 @@ def segpgd_loss(
     steps: int,
     ignore_index: int,
     targeted: bool,
+    **unused: Any,
 ) -> torch.Tensor:
     """The SegPGD loss (Gu et al., "SegPGD: An Effective and Efficient Adversarial Attack
     for Evaluating and Boosting Segmentation Robustness", ECCV 2022).
@@ -124,6 +128,7 @@ def segpgd_loss(
         steps: the number of steps ``T``.
         ignore_index: label value excluded from the loss.
         targeted: whether ``labels`` is a target to reach.
+        **unused: nothing SegPGD uses.
 
     Returns:
         A scalar tensor.
@@ -144,13 +149,7 @@ def segpgd_loss(
     description="CosPGD (Agnihotri & Keuper 2024): CE weighted by cos(softmax, one-hot).",
 )
 def cospgd_loss(
-    logits: torch.Tensor,
-    labels: torch.Tensor,
-    *,
-    step: int,
-    steps: int,
-    ignore_index: int,
-    targeted: bool,
+    logits: torch.Tensor, labels: torch.Tensor, *, ignore_index: int, targeted: bool, **unused: Any
 ) -> torch.Tensor:
     """The CosPGD loss (Agnihotri, Jung & Keuper, "CosPGD: an efficient white-box
     adversarial attack for pixel-wise prediction tasks", ICML 2024).
@@ -164,10 +163,9 @@ def cospgd_loss(
     Args:
         logits: ``[B, C, H, W]``.
         labels: ``[B, H, W]`` ground truth (or target, when ``targeted``).
-        step: unused.
-        steps: unused.
         ignore_index: label value excluded from the loss.
         targeted: whether ``labels`` is a target to reach.
+        **unused: ``step`` and ``steps``, which CosPGD does not use.
 
     Returns:
         A scalar tensor.

@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any
 
 import torch
+from torch import Tensor
 
 from robustseg.attacks._forward import CheckedForward
-from robustseg.attacks._seeding import RandomSource
-from robustseg.attacks._steps import iterate, per_image_score, random_start
-from robustseg.attacks._validation import check_bool, check_int, check_positive_float
 from robustseg.attacks.base import Attack
 from robustseg.attacks.losses import LOSSES
+from robustseg.attacks.steps import iterate, per_image_score, random_start
 from robustseg.errors import ConfigError
 from robustseg.registry import ATTACKS
+from robustseg.seeding import RandomSource
+from robustseg.validation import check_bool, check_int, check_positive_float
 
-__all__ = ["PGD", "PresetLossPGD", "default_alpha", "resolve_loss"]
+__all__ = ["PGD", "default_alpha", "resolve_loss"]
 
 #: ``alpha = ALPHA_FACTOR * eps / steps`` unless given (Madry et al.'s 2.5 eps / steps).
 ALPHA_FACTOR = 2.5
@@ -33,7 +33,7 @@ def default_alpha(eps: float, steps: int, factor: float = ALPHA_FACTOR) -> float
     return factor * eps / steps
 
 
-def resolve_loss(loss: Any) -> tuple[Callable[..., torch.Tensor], str]:
+def resolve_loss(loss: Any) -> tuple[Callable[..., Tensor], str]:
     """An attack loss and its name, from a :data:`~robustseg.attacks.losses.LOSSES` name
     or a callable with the loss signature.
 
@@ -58,28 +58,23 @@ class PGD(Attack):
     Norm: L-inf (default) or L2. From a random start in the ball (``random_start``), each
     of ``steps`` iterations ascends the loss, ``x <- proj(x + alpha * sign(grad))`` for
     L-inf and ``x <- proj(x + alpha * grad / ||grad||_2)`` for L2, where ``proj`` projects
-    onto the eps ball and clips to [0, 1]. With ``restarts > 1`` it starts again from
-    fresh random points and keeps, per image, the result with the largest fraction of
-    misclassified pixels (targeted: of pixels predicted as their target). Targeted PGD
-    minimises the loss (CE) to the target.
+    onto the eps ball and clips to [0, 1] (:func:`~robustseg.attacks.steps.iterate`).
+    With ``restarts > 1`` it starts again from fresh random points and keeps, per image,
+    the result with the largest fraction of misclassified pixels (targeted: of pixels
+    predicted as their target). Targeted PGD minimises the loss (CE) to the target.
 
     Defaults: ``eps = 0.01`` (pixel space), ``steps = 10``,
     ``alpha = 2.5 * eps / steps``, random start on, 1 restart, ``loss = "ce"``.
 
     Args:
-        eps: radius of the ball in pixel space.
-        norm: ``"linf"`` or ``"l2"``.
         steps: number of iterations (>= 1).
         alpha: step size (> 0); ``None`` for ``2.5 * eps / steps``.
         random_start: start from a random point of the ball instead of the image.
         restarts: number of random restarts (>= 1), keeping the per-image worst case.
         loss: a :data:`~robustseg.attacks.losses.LOSSES` name (``"ce"``, ``"segpgd"``,
             ``"cospgd"``, ...) or a callable with the loss signature.
-        ignore_index: label value of unlabelled pixels.
-        seed: seed of the random starts.
-        targeted: attack towards a target; implied by ``target``.
-        target: a target mask or a named goal (``"obstacle-to-free"``, ...).
-        free_class: free-space class index for the named goals.
+        **common: ``eps``, ``norm`` and the other arguments of
+            :class:`~robustseg.attacks.Attack`.
 
     Raises:
         ConfigError: an invalid argument, naming it.
@@ -96,28 +91,14 @@ class PGD(Attack):
     def __init__(
         self,
         *,
-        eps: float = 0.01,
-        norm: str = "linf",
         steps: int = 10,
         alpha: float | None = None,
         random_start: bool = True,
         restarts: int = 1,
-        loss: str | Callable[..., torch.Tensor] = "ce",
-        ignore_index: int = 255,
-        seed: int = 0,
-        targeted: bool = False,
-        target: str | torch.Tensor | None = None,
-        free_class: int = 1,
+        loss: str | Callable[..., Tensor] = "ce",
+        **common: Any,
     ) -> None:
-        super().__init__(
-            eps=eps,
-            norm=norm,
-            ignore_index=ignore_index,
-            seed=seed,
-            targeted=targeted,
-            target=target,
-            free_class=free_class,
-        )
+        super().__init__(**common)
         self.steps = check_int("steps", steps, minimum=1)
         self.alpha = (
             self._default_alpha() if alpha is None else check_positive_float("alpha", alpha)
@@ -138,70 +119,45 @@ class PGD(Attack):
             "loss": self.loss,
         }
 
+    def _run(
+        self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
+    ) -> Tensor:
+        """One run: a start (random or the images) and the steps."""
+        adv = (
+            random_start(images, self.eps, self.norm, rng) if self.random_start else images.clone()
+        )
+        return iterate(
+            forward,
+            self.loss_fn,
+            images,
+            labels,
+            adv,
+            eps=self.eps,
+            alpha=self.alpha,
+            steps=self.steps,
+            norm=self.norm,
+            ignore_index=self.ignore_index,
+            targeted=self.targeted,
+        )
+
     def _perturb(
-        self,
-        forward: CheckedForward,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        rng: RandomSource,
-    ) -> torch.Tensor:
-        best: torch.Tensor | None = None
-        best_score: torch.Tensor | None = None
-        for _ in range(self.restarts):
-            if self.random_start:
-                adv = random_start(images, self.eps, self.norm, rng)
-            else:
-                adv = images.clone()
-            adv = iterate(
-                forward,
-                self.loss_fn,
-                images,
-                labels,
-                adv,
-                eps=self.eps,
-                alpha=self.alpha,
-                steps=self.steps,
-                norm=self.norm,
-                ignore_index=self.ignore_index,
-                targeted=self.targeted,
-            )
-            if self.restarts == 1:
-                return adv
+        self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
+    ) -> Tensor:
+        best = self._run(forward, images, labels, rng)
+        if self.restarts == 1:
+            return best
+        with torch.no_grad():
+            best_score = self._score(forward, best, labels)
+        for _ in range(self.restarts - 1):
+            adv = self._run(forward, images, labels, rng)
             with torch.no_grad():
-                score = per_image_score(
-                    forward(adv), labels, ignore_index=self.ignore_index, targeted=self.targeted
-                )
-            if best is None or best_score is None:
-                best, best_score = adv, score
-                continue
+                score = self._score(forward, adv, labels)
             better = score > best_score
             best[better] = adv[better]
             best_score = torch.where(better, score, best_score)
-        if best is None:  # pragma: no cover - restarts >= 1 is validated
-            raise ConfigError("Expected argument `restarts` >= 1")
         return best
 
-
-class PresetLossPGD(PGD):
-    """PGD whose loss is fixed by the subclass (``preset_loss``), e.g. SegPGD and CosPGD.
-
-    The subclass's signature is PGD's without ``loss`` (set in ``__init_subclass__``), so the
-    registry's argument check, ``robustseg list`` and the CLI see the real parameters.
-    """
-
-    preset_loss: ClassVar[str]
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        signature = inspect.signature(PGD)
-        cls.__signature__ = signature.replace(  # type: ignore[attr-defined]
-            parameters=[p for name, p in signature.parameters.items() if name != "loss"]
+    def _score(self, forward: CheckedForward, adv: Tensor, labels: Tensor) -> Tensor:
+        return per_image_score(
+            forward(adv), labels, ignore_index=self.ignore_index, targeted=self.targeted
         )
-
-    def __init__(self, **kwargs: Any) -> None:
-        if "loss" in kwargs:
-            raise ConfigError(
-                f"Attack '{self.name}' has the fixed loss '{self.preset_loss}'; "
-                "use pgd with `loss` for another one"
-            )
-        super().__init__(**kwargs, loss=self.preset_loss)

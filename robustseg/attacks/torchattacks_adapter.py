@@ -37,14 +37,14 @@ from types import ModuleType
 from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from robustseg.attacks._forward import CheckedForward
-from robustseg.attacks._seeding import RandomSource, derive_seed
-from robustseg.attacks._validation import check_int, check_positive_float
 from robustseg.attacks.base import Attack
 from robustseg.errors import ConfigError, MissingDependencyError
 from robustseg.registry import ATTACKS
+from robustseg.seeding import RandomSource, derive_seed
+from robustseg.validation import check_int, check_positive_float
 
 __all__ = ["STOCHASTIC", "SUPPORTED", "UNSUPPORTED", "TorchAttack", "import_torchattacks"]
 
@@ -151,6 +151,23 @@ def _seeded(seed: int, device: torch.device) -> Iterator[None]:
         yield
 
 
+def _check_class(attack_class: str) -> None:
+    """Raise a :class:`ConfigError` for a torchattacks class the adapter does not run."""
+    supported = f"supported: {', '.join('ta:' + n for n in SUPPORTED)}"
+    if attack_class in UNSUPPORTED:
+        raise ConfigError(
+            f"torchattacks.{attack_class} does not work on dense segmentation logits: "
+            f"{UNSUPPORTED[attack_class]}",
+            hint=supported,
+        )
+    if attack_class not in SUPPORTED:
+        raise ConfigError(f"Unknown torchattacks class '{attack_class}'", hint=supported)
+
+
+# The arguments of Attack the adapter takes itself; every other one goes to torchattacks.
+_COMMON = tuple(name for name in inspect.signature(Attack).parameters if name != "norm")
+
+
 class TorchAttack(Attack):
     """A torchattacks attack run on dense logits (see the module docstring).
 
@@ -160,14 +177,11 @@ class TorchAttack(Attack):
 
     Args:
         attack_class: the torchattacks class name, one of :data:`SUPPORTED`.
-        eps: radius of the ball in pixel space (passed as the class's ``eps``).
-        ignore_index: label value of unlabelled pixels (mapped to -100).
-        seed: seed of torchattacks' random numbers.
-        targeted: run in ``targeted_by_label`` mode; implied by ``target``.
-        target: a target mask or a named goal (``"obstacle-to-free"``, ...).
-        free_class: free-space class index for the named goals.
-        **kwargs: passed to the torchattacks class (``alpha``, ``steps``,
-            ``random_start``, ``decay`` ...).
+        **kwargs: the arguments of :class:`~robustseg.attacks.Attack` except ``norm``
+            (``eps`` is passed as the class's ``eps``, ``ignore_index`` is mapped to
+            -100, ``seed`` seeds torchattacks' random numbers, ``targeted`` / ``target``
+            run the ``targeted_by_label`` mode), and the class's own (``alpha``,
+            ``steps``, ``random_start``, ``decay`` ...), passed to it.
 
     Raises:
         ConfigError: an unsupported class (with the reason), an argument the class does
@@ -176,39 +190,10 @@ class TorchAttack(Attack):
         MissingDependencyError: torchattacks is not installed.
     """
 
-    def __init__(
-        self,
-        attack_class: str,
-        *,
-        eps: float = 0.01,
-        ignore_index: int = 255,
-        seed: int = 0,
-        targeted: bool = False,
-        target: str | torch.Tensor | None = None,
-        free_class: int = 1,
-        **kwargs: Any,
-    ) -> None:
-        if attack_class in UNSUPPORTED:
-            raise ConfigError(
-                f"torchattacks.{attack_class} does not work on dense segmentation logits: "
-                f"{UNSUPPORTED[attack_class]}",
-                hint=f"supported: {', '.join('ta:' + n for n in SUPPORTED)}",
-            )
-        if attack_class not in SUPPORTED:
-            raise ConfigError(
-                f"Unknown torchattacks class '{attack_class}'",
-                hint=f"supported: {', '.join('ta:' + n for n in SUPPORTED)}",
-            )
-        norm = SUPPORTED[attack_class][0]
-        super().__init__(
-            eps=eps,
-            norm=norm,
-            ignore_index=ignore_index,
-            seed=seed,
-            targeted=targeted,
-            target=target,
-            free_class=free_class,
-        )
+    def __init__(self, attack_class: str, **kwargs: Any) -> None:
+        _check_class(attack_class)
+        common = {key: kwargs.pop(key) for key in _COMMON if key in kwargs}
+        super().__init__(norm=SUPPORTED[attack_class][0], **common)
         self.attack_class = attack_class
         self.name = f"ta:{attack_class}"
         if "steps" in kwargs:
@@ -245,12 +230,8 @@ class TorchAttack(Attack):
         return attack
 
     def _perturb(
-        self,
-        forward: CheckedForward,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        rng: RandomSource,
-    ) -> torch.Tensor:
+        self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
+    ) -> Tensor:
         attack = self._build(forward, images.device)
         ta_labels = labels.masked_fill(labels == self.ignore_index, TA_IGNORE_INDEX)
         run: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = attack

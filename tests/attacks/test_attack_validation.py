@@ -25,7 +25,7 @@ NATIVE = ["fgsm", "pgd", "bim", "segpgd", "cospgd"]
         ({"eps": "0.1"}, r"`eps` to be a float"),
         ({"norm": "l3"}, r"`norm`"),
         ({"seed": 1.5}, r"`seed`"),
-        ({"targeted": "yes"}, r"`targeted`"),
+        ({"targeted": "nope"}, r"`targeted`"),  # "yes" is a strict bool (parse_bool)
         ({"target": "obstacle-to-fre"}, r"Did you mean 'obstacle-to-free'"),
         ({"target": torch.zeros(1, 4, 4)}, r"`target`"),
         ({"free_class": -1}, r"`free_class`"),

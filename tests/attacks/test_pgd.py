@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from attack_helpers import create_attack, make_batch, make_tiny
 
 from robustseg import ATTACKS
-from robustseg.attacks._steps import per_image_score
+from robustseg.attacks.steps import per_image_score
 
 
 def test_default_alpha() -> None:

@@ -1,4 +1,9 @@
-"""Input checks of the attacks (tensors); argument checks live in :mod:`robustseg.validation`."""
+"""Checks of the tensors an attack is called with: images, labels, sample ids.
+
+Public and stable, for attack and defense plugins that take the same inputs; argument
+checks (``eps``, ``steps`` ...) are in :mod:`robustseg.validation`. Every check raises
+:class:`~robustseg.errors.ConfigError` naming the argument and what is wrong.
+"""
 
 from __future__ import annotations
 
@@ -7,18 +12,48 @@ from typing import Any
 import torch
 
 from robustseg.errors import ConfigError
-from robustseg.validation import (  # noqa: F401  (re-exported while callers move)
-    NORMS,
-    check_bool,
-    check_eps,
-    check_int,
-    check_norm,
-    check_positive_float,
-)
+from robustseg.models.base import check_images
+
+__all__ = ["ATTACK_DTYPES", "check_attack_images", "check_labels", "check_sample_ids"]
+
+#: The image dtypes an attack accepts: its arithmetic runs in the images' dtype.
+ATTACK_DTYPES = (torch.float32, torch.float64)
+
+
+def check_attack_images(images: Any) -> torch.Tensor:
+    """``images`` as an attack input: a float32 or float64 batch ``[B, 3, H, W]`` in [0, 1].
+
+    The attack's steps and its projection onto the eps ball run in the images' dtype
+    (the model still sees its own dtype). Half precision is refused: float16 and
+    bfloat16 are too coarse for the ball (near 1 their spacing is 2^-11 and 2^-8, a
+    large part of an eps of 0.01), so rounding the result would leave it.
+
+    Raises:
+        ConfigError: not an image batch in [0, 1] (see
+            :func:`~robustseg.models.base.check_images`), or a dtype other than float32
+            and float64, naming it.
+    """
+    check_images(images)
+    if images.dtype not in ATTACK_DTYPES:
+        raise ConfigError(
+            f"Expected `images` of dtype torch.float32 or torch.float64 for an attack, "
+            f"but got {images.dtype}",
+            hint="the eps ball is defined in float32 pixel space and half precision cannot "
+            "hold it; attack images.float() and cast the result if you need to",
+        )
+    return images
 
 
 def check_labels(labels: Any, images: torch.Tensor, *, name: str = "labels") -> torch.Tensor:
     """``labels`` as an int64 tensor ``[B, H, W]`` matching ``images`` ``[B, 3, H, W]``.
+
+    Args:
+        labels: the tensor to check.
+        images: the image batch it belongs to.
+        name: the argument name used in messages (``labels``, ``target_mask`` ...).
+
+    Returns:
+        ``labels`` as int64 on the images' device.
 
     Raises:
         ConfigError: not a tensor, not integer, a batch size or spatial size mismatch.
@@ -51,6 +86,13 @@ def check_labels(labels: Any, images: torch.Tensor, *, name: str = "labels") -> 
 
 def check_sample_ids(sample_ids: Any, batch: int) -> list[int] | None:
     """``sample_ids`` as a list of ``batch`` ints, or ``None``.
+
+    Args:
+        sample_ids: ``None``, a sequence of ints or a 1-d integer tensor.
+        batch: the number of images.
+
+    Returns:
+        A list of ``batch`` ints, or ``None`` when ``sample_ids`` is ``None``.
 
     Raises:
         ConfigError: wrong type or length.

@@ -1,0 +1,257 @@
+"""The step loop of gradient attacks: random starts, projected steps and restart scores.
+
+Public and stable, for attack and defense plugins: an attack built on :func:`iterate`
+takes exactly the steps of robustseg's PGD (its arithmetic mirrors torchattacks' PGD /
+PGDL2 operation for operation, so that with the same start both give bit-identical
+iterates), and a start drawn with :func:`random_start` from a
+:class:`~robustseg.seeding.RandomSource` is reproducible per image. A plugin supplies
+only its loss (see :mod:`robustseg.attacks.losses`; a loss that names ``clean_logits``
+receives the model's prediction on the clean images)::
+
+    >>> import torch
+    >>> from robustseg.attacks.losses import cross_entropy_loss
+    >>> from robustseg.attacks.steps import iterate, random_start
+    >>> from robustseg.seeding import RandomSource
+    >>> model = torch.nn.Conv2d(3, 2, 1)
+    >>> images, labels = torch.rand(1, 3, 4, 4), torch.zeros(1, 4, 4, dtype=torch.long)
+    >>> start = random_start(images, 0.03, "linf", RandomSource(0, None, "cpu"))
+    >>> adv = iterate(model, cross_entropy_loss, images, labels, start,
+    ...               eps=0.03, alpha=0.01, steps=3, norm="linf")
+    >>> bool((adv - images).abs().max() <= 0.03 + 1e-6)
+    True
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from robustseg.seeding import RandomSource
+
+__all__ = [
+    "L2_DIVISION_EPS",
+    "clean_logits_for",
+    "iterate",
+    "loss_gradient",
+    "per_image_score",
+    "random_start",
+    "wants_clean_logits",
+]
+
+# torchattacks' PGDL2 default; keeps a zero gradient from dividing by zero.
+L2_DIVISION_EPS = 1e-10
+
+Forward = Callable[[torch.Tensor], torch.Tensor]
+
+
+def random_start(images: torch.Tensor, eps: float, norm: str, rng: RandomSource) -> torch.Tensor:
+    """A random point of the ``eps`` ball around ``images``, clipped to [0, 1].
+
+    L-inf: uniform in the cube. L2: a random direction and a uniform radius in
+    ``[0, eps]``, as torchattacks' PGDL2.
+
+    Args:
+        images: the clean images ``[B, 3, H, W]``.
+        eps: the radius of the ball.
+        norm: ``"linf"`` or ``"l2"``.
+        rng: the random source (per image with sample ids).
+
+    Returns:
+        A new tensor like ``images``.
+    """
+    if norm == "linf":
+        noise = rng.uniform_(torch.empty_like(images), -eps, eps)
+        return noise.add_(images).clamp_(0.0, 1.0)
+    batch = images.shape[0]
+    delta = rng.normal_(torch.empty_like(images))
+    norms = delta.view(batch, -1).norm(p=2, dim=1).view(batch, 1, 1, 1)
+    radius = rng.uniform_(torch.zeros_like(norms), 0.0, 1.0)
+    delta *= radius / norms * eps
+    return delta.add_(images).clamp_(0.0, 1.0)
+
+
+def wants_clean_logits(loss_fn: Callable[..., Any]) -> bool:
+    """Whether the attack loss ``loss_fn`` names a ``clean_logits`` parameter."""
+    try:
+        return "clean_logits" in inspect.signature(loss_fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def clean_logits_for(
+    forward: Forward, loss_fn: Callable[..., Any], images: torch.Tensor
+) -> torch.Tensor | None:
+    """``forward(images)`` without gradients if ``loss_fn`` asks for ``clean_logits``.
+
+    Returns:
+        The detached clean logits, or ``None`` (no forward) for losses that do not ask.
+    """
+    if not wants_clean_logits(loss_fn):
+        return None
+    with torch.no_grad():
+        return forward(images).detach()
+
+
+def loss_gradient(
+    forward: Forward,
+    loss_fn: Callable[..., torch.Tensor],
+    x: torch.Tensor,
+    labels: torch.Tensor,
+    *,
+    step: int,
+    steps: int,
+    ignore_index: int,
+    targeted: bool,
+    clean_logits: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The gradient of ``loss_fn(forward(x), labels, ...)`` with respect to ``x`` only.
+
+    No parameter ``.grad`` is written, and the graph is freed on return.
+
+    Args:
+        forward: ``forward(x) -> logits``.
+        loss_fn: an attack loss (see :mod:`robustseg.attacks.losses`).
+        x: the point to differentiate at; it is set to require gradients.
+        labels: ``[B, H, W]`` labels (or the target mask when ``targeted``).
+        step: the 1-based step passed to the loss.
+        steps: the number of steps passed to the loss.
+        ignore_index: the label value the loss ignores.
+        targeted: passed to the loss.
+        clean_logits: passed to the loss when given (see :func:`clean_logits_for`).
+
+    Returns:
+        A tensor like ``x``.
+    """
+    extra = {} if clean_logits is None else {"clean_logits": clean_logits}
+    with torch.enable_grad():
+        x.requires_grad_(True)
+        loss = loss_fn(
+            forward(x),
+            labels,
+            step=step,
+            steps=steps,
+            ignore_index=ignore_index,
+            targeted=targeted,
+            **extra,
+        )
+        (grad,) = torch.autograd.grad(loss, x)
+    return grad
+
+
+def _project_(
+    adv: torch.Tensor, images: torch.Tensor, delta: torch.Tensor, eps: float, norm: str
+) -> None:
+    """Project ``adv`` onto the ``eps`` ball around ``images`` and [0, 1], in place."""
+    torch.sub(adv, images, out=delta)
+    if norm == "linf":
+        delta.clamp_(-eps, eps)
+    else:
+        batch = images.shape[0]
+        delta_norms = delta.view(batch, -1).norm(p=2, dim=1)
+        factor = torch.clamp_max(eps / delta_norms, 1.0)
+        delta.mul_(factor.view(batch, 1, 1, 1))
+    torch.add(images, delta, out=adv)
+    adv.clamp_(0.0, 1.0)
+
+
+def _ascend_(adv: torch.Tensor, grad: torch.Tensor, alpha: float, norm: str) -> None:
+    """One ascent step of size ``alpha`` along ``grad`` (its sign, or its L2 direction)."""
+    if norm == "linf":
+        adv.add_(grad.sign_(), alpha=alpha)
+        return
+    batch = grad.shape[0]
+    grad_norms = grad.view(batch, -1).norm(p=2, dim=1) + L2_DIVISION_EPS
+    grad.div_(grad_norms.view(batch, 1, 1, 1)).mul_(alpha)
+    adv.add_(grad)
+
+
+def iterate(
+    forward: Forward,
+    loss_fn: Callable[..., torch.Tensor],
+    images: torch.Tensor,
+    labels: torch.Tensor,
+    adv: torch.Tensor,
+    *,
+    eps: float,
+    alpha: float,
+    steps: int,
+    norm: str,
+    ignore_index: int = 255,
+    targeted: bool = False,
+) -> torch.Tensor:
+    """``steps`` projected gradient-ascent steps on ``loss_fn`` from ``adv`` (in place).
+
+    Each step ascends the loss by ``alpha`` (L-inf: ``alpha * sign(grad)``; L2:
+    ``alpha * grad / ||grad||_2``), then projects onto the ``eps`` ball around ``images``
+    and clips to [0, 1]. One forward and one backward to the input per step; the graph
+    of a step is freed before the next one (no growth with ``steps``), and the iterate,
+    the perturbation and the gradient reuse their buffers. Gradients are taken with
+    respect to the input only (``torch.autograd.grad``), with autograd enabled inside
+    even when the caller runs under ``torch.no_grad()``.
+
+    A loss that names ``clean_logits`` receives ``forward(images)``, computed once here
+    without gradients (the reference prediction, e.g. for TRADES' KL).
+
+    Args:
+        forward: ``forward(x) -> logits [B, C, H, W]`` (a model or a checked forward).
+        loss_fn: an attack loss (see :mod:`robustseg.attacks.losses`), called with
+            ``step`` (1-based), ``steps``, ``ignore_index``, ``targeted`` and, when it
+            asks for them, ``clean_logits``.
+        images: the clean images ``[B, 3, H, W]`` in [0, 1], detached.
+        labels: ``[B, H, W]`` labels (or the target mask when ``targeted``).
+        adv: the start, inside the ball; updated in place and returned.
+        eps: the radius of the ball.
+        alpha: the step size.
+        steps: the number of steps.
+        norm: ``"linf"`` or ``"l2"``.
+        ignore_index: the label value the loss ignores.
+        targeted: passed to the loss (targeted losses are negated).
+
+    Returns:
+        ``adv``, detached, after the last step.
+    """
+    clean_logits = clean_logits_for(forward, loss_fn, images)
+    delta = torch.empty_like(images)
+    for step in range(1, steps + 1):
+        grad = loss_gradient(
+            forward,
+            loss_fn,
+            adv,
+            labels,
+            step=step,
+            steps=steps,
+            ignore_index=ignore_index,
+            targeted=targeted,
+            clean_logits=clean_logits,
+        )
+        with torch.no_grad():
+            _ascend_(adv, grad, alpha, norm)
+            _project_(adv, images, delta, eps, norm)
+        del grad
+    adv.requires_grad_(False)
+    return adv
+
+
+def per_image_score(
+    logits: torch.Tensor, labels: torch.Tensor, *, ignore_index: int, targeted: bool
+) -> torch.Tensor:
+    """How well an attack did on each image, for keeping the best of several restarts.
+
+    Args:
+        logits: the model's logits on the adversarial images ``[B, C, H, W]``.
+        labels: ``[B, H, W]`` labels (or the target mask when ``targeted``).
+        ignore_index: the label value that does not count.
+        targeted: score pixels predicted as their target instead of misclassified ones.
+
+    Returns:
+        ``[B]`` floats: the fraction of valid pixels misclassified (untargeted) or
+        predicted as their target (targeted).
+    """
+    pred = logits.argmax(dim=1)
+    valid = labels != ignore_index
+    hit = (pred == labels) if targeted else (pred != labels)
+    count = valid.sum(dim=(1, 2)).clamp_(min=1)
+    return (hit & valid).sum(dim=(1, 2)).float() / count
