@@ -10,9 +10,10 @@ import sys
 import pytest
 import torch
 
-from robustseg import DATASETS, DEFENSES
-from robustseg.engine import build_model
+from robustseg import ATTACKS, DATASETS, DEFENSES, MODELS
+from robustseg.attacks.losses import LOSSES
 from robustseg.errors import ConfigError
+from robustseg.seeding import RandomSource
 
 
 def _installed() -> bool:
@@ -33,6 +34,16 @@ if not _installed():
         "robustseg-trades is not installed (pip install --no-deps -e plugins/robustseg-trades)",
         allow_module_level=True,
     )
+
+
+def build_model(name: str, *, seed: int, **kwargs: object) -> torch.nn.Module:
+    """``MODELS.create`` with the initialisation seeded (as the engine's build_model)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return MODELS.create(name, **kwargs)
+
+
+import robustseg_trades  # noqa: E402  (after the installed check)
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +90,8 @@ def test_loss_terms_and_kl_attack(batch: tuple[torch.Tensor, torch.Tensor]) -> N
     assert float(adv.min()) >= 0.0 and float(adv.max()) <= 1.0
     again = defense.adversarial_kl(model, images, labels, sample_ids=[0, 1, 2, 3])
     assert torch.equal(adv, again)
+    assert defense.describe()["attack"]["loss"] == "trades-kl"
+    assert defense.describe()["attack"]["version"] == robustseg_trades.__version__
     # The examples raise the KL above that of the random start alone.
     start_only = DEFENSES.create("trades", beta=2.0, eps=0.0)
     assert start_only.loss(model, images, labels)[1]["kl"] < logs["kl"]
@@ -109,3 +122,81 @@ def test_bad_arguments() -> None:
         DEFENSES.create("trades", steps=0)
     with pytest.raises(ConfigError, match="`eps`"):
         DEFENSES.create("trades", eps=2.0)
+    with pytest.raises(ConfigError, match="`init_std`"):
+        DEFENSES.create("trades", init_std=float("nan"))
+    with pytest.raises(ConfigError, match="`sample_ids`"):
+        DEFENSES.create("trades").adversarial_kl(
+            build_model("segformer", variant="tiny", num_classes=2, seed=0),
+            torch.rand(2, 3, 16, 16),
+            torch.zeros(2, 16, 16, dtype=torch.long),
+            sample_ids=[0],
+        )
+
+
+# Recorded from the plugin's previous, self-contained implementation (robustseg-trades
+# 0.1.0, commit c909231, its own PGD loop and KL), with init_std=0 so that the start does
+# not depend on how the noise is seeded (0.2.0 seeds it with robustseg.seeding): the
+# training-loss logs of a fresh tiny SegFormer after one adversarial_kl call, and the sum
+# of |adv - x| and of adv - x of that call.
+OLD_IMPLEMENTATION = [
+    (
+        {"beta": 2.0, "eps": 0.02, "steps": 2},
+        {"ce_clean": 0.6932845711708069, "kl": 0.001721553853712976, "total": 0.6967276930809021},
+        (159.7088623046875, -1.4410851001739502),
+    ),
+    (
+        {"beta": 6.0, "eps": 0.03, "steps": 5, "alpha": 0.01},
+        {"ce_clean": 0.6932845711708069, "kl": 0.000577545550186187, "total": 0.6967498660087585},
+        (267.11590576171875, -11.016063690185547),
+    ),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "logs", "sums"), OLD_IMPLEMENTATION)
+def test_same_numbers_as_the_old_implementation(
+    batch: tuple[torch.Tensor, torch.Tensor],
+    kwargs: dict[str, float],
+    logs: dict[str, float],
+    sums: tuple[float, float],
+) -> None:
+    images, labels = batch
+    defense = DEFENSES.create("trades", init_std=0.0, **kwargs)
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    delta = defense.adversarial_kl(model, images, labels) - images
+    torch.manual_seed(0)  # the train-mode forwards (dropout) draw from the global RNG
+    _, got = defense.loss(model, images, labels)
+    assert got == pytest.approx(logs, rel=1e-5, abs=1e-7)
+    assert (float(delta.abs().sum()), float(delta.sum())) == pytest.approx(sums, rel=1e-4)
+
+
+def test_start_comes_from_the_random_source(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
+    """With no steps to take (alpha so small that nothing moves), the start is the result:
+    x + init_std * N(0, 1) clipped, the noise drawn per image from (seed, sample id)."""
+    images, labels = batch
+    defense = DEFENSES.create("trades", eps=0.05, steps=1, alpha=1e-12, init_std=0.01, seed=4)
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    adv = defense.adversarial_kl(model, images, labels, sample_ids=[5, 6, 7, 8])
+    noise = RandomSource(4, [5, 6, 7, 8], "cpu").normal_(torch.empty_like(images))
+    expected = (images + 0.01 * noise).clamp(0.0, 1.0)
+    torch.testing.assert_close(adv, expected, atol=1e-6, rtol=0)
+    alone = defense.adversarial_kl(model, images[2:3], labels[2:3], sample_ids=[7])
+    torch.testing.assert_close(alone, adv[2:3], atol=1e-6, rtol=0)
+
+
+def test_kl_loss_is_an_attack_loss_for_pgd(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
+    """The plugin's loss, found through its entry point, drives pgd: the step loop passes
+    it the clean logits, and the attack raises the KL to the clean prediction."""
+    images, labels = batch
+    assert LOSSES.entry("trades-kl").source == "robustseg-trades"
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=0).eval()
+    attack = ATTACKS.create("pgd", loss="trades-kl", eps=0.03, steps=3, seed=1)
+    adv = attack(model, images, labels)
+    loss = LOSSES.get("trades-kl")
+    with torch.no_grad():
+        clean = model(images)
+        start = ATTACKS.create("pgd", loss="trades-kl", eps=0.03, steps=1, alpha=1e-12, seed=1)
+        kl_start = loss(
+            model(start(model, images, labels)), labels, clean_logits=clean, ignore_index=255
+        )
+        kl_adv = loss(model(adv), labels, clean_logits=clean, ignore_index=255)
+    assert float(kl_adv) > float(kl_start) > 0.0

@@ -1,43 +1,78 @@
 """robustseg-trades: the TRADES defense (Zhang et al. 2019) as a robustseg plugin.
 
-This distribution adds one defense, ``trades``, to robustseg's ``DEFENSES`` registry through
-the entry point group ``robustseg.defenses`` (see ``pyproject.toml``); it uses only
-robustseg's public API. After ``pip install robustseg-trades``::
+This distribution adds the defense ``trades`` to robustseg's ``DEFENSES`` registry
+(entry point group ``robustseg.defenses``) and its attack loss ``trades-kl`` to
+``LOSSES`` (group ``robustseg.attack_losses``, so ``pgd`` can use it too). It is built
+only on robustseg's public building blocks: the step loop
+(:func:`robustseg.attacks.steps.iterate`), the random source
+(:class:`robustseg.seeding.RandomSource`), the input and argument checks. After
+``pip install robustseg-trades``::
 
     >>> from robustseg import DEFENSES
     >>> defense = DEFENSES.create("trades", beta=6.0, eps=0.01, steps=3)
     >>> defense.describe()["attack"]["loss"]
-    'kl'
+    'trades-kl'
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
+from robustseg.attacks.checks import check_sample_ids
+from robustseg.attacks.pgd import default_alpha
+from robustseg.attacks.steps import iterate
 from robustseg.defenses import Defense, check_batch
 from robustseg.errors import ConfigError
+from robustseg.seeding import RandomSource
+from robustseg.validation import (
+    check_eps,
+    check_int,
+    check_nonnegative_float,
+    check_positive_float,
+)
 
-__all__ = ["TradesDefense", "__version__"]
+__all__ = ["TradesDefense", "__version__", "trades_kl_loss"]
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 
-def _number(value: Any, name: str, *, low: float, strict: bool) -> float:
-    ok = not isinstance(value, bool) and isinstance(value, (int, float))
-    ok = ok and math.isfinite(float(value)) and (value > low if strict else value >= low)
-    if not ok:
-        bound = f"> {low:g}" if strict else f">= {low:g}"
-        raise ConfigError(
-            f"Expected argument `{name}` of defense 'trades' to be a float {bound}, "
-            f"but got {value!r}"
-        )
-    return float(value)
+def trades_kl_loss(
+    logits: Tensor,
+    labels: Tensor,
+    *,
+    clean_logits: Tensor,
+    ignore_index: int,
+    targeted: bool = False,
+    **unused: Any,
+) -> Tensor:
+    """TRADES' robustness term: ``KL(p_clean || p_adv)`` per pixel, mean over valid pixels.
+
+    ``p`` is the softmax over classes at each pixel (computed in float32). As an attack
+    loss (``ATTACKS.create("pgd", loss="trades-kl")``) the step loop passes the clean
+    logits, computed once without gradients; in the training loss they carry gradients.
+
+    Args:
+        logits: the adversarial logits ``[B, C, H, W]``.
+        labels: ``[B, H, W]``; only their ``ignore_index`` pixels are used (left out).
+        clean_logits: the logits of the clean images, like ``logits``.
+        ignore_index: the label of unlabelled pixels.
+        targeted: negate the term (the convention of targeted attack losses).
+        **unused: the other attack-loss arguments (``step``, ``steps``).
+
+    Returns:
+        A scalar tensor.
+    """
+    valid = (labels != ignore_index).float()
+    log_p = F.log_softmax(clean_logits.float(), dim=1)
+    log_q = F.log_softmax(logits.float(), dim=1)
+    kl = (log_p.exp() * (log_p - log_q)).sum(dim=1)
+    value = (kl * valid).sum() / valid.sum().clamp_min(1)
+    return -value if targeted else value
 
 
 class TradesDefense(Defense):
@@ -45,16 +80,16 @@ class TradesDefense(Defense):
     Accuracy", applied per pixel to segmentation.
 
     ``L = CE(f(x), y) + beta * mean_pixels KL(p(x) || p(x_adv))`` where ``p`` is the softmax
-    over classes at each pixel and the mean runs over the non-ignored pixels. The adversarial
-    example maximises that KL divergence (not the CE to the labels): L-inf PGD in pixel space
-    [0, 1], ``x_adv <- proj(x_adv + alpha * sign(grad KL))``, started at
-    ``x + 0.001 * N(0, 1)`` as in the authors' code, with the model in eval mode and the
-    clean prediction ``p(x)`` held fixed during the attack. The loss forward passes (clean
-    and adversarial) then run in train mode.
+    over classes at each pixel and the mean runs over the non-ignored pixels
+    (:func:`trades_kl_loss`). The adversarial example maximises that KL divergence (not
+    the CE to the labels): robustseg's L-inf PGD steps in pixel space [0, 1] on
+    :func:`trades_kl_loss`, started at ``x + init_std * N(0, 1)`` as in the authors' code,
+    with the model in eval mode and the clean prediction ``p(x)`` held fixed during the
+    attack. The loss forward passes (clean and adversarial) then run in train mode.
 
-    Norm: L-inf, radius ``eps`` (pixel space). The noise of the start is drawn per image from
-    a generator seeded by ``(seed, sample_id)`` (or by ``seed`` and the position in the batch
-    without sample ids), so training is reproducible.
+    Norm: L-inf, radius ``eps`` (pixel space). The start's noise comes from a
+    :class:`~robustseg.seeding.RandomSource`: per image from ``(seed, sample_id)`` with
+    sample ids, else from ``seed`` for the batch, so training is reproducible.
 
     Args:
         beta: weight of the KL (robustness) term; the paper's CIFAR-10 value is 6.
@@ -93,84 +128,46 @@ class TradesDefense(Defense):
                 hint="set eps, steps and alpha of the trades defense instead",
             )
         super().__init__(attack=None, ignore_index=ignore_index)
-        self.beta = _number(beta, "beta", low=0.0, strict=False)
-        self.eps = _number(eps, "eps", low=0.0, strict=False)
-        if self.eps > 1:
-            raise ConfigError(f"Expected argument `eps` of defense 'trades' in [0, 1], got {eps}")
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-            raise ConfigError(
-                f"Expected argument `steps` of defense 'trades' to be an int >= 1, got {steps!r}"
-            )
-        self.steps = steps
+        self.beta = check_nonnegative_float("beta", beta)
+        self.eps = check_eps(eps, norm="linf")
+        self.steps = check_int("steps", steps, minimum=1)
         self.alpha = (
-            2.5 * self.eps / steps if alpha is None else _number(alpha, "alpha", low=0, strict=True)
+            default_alpha(self.eps, self.steps)
+            if alpha is None
+            else check_positive_float("alpha", alpha)
         )
-        self.init_std = _number(init_std, "init_std", low=0.0, strict=False)
-        if isinstance(seed, bool) or not isinstance(seed, int):
-            raise ConfigError(
-                f"Expected argument `seed` of defense 'trades' to be an int: {seed!r}"
-            )
-        self.seed = seed
+        self.init_std = check_nonnegative_float("init_std", init_std)
+        self.seed = check_int("seed", seed)
 
     def params(self) -> dict[str, Any]:
         """``beta`` and ``ignore_index`` (the attack's parameters are under ``attack``)."""
         return {"beta": self.beta, **super().params()}
 
     def describe(self) -> dict[str, Any]:
-        """Name, ``beta`` and the inner KL attack's parameters."""
+        """Name, ``beta`` and the inner KL attack's parameters (with the plugin version)."""
         return {
             **super().describe(),
             "attack": {
                 "name": "trades-kl-pgd",
-                "loss": "kl",
+                "loss": "trades-kl",
                 "norm": "linf",
                 "eps": self.eps,
                 "steps": self.steps,
                 "alpha": self.alpha,
                 "init_std": self.init_std,
                 "seed": self.seed,
+                "version": __version__,
             },
         }
-
-    def _pixel_kl(
-        self, log_p_clean: torch.Tensor, logits_adv: torch.Tensor, valid: torch.Tensor
-    ) -> torch.Tensor:
-        # KL(p_clean || p_adv) per pixel, averaged over the valid pixels.
-        log_q = F.log_softmax(logits_adv.float(), dim=1)
-        kl = (log_p_clean.exp() * (log_p_clean - log_q)).sum(dim=1)
-        return (kl * valid).sum() / valid.sum().clamp_min(1)
-
-    def _start(
-        self, images: torch.Tensor, sample_ids: Sequence[int] | torch.Tensor | None
-    ) -> torch.Tensor:
-        ids = (
-            list(range(images.shape[0]))
-            if sample_ids is None
-            else [
-                int(i) for i in (sample_ids.tolist() if torch.is_tensor(sample_ids) else sample_ids)
-            ]
-        )
-        if len(ids) != images.shape[0]:
-            raise ConfigError(
-                f"Expected one sample id per image ({images.shape[0]}), but got {len(ids)}"
-            )
-        noise = torch.empty_like(images)
-        for row, sample in enumerate(ids):
-            generator = torch.Generator(device=images.device)
-            generator.manual_seed((self.seed * 1_000_003 + sample) % (2**63 - 1))
-            noise[row] = torch.randn(
-                images.shape[1:], generator=generator, device=images.device, dtype=images.dtype
-            )
-        return (images + self.init_std * noise).clamp(0.0, 1.0)
 
     def adversarial_kl(
         self,
         model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
+        images: Tensor,
+        labels: Tensor,
         *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> torch.Tensor:
+        sample_ids: Sequence[int] | Tensor | None = None,
+    ) -> Tensor:
         """The KL-maximising adversarial images (eval mode, detached, in the eps ball).
 
         Args:
@@ -181,42 +178,48 @@ class TradesDefense(Defense):
 
         Returns:
             The adversarial images.
+
+        Raises:
+            ConfigError: ``sample_ids`` of the wrong type or length.
         """
         images = images.detach()
+        ids = check_sample_ids(sample_ids, images.shape[0])
         if self.eps == 0:
             return images.clone()
-        valid = (labels != self.ignore_index).float()
+        noise = RandomSource(self.seed, ids, images.device).normal_(torch.empty_like(images))
+        start = noise.mul_(self.init_std).add_(images).clamp_(0.0, 1.0)
         with self.eval_mode(model):
-            with torch.no_grad():
-                log_p_clean = F.log_softmax(model(images).float(), dim=1)
-            adv = self._start(images, sample_ids)
-            for _ in range(self.steps):
-                adv.requires_grad_(True)
-                with torch.enable_grad():
-                    kl = self._pixel_kl(log_p_clean, model(adv), valid)
-                    (grad,) = torch.autograd.grad(kl, adv)
-                adv = adv.detach() + self.alpha * grad.sign()
-                adv = torch.min(torch.max(adv, images - self.eps), images + self.eps)
-                adv = adv.clamp(0.0, 1.0)
+            adv = iterate(
+                model,
+                trades_kl_loss,
+                images,
+                labels,
+                start,
+                eps=self.eps,
+                alpha=self.alpha,
+                steps=self.steps,
+                norm="linf",
+                ignore_index=self.ignore_index,
+            )
         return adv.detach()
 
     def loss(
         self,
         model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
+        images: Tensor,
+        labels: Tensor,
         *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+        sample_ids: Sequence[int] | Tensor | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:
         """``CE(clean) + beta * KL(p_clean || p_adv)``; logs ``ce_clean``, ``kl``, ``total``."""
         check_batch(images, labels)
         adv = self.adversarial_kl(model, images, labels, sample_ids=sample_ids)
-        valid = (labels != self.ignore_index).float()
         with self.train_mode(model):
             logits_clean = model(images)
             logits_adv = model(adv)
         ce_clean = self.ce(logits_clean, labels)
-        log_p_clean = F.log_softmax(logits_clean.float(), dim=1)
-        kl = self._pixel_kl(log_p_clean, logits_adv, valid)
+        kl = trades_kl_loss(
+            logits_adv, labels, clean_logits=logits_clean, ignore_index=self.ignore_index
+        )
         total = ce_clean + self.beta * kl
         return total, self.logs({"ce_clean": ce_clean, "kl": kl, "total": total})
