@@ -1,8 +1,7 @@
 """Seeding, autocast and the DataLoader plumbing shared by train and evaluate.
 
 The device choice is :func:`robustseg.engine.distributed.resolve_device` (it depends on the
-process's rank); it and :func:`robustseg._modes.eval_mode` are re-exported here for the modules
-that still import them from this one.
+process's rank), re-exported here for the modules that import it from this one.
 """
 
 from __future__ import annotations
@@ -16,13 +15,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from robustseg._modes import eval_mode
 from robustseg.engine.distributed import resolve_device
 
 __all__ = [
     "IndexedDataset",
     "autocast",
-    "eval_mode",
     "make_loader",
     "resolve_device",
     "seed_everything",

@@ -35,7 +35,8 @@ each rank takes its slice of every single-process batch
 the attacks see the same per-image seeds as in one process. BatchNorm becomes SyncBatchNorm
 on CUDA; on CPU (gloo) it stays per-rank BatchNorm (statistics of the local batch; rank 0's
 running statistics are broadcast). Rank 0 alone resumes, writes checkpoints and
-``metrics.jsonl``; its decisions and the optimizer state are broadcast.
+``metrics.jsonl``; its decisions and the optimisation state (optimizer, gradient scaler,
+schedule) are broadcast.
 """
 
 from __future__ import annotations
