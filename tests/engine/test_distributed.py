@@ -21,7 +21,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from robustseg import ATTACKS, DEFENSES
-from robustseg.engine import TrainConfig, _runtime, distributed, evaluate, resolve_device, train
+from robustseg.engine import TrainConfig, distributed, evaluate, resolve_device, train
 from robustseg.engine._runtime import make_loader
 from robustseg.errors import ConfigError
 from robustseg.models import wrap_module
@@ -122,7 +122,7 @@ def test_single_process_helpers_without_group() -> None:
 
 
 def test_one_resolve_device() -> None:
-    assert distributed.resolve_device is resolve_device is _runtime.resolve_device
+    assert distributed.resolve_device is resolve_device
     assert resolve_device("cpu") == resolve_device(torch.device("cpu")) == torch.device("cpu")
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
     # Without a group a device is kept as it is (LOCAL_RANK only counts under torchrun).
