@@ -277,3 +277,17 @@ def test_cli_image_size_takes_side_or_height_x_width(tmp_path: Path) -> None:
     assert bench_settings(None, flags, quick=False).image_size == (32, 48)
     with pytest.raises(ConfigError, match="--image-size"):
         parse_image_size("32y48")
+
+
+def test_cli_unknown_train_key_is_one_error_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path, "[train]\nbatchsize = 4\n")
+    with pytest.raises(SystemExit) as info:
+        main(["bench", str(path), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert info.value.code == 1
+    err = capsys.readouterr().err
+    assert err.startswith(
+        f"Error: {path}: [train] unknown key `batchsize`. Did you mean `batch_size`?\n"
+    )
+    assert "Traceback" not in err and not (tmp_path / "o").exists()
