@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 
 _QUICK_HELP = (
     "A real, small run: 48 px, 64/32 images, 2 epochs; PGD-3 at eps 0, 0.01, 0.03 unless "
-    "the config names its own attacks / eps (~25 s on 2 CPU cores)."
+    "the config names its own attacks / eps."
 )
 
 ConfigArgument = Annotated[
