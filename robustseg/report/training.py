@@ -14,24 +14,29 @@ __all__ = ["METRICS_LOG", "TrainingLog", "TrainingSection", "build_training"]
 
 #: The engine's per-epoch log in a training's cache folder.
 METRICS_LOG = "metrics.jsonl"
+#: The loss term charted for every training (the objective); else its first term.
+TOTAL = "total"
 
 
 @dataclass
 class TrainingLog:
-    """One training: its per-epoch table, its loss chart, and notes on its log file."""
+    """One training: its per-epoch table and notes on its log file."""
 
     name: str
     columns: list[str]
     rows: list[list[str]]
-    chart: plots.Chart | None = None
     notes: list[str] = field(default_factory=list)
 
 
 @dataclass
 class TrainingSection:
-    """Every training's log, and the validation mIoU of all of them in one chart."""
+    """Every training's log; the loss and the validation mIoU of all of them, one chart each.
+
+    Two charts whatever the number of trainings: one line per training in each.
+    """
 
     logs: list[TrainingLog] = field(default_factory=list)
+    loss_chart: plots.Chart | None = None
     val_chart: plots.Chart | None = None
 
 
@@ -74,10 +79,14 @@ def _series(records: list[dict[str, Any]], read: Any) -> list[tuple[float, float
     return [(x, float(y)) for x, y in values if isinstance(y, (int, float))]
 
 
-def _log(name: str, records: list[dict[str, Any]], charts: bool) -> TrainingLog:
+def _terms(records: list[dict[str, Any]]) -> list[str]:
     terms: list[str] = []
     for record in records:
         terms += [k for k in record.get("train") or {} if k not in terms]
+    return terms
+
+
+def _log(name: str, records: list[dict[str, Any]], terms: list[str]) -> TrainingLog:
     rows = []
     for r in records:
         train = r.get("train") or {}
@@ -90,14 +99,12 @@ def _log(name: str, records: list[dict[str, Any]], charts: bool) -> TrainingLog:
                 _num(r.get("seconds"), 1),
             ]
         )
-    log = TrainingLog(name, ["epoch", *terms, "val mIoU", "lr", "seconds"], rows)
-    if charts:
-        series = {t: _series(records, lambda r, t=t: (r.get("train") or {}).get(t)) for t in terms}
-        fig = plots.line_figure(
-            series, title=f"{name}: loss terms per epoch", x_label="epoch", y_label="loss"
-        )
-        log.chart = plots.chart(fig, f"{name}: training loss terms per epoch (table below)")
-    return log
+    return TrainingLog(name, ["epoch", *terms, "val mIoU", "lr", "seconds"], rows)
+
+
+def _chart(series: dict[str, list[tuple[float, float]]], what: str, label: str) -> plots.Chart:
+    fig = plots.line_figure(series, title=f"{what} per epoch", x_label="epoch", y_label=label)
+    return plots.chart(fig, f"{what} per epoch, one line per training (values in the tables)")
 
 
 def build_training(out: Path, results: BenchResults, *, charts: bool) -> TrainingSection:
@@ -106,25 +113,29 @@ def build_training(out: Path, results: BenchResults, *, charts: bool) -> Trainin
     Args:
         out: the bench output directory (logs under ``cache/train/<hash>/``).
         results: its results.
-        charts: draw the charts (matplotlib is installed).
+        charts: draw the two charts (matplotlib is installed).
 
     Returns:
         The section (no logs when no training has finished).
     """
     section = TrainingSection()
-    val: dict[str, list[tuple[float, float]]] = {}
+    losses: dict[str, list[tuple[float, float]]] = {}
+    vals: dict[str, list[tuple[float, float]]] = {}
     single_model = len({t.model for t in results.trainings}) == 1
     for t in results.trainings:
         name = f"{t.model} / {t.defense}"
         records, note = read_metrics(out / "cache" / "train" / t.train_hash / METRICS_LOG)
-        log = _log(name, records, charts and bool(records))
-        log.notes += [note] if note else []
-        section.logs.append(log)
+        terms = _terms(records)
+        section.logs.append(_log(name, records, terms))
+        section.logs[-1].notes += [note] if note else []
+        short = t.defense if single_model else name
+        term = TOTAL if TOTAL in terms else (terms[0] if terms else None)
+        if term and (points := _series(records, lambda r, k=term: (r.get("train") or {}).get(k))):
+            losses[f"{short} ({term})" if term != TOTAL else short] = points
         if points := _series(records, lambda r: r.get("val_miou")):
-            val[t.defense if single_model else name] = points
-    if charts and val:
-        fig = plots.line_figure(
-            val, title="validation mIoU per epoch", x_label="epoch", y_label="val mIoU"
-        )
-        section.val_chart = plots.chart(fig, "validation mIoU per epoch of every training")
+            vals[short] = points
+    if charts and losses:
+        section.loss_chart = _chart(losses, "training loss", "loss")
+    if charts and vals:
+        section.val_chart = _chart(vals, "validation mIoU", "val mIoU")
     return section
