@@ -147,3 +147,34 @@ def test_describe_is_json_and_changes_with_options() -> None:
     assert base["num_items"] == 4 and base["image_size"] == [32, 32] and base["seed"] == 0
     assert SyntheticIndoor("train", num_items=4, image_size=32, seed=2).describe() != base
     assert SyntheticIndoor("train", num_items=4, image_size=32, augment=True).describe() != base
+
+
+# The renderer's output for a few items, pinned: a change to it must bump
+# SyntheticIndoor.GENERATOR_VERSION (part of every cache key) and update this digest.
+RENDER_DIGEST = "84119ea0b21e494aaa67c5cc6e061f80b74f6e508d401f3fffbafb530aa0a232"
+RENDER_VERSION = 1
+
+
+def test_rendered_scenes_are_pinned() -> None:
+    import hashlib
+
+    digest = hashlib.sha256()
+    for split in ("train", "val", "test"):
+        for size in (64, (48, 80)):
+            data = DATASETS.create(
+                "synthetic-indoor", split=split, num_items=6, image_size=size, seed=3
+            )
+            for i in range(len(data)):
+                image, mask = data[i]
+                digest.update(image.numpy().tobytes())
+                digest.update(mask.numpy().tobytes())
+                digest.update(repr(data.scene_info(i)).encode())
+    assert SyntheticIndoor.GENERATOR_VERSION == RENDER_VERSION, "update RENDER_DIGEST too"
+    assert digest.hexdigest() == RENDER_DIGEST, "the renderer changed: bump GENERATOR_VERSION"
+
+
+def test_renderer_lives_in_datasets_synthetic() -> None:
+    from robustseg.datasets import synthetic
+
+    assert DATASETS.get("synthetic-indoor") is synthetic.SyntheticIndoor is SyntheticIndoor
+    assert SyntheticIndoor.__module__ == "robustseg.datasets.synthetic.indoor"
