@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -28,6 +29,8 @@ from robustseg.errors import DataError
 from robustseg.validation import check_positive_int
 
 __all__ = ["FilePairsDataset", "MaskMapper", "find_pairs"]
+
+logger = logging.getLogger(__name__)
 
 MaskMapper = Callable[[np.ndarray, Path], np.ndarray]
 Pairs = list[tuple[str, Path, Path]]
@@ -148,6 +151,7 @@ class FilePairsDataset(PipelineDataset):
 
     def _bad_files_error(self, first: DataError, index: int) -> DataError:
         """``first`` (the error of item ``index``) followed by every other bad pair."""
+        logger.info("%s; reading the other pairs of the split for more bad files", first.message)
         others = self._problems(skip=index)
         if not others:
             return first
