@@ -7,9 +7,12 @@
    against a bare inference loop (forward + argmax + confusion matrix) over the same
    in-memory test set and batch size, interleaved, median of repeats.
 
-Targets: both ratios <= 1.05.
+3. No-op rerun: wall time of ``robustseg bench --quick`` (a fresh process, as a user runs
+   it) on a finished output directory against the first run that filled it.
 
-    .venv/bin/python benchmarks/bench_overhead.py [--repeats 7] [--image-size 64]
+Targets: ratios 1 and 2 <= 1.05; ratio 3 < 0.10.
+
+    .venv/bin/python benchmarks/bench_overhead.py [--repeats 7] [--image-size 64] [--skip-noop]
 
 Check ``uptime`` first: another process on the cores distorts single runs (ratios much less).
 """
@@ -19,6 +22,8 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -81,16 +86,34 @@ def clean_cell(image_size: int, repeats: int, batch_size: int = 32) -> tuple[flo
     return e, b, e / b
 
 
+def noop_rerun() -> tuple[float, float, float]:
+    """(first run s, no-op rerun s, ratio) of ``robustseg bench --quick`` in fresh processes."""
+    with tempfile.TemporaryDirectory() as tmp:
+        command = [sys.executable, "-m", "robustseg", "bench", "--quick", "--out", tmp]
+        seconds = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            done = subprocess.run([*command, "--no-progress"], capture_output=True, text=True)
+            seconds.append(time.perf_counter() - t0)
+            if done.returncode != 0:
+                raise SystemExit(f"robustseg bench --quick failed:\n{done.stderr}")
+        return seconds[0], seconds[1], seconds[1] / seconds[0]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--skip-noop", action="store_true", help="skip the --quick runs")
     args = parser.parse_args()
     print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     e, b, r = clean_cell(args.image_size, args.repeats)
     print(f"clean cell: evaluate {e:.3f} s vs bare inference loop {b:.3f} s -> {r:.3f}x")
     total, work, ratio = grid_overhead(32)
     print(f"grid: total {total:.1f} s vs training + evaluation {work:.1f} s -> {ratio:.3f}x")
+    if not args.skip_noop:
+        first, again, share = noop_rerun()
+        print(f"no-op rerun: bench --quick {first:.1f} s, rerun {again:.1f} s -> {share:.3f}x")
 
 
 if __name__ == "__main__":

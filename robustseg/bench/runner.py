@@ -20,6 +20,7 @@ from pathlib import Path
 from rich.console import Console
 
 from robustseg._atomic import atomic_write_json
+from robustseg._provenance import source_digest, stable_hash
 from robustseg.bench.assemble import assemble
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.grid import PreparedGrid, prepare
@@ -31,6 +32,9 @@ from robustseg.engine import distributed as _dist
 __all__ = ["PreparedGrid", "prepare", "run_bench"]
 
 logger = logging.getLogger(__name__)
+
+#: The bench modules that draw reports (besides the ``robustseg.report`` package).
+_REPORT_MODULES = ("report", "html", "plots", "_gallery", "_htmlkit", "_svgchart", "results")
 
 
 def run_bench(
@@ -70,34 +74,36 @@ def run_bench(
     console = console or Console(quiet=not progress)
     store = BenchStore(config.out)
     _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=overwrite))
-    summary = WalkSummary()
-    if not merge:
-
-        def snapshot() -> None:  # results.json follows the run, training by training
-            partial_results = assemble(prep, store, seconds=summary.seconds, started=started)
-            atomic_write_json(store.root / "results.json", partial_results.to_dict())
-
-        scheduler = Scheduler(
-            prep,
-            store,
-            SoleBoard(),
-            progress=progress,
-            console=console,
-            on_block=snapshot,
-        )
-        summary = scheduler.summary
-        scheduler.run()
+    summary = WalkSummary() if merge else _compute(prep, store, progress, console, started)
     results = _dist.run_on_main(
         lambda: assemble(prep, store, seconds=summary.seconds, started=started)
     )
     if main:
-        atomic_write_json(store.root / "results.json", results.to_dict())
-        _write_reports(results, store.root)
+        _publish(results, store, summary)
         line = _reuse_line(prep, summary, results)
         logger.info("%s", line)
         console.print(line)
     _dist.barrier()
     return results
+
+
+def _compute(
+    prep: PreparedGrid, store: BenchStore, progress: bool, console: Console, started: float
+) -> WalkSummary:
+    """Train and evaluate what is not cached (one process: a board that never contends)."""
+    scheduler = Scheduler(prep, store, SoleBoard(), progress=progress, console=console)
+    written = [0]
+
+    def snapshot() -> None:  # results.json follows the run, training by training
+        summary = scheduler.summary
+        done = len(summary.trained) + len(summary.cells) + len(summary.galleries)
+        if done > written[0]:
+            partial = assemble(prep, store, seconds=summary.seconds, started=started)
+            atomic_write_json(store.root / "results.json", partial.to_dict())
+            written[0] = done
+
+    scheduler.on_block = snapshot
+    return scheduler.run()
 
 
 def _reuse_line(prep: PreparedGrid, summary: WalkSummary, results: BenchResults) -> str:
@@ -112,6 +118,32 @@ def _reuse_line(prep: PreparedGrid, summary: WalkSummary, results: BenchResults)
         f"trained {len(summary.trained)} of {trainings} and evaluated {len(summary.cells)} "
         f"of {cells} cells; the rest reused from the cache"
     )
+
+
+def _publish(results: BenchResults, store: BenchStore, summary: WalkSummary) -> None:
+    """Write results.json and the reports, unless the ones there are of these very results.
+
+    The reports are keyed on the results (without their timing and machine) and on the
+    report code: a rerun that computed nothing and finds its reports in place leaves them
+    as they are, so a fully cached rerun costs no plotting.
+    """
+    content = {k: v for k, v in results.to_dict().items() if k not in ("seconds", "machine")}
+    key = stable_hash({"results": content, "report": _report_source_digest()})
+    computed = summary.trained or summary.cells or summary.galleries
+    if not computed and store.reports_current(key):
+        return
+    atomic_write_json(store.root / "results.json", results.to_dict())
+    _write_reports(results, store.root)
+    store.record_reports(key)
+
+
+def _report_source_digest() -> str:
+    package = Path(__file__).resolve().parents[1]
+    files = [
+        p for p in (package / "report").rglob("*") if p.is_file() and "__pycache__" not in p.parts
+    ]
+    files += [package / "bench" / f"{name}.py" for name in _REPORT_MODULES]
+    return source_digest([f for f in files if f.is_file()])
 
 
 def _write_reports(results: BenchResults, root: Path) -> None:

@@ -50,38 +50,7 @@ def run_sanity_checks(results: BenchResults) -> list[SanityFinding]:
                             )
                         )
             for eps in eps_list[1:]:
-                cells = {
-                    a: results.cell(model, defense, a, eps)
-                    for a in attack_specs
-                    if results.cell(model, defense, a, eps) is not None
-                }
-                for weak, weak_cell in cells.items():
-                    for strong, strong_cell in cells.items():
-                        if weak_cell is None or strong_cell is None:
-                            continue
-                        if _steps(attack_specs[weak]) >= _steps(attack_specs[strong]):
-                            continue
-                        gap = strong_cell.miou - weak_cell.miou
-                        if gap > MASKING_GAP:
-                            findings.append(
-                                SanityFinding(
-                                    "warning",
-                                    "gradient-masking",
-                                    f"{model}/{defense} at eps {eps:g}: {strong} "
-                                    f"({_steps(attack_specs[strong])} steps) leaves mIoU "
-                                    f"{strong_cell.miou:.3f}, far above {weak_cell.miou:.3f} "
-                                    f"under the weaker {weak}; possible gradient masking",
-                                )
-                            )
-                        elif gap > TOLERANCE and attack_specs[weak]["name"] == "fgsm":
-                            findings.append(
-                                SanityFinding(
-                                    "warning",
-                                    "pgd-vs-fgsm",
-                                    f"{model}/{defense} at eps {eps:g}: {strong} is weaker than "
-                                    f"FGSM ({strong_cell.miou:.3f} > {weak_cell.miou:.3f})",
-                                )
-                            )
+                findings += _weaker_than_weak(results, model, defense, eps, attack_specs)
         findings.extend(_flat_curves(results, model))
     if not any(f.level == "warning" for f in findings):
         findings.append(
@@ -92,6 +61,46 @@ def run_sanity_checks(results: BenchResults) -> list[SanityFinding]:
                 "single-step ones; no sign of gradient masking",
             )
         )
+    return findings
+
+
+def _weaker_than_weak(
+    results: BenchResults,
+    model: str,
+    defense: str,
+    eps: float,
+    attack_specs: dict[str, dict[str, Any]],
+) -> list[SanityFinding]:
+    """Flag an attack with more steps that leaves a higher mIoU than one with fewer."""
+    findings: list[SanityFinding] = []
+    cells = {
+        a: cell for a in attack_specs if (cell := results.cell(model, defense, a, eps)) is not None
+    }
+    for weak, weak_cell in cells.items():
+        for strong, strong_cell in cells.items():
+            if _steps(attack_specs[weak]) >= _steps(attack_specs[strong]):
+                continue
+            gap = strong_cell.miou - weak_cell.miou
+            if gap > MASKING_GAP:
+                findings.append(
+                    SanityFinding(
+                        "warning",
+                        "gradient-masking",
+                        f"{model}/{defense} at eps {eps:g}: {strong} "
+                        f"({_steps(attack_specs[strong])} steps) leaves mIoU "
+                        f"{strong_cell.miou:.3f}, far above {weak_cell.miou:.3f} "
+                        f"under the weaker {weak}; possible gradient masking",
+                    )
+                )
+            elif gap > TOLERANCE and attack_specs[weak]["name"] == "fgsm":
+                findings.append(
+                    SanityFinding(
+                        "warning",
+                        "pgd-vs-fgsm",
+                        f"{model}/{defense} at eps {eps:g}: {strong} is weaker than "
+                        f"FGSM ({strong_cell.miou:.3f} > {weak_cell.miou:.3f})",
+                    )
+                )
     return findings
 
 

@@ -4,16 +4,19 @@
 
     OUT/
       bench.json                  the config the reports in OUT belong to
-      results.json matrix.csv matrix.md heatmap.png curves.png
+      results.json report.html matrix.csv matrix.md ...   the reports
+      .reports.json               the key of the results and report code they were drawn from
       cache/train/<train-hash>/   engine checkpoints and logs; done.json once finished
       cache/cells/<cell-hash>.json  scores of one (trained model, attack, eps)
       cache/cells/<cell-hash>.npy   its per-image confusion matrices [N, C, C]
+      cache/cells/<cell-hash>.gallery.npz  the report's gallery (one cell per training)
 
 Every file is written atomically, and a cell's ``.json`` is written after its ``.npy``, so
 a cell is either absent or complete; a run killed at any point resumes from the cache.
-The hashes cover everything that determines a result (data, model, defense, training
-settings, seed, attack, library versions), so identical work is never redone and different
-work is never mixed.
+The hashes cover everything that determines a result (see :mod:`robustseg.bench.identity`:
+the resolved data, model, defense, training settings, seed, attack, library versions and
+source), so identical work is never redone and different work is never mixed. No record
+holds the output path: a results directory can be copied or moved.
 """
 
 from __future__ import annotations
@@ -66,6 +69,25 @@ class BenchStore:
                     "(cached trainings and cells are kept and reused where identical)",
                 )
         atomic_write_json(marker, {"config_hash": config_hash, "config": config})
+
+    # ------------------------------------------------------------------ reports
+    def reports_current(self, key: str) -> bool:
+        """Whether the reports in ``root`` were written from results and report code with
+        this key (see :meth:`record_reports`) and are all still there."""
+        stamp = _read_json(self.root / ".reports.json")
+        if stamp is None or stamp.get("key") != key:
+            return False
+        files = stamp.get("files")
+        return isinstance(files, list) and all((self.root / str(f)).is_file() for f in files)
+
+    def record_reports(self, key: str) -> None:
+        """Note that the reports now in ``root`` were written with ``key``."""
+        files = sorted(
+            p.name
+            for p in self.root.iterdir()
+            if p.is_file() and not p.name.startswith(".") and p.name != "bench.json"
+        )
+        atomic_write_json(self.root / ".reports.json", {"key": key, "files": files})
 
     # ------------------------------------------------------------------ trainings
     def train_dir(self, train_hash: str) -> Path:

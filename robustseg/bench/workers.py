@@ -142,32 +142,19 @@ def run_worker(
     started = time.perf_counter()
     name = worker or _default_name()
     prep = prepare(config)
-    main = _dist.is_main()
     store = BenchStore(config.out)
     _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=False))
-    board = (
-        ClaimBoard(store.claims, worker=name, lease_s=lease_s, heartbeat_s=heartbeat_s)
-        if main
-        else None
-    )
-    blocks = prep.blocks()
-    mine = [b for k, b in enumerate(blocks) if shard is None or k % shard[1] == shard[0]]
+    board = None  # only the main rank claims; the others follow its decisions
+    if _dist.is_main():
+        board = ClaimBoard(store.claims, worker=name, lease_s=lease_s, heartbeat_s=heartbeat_s)
+    mine = [b for k, b in enumerate(prep.blocks()) if shard is None or k % shard[1] == shard[0]]
+    progress = progress and _dist.is_main()
     scheduler = Scheduler(
-        prep,
-        store,
-        board,
-        worker=name,
-        blocks=mine,
-        progress=progress and main,
-        console=console,
+        prep, store, board, worker=name, blocks=mine, progress=progress, console=console
     )
     walked = scheduler.run(poll_s=poll_s)
-    summary = WorkerSummary(
-        worker=name,
-        trained=walked.trained,
-        cells=walked.cells,
-        seconds=time.perf_counter() - started,
-    )
+    seconds = time.perf_counter() - started
+    summary = WorkerSummary(name, trained=walked.trained, cells=walked.cells, seconds=seconds)
     logger.info(
         "worker %s: trained %d, evaluated %d cells in %.1f s",
         name,

@@ -197,6 +197,28 @@ def test_a_cached_cell_without_its_gallery_gets_one_and_nothing_else_changes(
     np.testing.assert_array_equal(again.adv_images, stored.adv_images)
 
 
+def test_a_noop_rerun_rewrites_no_report_until_one_is_missing(
+    finished: tuple[BenchConfig, BenchResults],
+) -> None:
+    config, _ = finished
+    run_bench(config, progress=False)
+
+    def reports() -> dict[str, int]:
+        return {
+            p.name: p.stat().st_mtime_ns
+            for p in config.out.iterdir()
+            if p.is_file() and p.name != "bench.json"
+        }
+
+    before = reports()
+    assert {"results.json", "report.html", "matrix.md"} <= before.keys()
+    run_bench(config, progress=False)
+    assert reports() == before
+    (config.out / "report.html").unlink()
+    run_bench(config, progress=False)
+    assert (config.out / "report.html").stat().st_size > 0
+
+
 def test_missing_cell_is_recomputed_identically(
     finished: tuple[BenchConfig, BenchResults], tmp_path: Path
 ) -> None:
