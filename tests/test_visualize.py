@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import doctest
+
 import numpy as np
 import pytest
 import torch
 
+from robustseg import visualize
 from robustseg.visualize import (
     PALETTE,
     amplified_perturbation,
@@ -47,3 +50,8 @@ def test_panel_puts_tiles_side_by_side() -> None:
         panel([tile, tile], ["a"], "caption")
     with pytest.raises(ValueError, match="one size"):
         panel([tile, tile[:10]], ["a", "b"], "caption")
+
+
+def test_module_example() -> None:
+    result = doctest.testmod(visualize)
+    assert result.attempted > 0 and result.failed == 0

@@ -15,21 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from robustseg.cli._options import (
-    AttackArgOption,
-    DataRootOption,
-    DatasetArgOption,
-    DeviceOption,
-    ImageSizeOption,
-    NoProgressOption,
-    SplitOption,
-    StepsOption,
-    TargetOption,
-    check_count,
-    dataset_overrides,
-    parse_assignments,
-    parse_attack_args,
-)
+from robustseg.cli import _options as opt
 from robustseg.errors import ConfigError
 
 __all__ = ["attack_command", "register"]
@@ -85,7 +71,7 @@ def _model_and_data(
         metadata, split=split, dataset=dataset, overrides=overrides, default="synthetic-indoor"
     )
     if net is None:
-        kwargs = parse_assignments(model_arg, option="--model-arg")
+        kwargs = opt.parse_assignments(model_arg, option="--model-arg")
         kwargs.setdefault("num_classes", data.dataset.num_classes)
         net = build_model(name, seed=seed, **kwargs)
         info = {"fresh": {"name": name, "kwargs": kwargs, "seed": seed}}
@@ -99,31 +85,31 @@ def attack_command(
     model: Annotated[str, typer.Option(help="MODELS name of a fresh model.")] = "segformer",
     model_arg: _ModelArgOption = None,
     dataset: _DatasetOption = None,
-    split: SplitOption = "test",
-    data_root: DataRootOption = None,
-    dataset_arg: DatasetArgOption = None,
-    image_size: ImageSizeOption = None,
+    split: opt.SplitOption = "test",
+    data_root: opt.DataRootOption = None,
+    dataset_arg: opt.DatasetArgOption = None,
+    image_size: opt.ImageSizeOption = None,
     attack: Annotated[str, typer.Option(help="ATTACKS name, e.g. pgd, segpgd, ta:PGD.")] = "pgd",
-    attack_arg: AttackArgOption = None,
+    attack_arg: opt.AttackArgOption = None,
     eps: Annotated[float, typer.Option(help="Radius in pixel space [0, 1].")] = 0.01,
-    steps: StepsOption = None,
-    target: TargetOption = None,
+    steps: opt.StepsOption = None,
+    target: opt.TargetOption = None,
     num_images: Annotated[int, typer.Option(help="Attack the first N items of the split.")] = 8,
     batch_size: Annotated[int, typer.Option(help="Images per attack batch.")] = 4,
     seed: Annotated[int, typer.Option(help="Seed of the attack (and of a fresh model).")] = 0,
-    device: DeviceOption = "auto",
-    no_progress: NoProgressOption = False,
+    device: opt.DeviceOption = "auto",
+    no_progress: opt.NoProgressOption = False,
 ) -> None:
     """Attack a model on a dataset split; write adversarial images, perturbations, panels
     and a metrics summary."""
     from robustseg.engine.attack_run import run_attack
     from robustseg.engine.attack_setup import attack_for, check_attack_name
 
-    check_count(num_images, "--num-images")
-    check_count(batch_size, "--batch-size")
+    opt.check_count(num_images, "--num-images")
+    opt.check_count(batch_size, "--batch-size")
     check_attack_name(attack)  # before loading anything
-    attack_args = parse_attack_args(attack_arg)
-    overrides = dataset_overrides(dataset_arg, image_size, data_root)
+    attack_args = opt.parse_attack_args(attack_arg)
+    overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     net, model_info, data = _model_and_data(
         checkpoint, (model, model_arg, seed), split=split, dataset=dataset, overrides=overrides
     )

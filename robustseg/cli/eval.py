@@ -11,21 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from robustseg.cli._options import (
-    AttackArgOption,
-    DataRootOption,
-    DatasetArgOption,
-    DeviceOption,
-    ImageSizeOption,
-    NoProgressOption,
-    SplitOption,
-    StepsOption,
-    TargetOption,
-    check_count,
-    dataset_overrides,
-    parse_attack_args,
-    parse_eps,
-)
+from robustseg.cli import _options as opt
 
 __all__ = ["eval_command", "register"]
 
@@ -39,44 +25,44 @@ def _fmt(value: Any) -> str:
 
 
 def eval_command(
-    checkpoint: Annotated[Path, typer.Option(help="A .safetensors checkpoint (e.g. DIR/best).")],
+    checkpoint: Annotated[Path, typer.Option(help="A checkpoint file, e.g. DIR/best.safetensors.")],
     dataset: Annotated[
         str | None, typer.Option(help="DATASETS name (default: the one it was trained on).")
     ] = None,
-    split: SplitOption = "test",
-    data_root: DataRootOption = None,
-    dataset_arg: DatasetArgOption = None,
-    image_size: ImageSizeOption = None,
+    split: opt.SplitOption = "test",
+    data_root: opt.DataRootOption = None,
+    dataset_arg: opt.DatasetArgOption = None,
+    image_size: opt.ImageSizeOption = None,
     attack: Annotated[str, typer.Option(help="ATTACKS name.")] = "pgd",
     eps: Annotated[
         str, typer.Option(help="Comma-separated eps in pixel space [0, 1]; 0 is clean.")
     ] = "0,0.005,0.01",
-    steps: StepsOption = None,
-    target: TargetOption = None,
-    attack_arg: AttackArgOption = None,
+    steps: opt.StepsOption = None,
+    target: opt.TargetOption = None,
+    attack_arg: opt.AttackArgOption = None,
     seed: Annotated[int, typer.Option(help="Seed of the attack's random starts.")] = 0,
     batch_size: Annotated[int, typer.Option(help="Images per batch.")] = 8,
     max_images: Annotated[
         int | None, typer.Option(help="Evaluate only the first N images.")
     ] = None,
-    device: DeviceOption = "auto",
+    device: opt.DeviceOption = "auto",
     out: Annotated[
         Path | None,
         typer.Option(help="JSON results file (default: next to the checkpoint)."),
     ] = None,
-    no_progress: NoProgressOption = False,
+    no_progress: opt.NoProgressOption = False,
 ) -> None:
     """Evaluate a checkpoint clean and under an attack at each eps; print a table, write JSON."""
     from robustseg.engine import resolve_device
     from robustseg.engine.attack_setup import check_attack_name
 
-    eps_list = parse_eps(eps)
-    check_count(max_images, "--max-images")
-    check_count(batch_size, "--batch-size")
-    attack_args = parse_attack_args(attack_arg)
+    eps_list = opt.parse_eps(eps)
+    opt.check_count(max_images, "--max-images")
+    opt.check_count(batch_size, "--batch-size")
+    attack_args = opt.parse_attack_args(attack_arg)
     check_attack_name(attack)  # unknown names fail before the model is loaded
     dev = resolve_device(device)
-    overrides = dataset_overrides(dataset_arg, image_size, data_root)
+    overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     model, data = _load(checkpoint, dev, split=split, dataset=dataset, overrides=overrides)
     spec = {"seed": seed, "steps": steps, "target": target}
     results = [

@@ -9,15 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from robustseg.cli._options import (
-    DataRootOption,
-    DatasetArgOption,
-    DeviceOption,
-    ImageSizeOption,
-    NoProgressOption,
-    dataset_overrides,
-    parse_assignments,
-)
+from robustseg.cli import _options as opt
 from robustseg.errors import ConfigError
 
 __all__ = ["register", "train_command"]
@@ -66,9 +58,9 @@ _ChannelsLast = Annotated[
 def train_command(
     out: _Out,
     dataset: Annotated[str, typer.Option(help="DATASETS name.")] = "synthetic-indoor",
-    data_root: DataRootOption = None,
-    dataset_arg: DatasetArgOption = None,
-    image_size: ImageSizeOption = None,
+    data_root: opt.DataRootOption = None,
+    dataset_arg: opt.DatasetArgOption = None,
+    image_size: opt.ImageSizeOption = None,
     train_split: Annotated[str, typer.Option(help="Training split.")] = "train",
     val_split: _ValSplit = "auto",
     model: Annotated[str, typer.Option(help="MODELS name.")] = "segformer",
@@ -85,18 +77,18 @@ def train_command(
     patience: _Patience = 10,
     steps_per_epoch: _StepsPerEpoch = None,
     seed: _Seed = 0,
-    device: DeviceOption = "auto",
+    device: opt.DeviceOption = "auto",
     amp: _Amp = False,
     channels_last: _ChannelsLast = False,
     num_workers: Annotated[int, typer.Option(help="DataLoader workers.")] = 0,
-    no_progress: NoProgressOption = False,
+    no_progress: opt.NoProgressOption = False,
 ) -> None:
     """Train a model with a defense; rerunning the same command resumes where it stopped."""
     from robustseg.engine import TrainConfig, build_model
 
-    data_kwargs = dataset_overrides(dataset_arg, image_size, data_root)
+    data_kwargs = opt.dataset_overrides(dataset_arg, image_size, data_root)
     train_set, val_set = _datasets(dataset, data_kwargs, train_split, val_split)
-    model_kwargs = parse_assignments(model_arg, option="--model-arg")
+    model_kwargs = opt.parse_assignments(model_arg, option="--model-arg")
     model_kwargs.setdefault("num_classes", train_set.num_classes)
     net = build_model(model, seed=seed, **model_kwargs)
     objective = _objective(defense, defense_arg, attack, attack_arg)
@@ -139,8 +131,8 @@ def _objective(
     """The defense, with the training attack of ``--attack`` / ``--attack-arg`` if given."""
     from robustseg.registry import DEFENSES
 
-    defense_kwargs = parse_assignments(defense_arg, option="--defense-arg")
-    attack_kwargs = parse_assignments(attack_arg, option="--attack-arg")
+    defense_kwargs = opt.parse_assignments(defense_arg, option="--defense-arg")
+    attack_kwargs = opt.parse_assignments(attack_arg, option="--attack-arg")
     if attack is not None or attack_kwargs:
         if "attack" in defense_kwargs:
             raise ConfigError("Give the training attack either with --attack or --defense-arg")

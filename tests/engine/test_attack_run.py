@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import doctest
+import importlib
 import json
 from pathlib import Path
 from typing import Any
@@ -98,3 +100,16 @@ class Mixed(SegDataset):
         image, mask = self.base[index]
         side = 48 if index == 0 else 32
         return image[:, :side, :side], mask[:side, :side]
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "robustseg.engine.attack_run",
+        "robustseg.engine.attack_setup",
+        "robustseg.engine.checkpoint_data",
+    ],
+)
+def test_module_examples(name: str) -> None:
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
