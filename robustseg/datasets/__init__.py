@@ -1,8 +1,9 @@
 """Segmentation datasets honouring the :class:`SegDataset` contract; registry ``DATASETS``.
 
 Built-ins: ``synthetic-indoor`` (:class:`SyntheticIndoor`, procedurally rendered by the
-ray caster in :mod:`robustseg.datasets.synthetic`, no download), ``freespace-folder`` (:class:`FreeSpaceFolder`, the paper's layout), ``folder``
-(:class:`FolderDataset`, any image/mask directories) and ``camvid`` (:class:`CamVid`).
+ray caster in :mod:`robustseg.datasets.synthetic`, no download), ``freespace-folder``
+(:class:`FreeSpaceFolder`, the paper's layout), ``folder`` (:class:`FolderDataset`, any
+image/mask directories) and ``camvid`` (:class:`CamVid`).
 Every dataset takes ``split``, ``image_size``, ``augment`` and ``seed``; the transforms live
 in :mod:`robustseg.datasets.transforms`.
 """
