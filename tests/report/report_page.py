@@ -105,3 +105,34 @@ def matrix_rows(table: dict[str, Any]) -> list[tuple[str, list[dict[str, Any]]]]
 def section_ids(page: Page) -> list[str]:
     """The ids of the page's sections, in order."""
     return [a["id"] for t, a in page.tags if t == "section"]
+
+
+VOID = {"area", "br", "col", "embed", "hr", "img", "input", "link", "meta", "source", "wbr"}
+
+
+class _Balance(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.open: list[str] = []
+        self.errors: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag not in VOID:
+            self.open.append(tag)
+
+    def handle_startendtag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        pass  # <path ... /> in SVG: opens and closes
+
+    def handle_endtag(self, tag: str) -> None:
+        if not self.open or self.open[-1] != tag:
+            self.errors.append(f"</{tag}> closes <{self.open[-1] if self.open else '-'}>")
+            return
+        self.open.pop()
+
+
+def unbalanced(text: str) -> list[str]:
+    """Tags closed out of order or never closed (void elements excepted); empty when well formed."""
+    checker = _Balance()
+    checker.feed(text)
+    checker.close()
+    return checker.errors + [f"<{tag}> never closed" for tag in checker.open]

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 from report_factory import component, make_gallery, make_results
-from report_page import Page, decode_png, matrix_rows, parse, section_ids
+from report_page import Page, decode_png, matrix_rows, parse, section_ids, unbalanced
 
 from robustseg.bench.gallery_data import save_gallery
 from robustseg.bench.results import BenchResults, SanityFinding
@@ -70,6 +70,7 @@ def test_writes_every_report_file_but_results_json(report: dict[str, Any]) -> No
     for name in ("heatmap.png", "curves.png"):
         assert decode_png_file(out / name).size[0] > 100
     assert report["text"].startswith("<!DOCTYPE html>")
+    assert unbalanced(report["text"]) == []
     assert report["page"].html_attrs.get("lang") == "en"
     assert 'data-complete="true"' in report["text"]
 
