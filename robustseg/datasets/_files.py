@@ -10,20 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.datasets._io import (
-    IMAGE_EXTENSIONS,
-    MASK_EXTENSIONS,
-    MAX_PROBLEMS,
-    check_dir,
-    check_same_size,
-    display_path,
-    files_digest,
-    list_files,
-    load_image,
-    load_mask,
-    pair_files,
-    problem_list,
-)
+from robustseg.datasets import _io
 from robustseg.datasets._pipeline import PipelineDataset
 from robustseg.errors import DataError
 from robustseg.validation import check_positive_int
@@ -45,7 +32,7 @@ def find_pairs(
     mask_suffix: str = "",
     what: tuple[str, str] = ("images directory", "masks directory"),
 ) -> Pairs:
-    """Image/mask pairs of two directories, paired by stem (see :func:`pair_files`).
+    """Image/mask pairs of two directories, paired by stem (as ``_io.pair_files`` pairs).
 
     When both are one directory, the masks are the files whose stem ends with
     ``mask_suffix`` and the images are the others.
@@ -64,14 +51,14 @@ def find_pairs(
     Raises:
         DataError: a missing directory, or (``strict``) unpaired or inaccessible files.
     """
-    check_dir(images_dir, what[0])
-    check_dir(masks_dir, what[1])
-    images = list_files(images_dir, IMAGE_EXTENSIONS, recursive=recursive, strict=strict)
-    masks = list_files(masks_dir, MASK_EXTENSIONS, recursive=recursive, strict=strict)
+    _io.check_dir(images_dir, what[0])
+    _io.check_dir(masks_dir, what[1])
+    images = _io.list_files(images_dir, _io.IMAGE_EXTENSIONS, recursive=recursive, strict=strict)
+    masks = _io.list_files(masks_dir, _io.MASK_EXTENSIONS, recursive=recursive, strict=strict)
     if images_dir.resolve() == masks_dir.resolve():
         masks = {s: p for s, p in masks.items() if s.endswith(mask_suffix)}
         images = {s: p for s, p in images.items() if not s.endswith(mask_suffix)}
-    return pair_files(
+    return _io.pair_files(
         images,
         masks,
         images_dir=images_dir,
@@ -108,7 +95,7 @@ class FilePairsDataset(PipelineDataset):
         if not pairs:
             raise DataError(
                 f"No image/mask pairs found for split '{self.split}' under "
-                f"'{display_path(self.root)}'; searched {searched}",
+                f"'{_io.display_path(self.root)}'; searched {searched}",
             )
         self.pairs = list(pairs)
         self._mapper = mapper
@@ -127,9 +114,9 @@ class FilePairsDataset(PipelineDataset):
 
     def _load_pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         _, image_path, mask_path = self.pairs[index]
-        image = load_image(image_path)
-        raw = load_mask(mask_path, colour_to_gray=self._colour_masks_to_gray)
-        check_same_size(image, raw, image_path, mask_path)
+        image = _io.load_image(image_path)
+        raw = _io.load_mask(mask_path, colour_to_gray=self._colour_masks_to_gray)
+        _io.check_same_size(image, raw, image_path, mask_path)
         return image, self._mapper(raw, mask_path)
 
     def _load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -155,13 +142,13 @@ class FilePairsDataset(PipelineDataset):
         others = self._problems(skip=index)
         if not others:
             return first
-        where = f"split '{self.split}' under '{display_path(self.root)}'"
+        where = f"split '{self.split}' under '{_io.display_path(self.root)}'"
         total = len(self.pairs)
         header = f"{first.message}\n{len(others)} more of the {total} pairs of {where} are bad:"
-        listed = problem_list([p.message for p in others], header=header)
+        listed = _io.problem_list([p.message for p in others], header=header)
         return DataError(listed, hint=first.hint)
 
-    def check_files(self, *, limit: int = MAX_PROBLEMS) -> None:
+    def check_files(self, *, limit: int = _io.MAX_PROBLEMS) -> None:
         """Read every image and mask of the split once; report every bad one in one error.
 
         Args:
@@ -176,18 +163,18 @@ class FilePairsDataset(PipelineDataset):
         if len(problems) == 1:
             raise problems[0]
         if problems:
-            where = f"split '{self.split}' under '{display_path(self.root)}'"
+            where = f"split '{self.split}' under '{_io.display_path(self.root)}'"
             header = f"{len(problems)} of the {len(self.pairs)} pairs of {where} are bad:"
-            listed = problem_list([p.message for p in problems], limit=limit, header=header)
+            listed = _io.problem_list([p.message for p in problems], limit=limit, header=header)
             raise DataError(listed, hint=problems[0].hint)
 
     def describe(self) -> dict[str, Any]:
         """The base description plus the root and a digest of the paired file names."""
         return {
             **super().describe(),
-            "root": display_path(os.path.abspath(self.root)),
-            "files_digest": files_digest(
-                f"{stem}\0{display_path(i.name)}\0{display_path(m.name)}"
+            "root": _io.display_path(os.path.abspath(self.root)),
+            "files_digest": _io.files_digest(
+                f"{stem}\0{_io.display_path(i.name)}\0{_io.display_path(m.name)}"
                 for stem, i, m in self.pairs
             ),
         }

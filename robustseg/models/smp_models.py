@@ -369,11 +369,7 @@ class PSPNet(SMPModel):
         **arch_kwargs: Any,
     ) -> None:
         arch_kwargs["psp_out_channels"] = check_positive_int(psp_out_channels, "psp_out_channels")
+        arch_kwargs.update(encoder_name=encoder_name, encoder_weights=encoder_weights)
         super().__init__(
-            num_classes,
-            "PSPNet",
-            pad_mode=pad_mode,
-            encoder_depth=encoder_depth,
-            **{"encoder_name": encoder_name, "encoder_weights": encoder_weights},
-            **arch_kwargs,
+            num_classes, "PSPNet", pad_mode=pad_mode, encoder_depth=encoder_depth, **arch_kwargs
         )
