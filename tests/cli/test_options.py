@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from robustseg.cli._options import parse_assignments, parse_eps, parse_image_size
+from robustseg.cli._options import (
+    parse_assignments,
+    parse_attack_args,
+    parse_eps,
+    parse_image_size,
+)
 from robustseg.errors import ConfigError
 
 
@@ -51,3 +56,27 @@ def test_eps_list() -> None:
             parse_eps(text)
     with pytest.raises(ConfigError, match=r"in \[0, 1\]"):
         parse_eps("nan")
+
+
+def test_attack_options_are_the_dedicated_attack_arguments() -> None:
+    from robustseg.cli._options import _ATTACK_OPTIONS
+    from robustseg.engine.attack_setup import DEDICATED
+
+    assert set(_ATTACK_OPTIONS) == set(DEDICATED)
+    assert all(option == f"--{key}" for key, option in _ATTACK_OPTIONS.items())
+    for key in DEDICATED:
+        with pytest.raises(ConfigError, match=f"Expected `{key}` through `--{key}`"):
+            parse_attack_args([f"{key}=1"])
+    assert parse_attack_args(["norm=l2", "restarts=2"]) == {"norm": "l2", "restarts": 2}
+
+
+def test_dataset_overrides_and_counts() -> None:
+    from robustseg.cli._options import check_count, dataset_overrides
+
+    assert dataset_overrides(None, None, None) == {}
+    overrides = dataset_overrides(["image_size=8", "num_items=2"], "48x64", "/data")
+    assert overrides == {"image_size": [48, 64], "num_items": 2, "root": "/data"}
+    check_count(None, "--max-images")
+    check_count(1, "--max-images")
+    with pytest.raises(ConfigError, match=r"`--max-images` to be an int >= 1, but got -3"):
+        check_count(-3, "--max-images")
