@@ -16,7 +16,7 @@ def report(
     gallery: Annotated[
         int | None,
         typer.Option(
-            min=0, help="At most N gallery images per defense (0: no gallery) [default: all]."
+            min=0, help="At most N gallery images per defense (0: no gallery; default: all cached)."
         ),
     ] = None,
 ) -> None:
