@@ -148,8 +148,6 @@ def _report_source_digest() -> str:
 
 def _write_reports(results: BenchResults, root: Path) -> None:
     """Every report but results.json (written by the runner): the one call of the report."""
-    from robustseg.bench.html import write_html_report
-    from robustseg.bench.report import write_reports
+    from robustseg.report import write_report
 
-    write_reports(results, root)
-    write_html_report(root)
+    write_report(results, root)

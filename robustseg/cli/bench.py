@@ -164,7 +164,7 @@ def _run(
 
 
 def _summary(settings: BenchConfig, results: BenchResults) -> None:
-    from robustseg.bench.report import print_matrices
+    from robustseg.report import print_matrices
 
     print_matrices(results)
     if results.missing:
