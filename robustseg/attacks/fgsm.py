@@ -11,7 +11,7 @@ from torch import Tensor
 from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
 from robustseg.attacks.pgd import resolve_loss
-from robustseg.attacks.steps import clean_logits_for, loss_gradient
+from robustseg.attacks.steps import loss_arguments, loss_gradient
 from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource
 
@@ -52,17 +52,15 @@ class FGSM(Attack):
     def _perturb(
         self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
     ) -> Tensor:
-        grad = loss_gradient(
+        loss_args = loss_arguments(
             forward,
             self.loss_fn,
-            images.clone(),
-            labels,
-            step=1,
+            images,
             steps=1,
             ignore_index=self.ignore_index,
             targeted=self.targeted,
-            clean_logits=clean_logits_for(forward, self.loss_fn, images),
         )
+        grad = loss_gradient(forward, self.loss_fn, images.clone(), labels, step=1, **loss_args)
         with torch.no_grad():
             # The same arithmetic as torchattacks.FGSM: x + eps * sign(g), then clip.
             return (images + self.eps * grad.sign_()).clamp_(0.0, 1.0)

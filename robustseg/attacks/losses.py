@@ -42,6 +42,7 @@ from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
+from torch import Tensor
 
 from robustseg.registry import Registry
 
@@ -102,15 +103,8 @@ def cross_entropy_loss(
     "segpgd", description="SegPGD (Gu et al. 2022): CE re-weighted between fooled pixels."
 )
 def segpgd_loss(
-    logits: torch.Tensor,
-    labels: torch.Tensor,
-    *,
-    step: int,
-    steps: int,
-    ignore_index: int,
-    targeted: bool,
-    **unused: Any,
-) -> torch.Tensor:
+    logits: Tensor, labels: Tensor, *, step: int, steps: int, ignore_index: int, targeted: bool
+) -> Tensor:
     """The SegPGD loss (Gu et al., "SegPGD: An Effective and Efficient Adversarial Attack
     for Evaluating and Boosting Segmentation Robustness", ECCV 2022).
 
@@ -128,7 +122,6 @@ def segpgd_loss(
         steps: the number of steps ``T``.
         ignore_index: label value excluded from the loss.
         targeted: whether ``labels`` is a target to reach.
-        **unused: nothing SegPGD uses.
 
     Returns:
         A scalar tensor.

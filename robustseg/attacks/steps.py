@@ -33,10 +33,11 @@ from robustseg.seeding import RandomSource
 
 __all__ = [
     "L2_DIVISION_EPS",
-    "clean_logits_for",
     "iterate",
+    "loss_arguments",
     "loss_gradient",
     "per_image_score",
+    "project_",
     "random_start",
     "wants_clean_logits",
 ]
@@ -81,18 +82,30 @@ def wants_clean_logits(loss_fn: Callable[..., Any]) -> bool:
         return False
 
 
-def clean_logits_for(
-    forward: Forward, loss_fn: Callable[..., Any], images: torch.Tensor
-) -> torch.Tensor | None:
-    """``forward(images)`` without gradients if ``loss_fn`` asks for ``clean_logits``.
+def loss_arguments(
+    forward: Forward,
+    loss_fn: Callable[..., Any],
+    images: torch.Tensor,
+    *,
+    steps: int,
+    ignore_index: int,
+    targeted: bool,
+) -> dict[str, Any]:
+    """The keyword arguments of every call of ``loss_fn`` in a run, except ``step``.
+
+    ``steps``, ``ignore_index`` and ``targeted``, and, when the loss asks for them
+    (:func:`wants_clean_logits`), ``clean_logits = forward(images)``: computed here, once,
+    without gradients. A loss that does not ask costs no forward.
 
     Returns:
-        The detached clean logits, or ``None`` (no forward) for losses that do not ask.
+        A dict for ``loss_fn(logits, labels, step=..., **arguments)``.
     """
-    if not wants_clean_logits(loss_fn):
-        return None
-    with torch.no_grad():
-        return forward(images).detach()
+    arguments: dict[str, Any] = {"steps": steps, "ignore_index": ignore_index}
+    arguments["targeted"] = targeted
+    if wants_clean_logits(loss_fn):
+        with torch.no_grad():
+            arguments["clean_logits"] = forward(images).detach()
+    return arguments
 
 
 def loss_gradient(
@@ -100,51 +113,51 @@ def loss_gradient(
     loss_fn: Callable[..., torch.Tensor],
     x: torch.Tensor,
     labels: torch.Tensor,
-    *,
-    step: int,
-    steps: int,
-    ignore_index: int,
-    targeted: bool,
-    clean_logits: torch.Tensor | None = None,
+    **loss_args: Any,
 ) -> torch.Tensor:
-    """The gradient of ``loss_fn(forward(x), labels, ...)`` with respect to ``x`` only.
+    """The gradient of ``loss_fn(forward(x), labels, **loss_args)`` with respect to ``x``.
 
-    No parameter ``.grad`` is written, and the graph is freed on return.
+    Gradients are taken with respect to ``x`` only (no parameter ``.grad`` is written),
+    with autograd enabled even under ``torch.no_grad()``; the graph is freed on return.
 
     Args:
         forward: ``forward(x) -> logits``.
         loss_fn: an attack loss (see :mod:`robustseg.attacks.losses`).
         x: the point to differentiate at; it is set to require gradients.
-        labels: ``[B, H, W]`` labels (or the target mask when ``targeted``).
-        step: the 1-based step passed to the loss.
-        steps: the number of steps passed to the loss.
-        ignore_index: the label value the loss ignores.
-        targeted: passed to the loss.
-        clean_logits: passed to the loss when given (see :func:`clean_logits_for`).
+        labels: ``[B, H, W]`` labels (or the target mask when targeted).
+        **loss_args: ``step`` and the rest of :func:`loss_arguments`.
 
     Returns:
         A tensor like ``x``.
     """
-    extra = {} if clean_logits is None else {"clean_logits": clean_logits}
     with torch.enable_grad():
         x.requires_grad_(True)
-        loss = loss_fn(
-            forward(x),
-            labels,
-            step=step,
-            steps=steps,
-            ignore_index=ignore_index,
-            targeted=targeted,
-            **extra,
-        )
+        loss = loss_fn(forward(x), labels, **loss_args)
         (grad,) = torch.autograd.grad(loss, x)
     return grad
 
 
-def _project_(
-    adv: torch.Tensor, images: torch.Tensor, delta: torch.Tensor, eps: float, norm: str
-) -> None:
-    """Project ``adv`` onto the ``eps`` ball around ``images`` and [0, 1], in place."""
+def project_(
+    adv: torch.Tensor,
+    images: torch.Tensor,
+    eps: float,
+    norm: str,
+    *,
+    delta: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Project ``adv`` onto the ``eps`` ball around ``images`` and clip to [0, 1], in place.
+
+    Args:
+        adv: the point to project ``[B, 3, H, W]``, overwritten.
+        images: the centre of the ball, like ``adv``.
+        eps: the radius.
+        norm: ``"linf"`` (clamp each pixel) or ``"l2"`` (shrink each image's perturbation).
+        delta: a buffer like ``adv`` to reuse (allocated when ``None``).
+
+    Returns:
+        ``adv``.
+    """
+    delta = torch.empty_like(images) if delta is None else delta
     torch.sub(adv, images, out=delta)
     if norm == "linf":
         delta.clamp_(-eps, eps)
@@ -154,7 +167,7 @@ def _project_(
         factor = torch.clamp_max(eps / delta_norms, 1.0)
         delta.mul_(factor.view(batch, 1, 1, 1))
     torch.add(images, delta, out=adv)
-    adv.clamp_(0.0, 1.0)
+    return adv.clamp_(0.0, 1.0)
 
 
 def _ascend_(adv: torch.Tensor, grad: torch.Tensor, alpha: float, norm: str) -> None:
@@ -213,23 +226,15 @@ def iterate(
     Returns:
         ``adv``, detached, after the last step.
     """
-    clean_logits = clean_logits_for(forward, loss_fn, images)
+    loss_args = loss_arguments(
+        forward, loss_fn, images, steps=steps, ignore_index=ignore_index, targeted=targeted
+    )
     delta = torch.empty_like(images)
     for step in range(1, steps + 1):
-        grad = loss_gradient(
-            forward,
-            loss_fn,
-            adv,
-            labels,
-            step=step,
-            steps=steps,
-            ignore_index=ignore_index,
-            targeted=targeted,
-            clean_logits=clean_logits,
-        )
+        grad = loss_gradient(forward, loss_fn, adv, labels, step=step, **loss_args)
         with torch.no_grad():
             _ascend_(adv, grad, alpha, norm)
-            _project_(adv, images, delta, eps, norm)
+            project_(adv, images, eps, norm, delta=delta)
         del grad
     adv.requires_grad_(False)
     return adv

@@ -20,7 +20,9 @@ accepts the extra spatial dimensions. The adapter
   batch at once, so with ``sample_ids`` the randomised classes (:data:`STOCHASTIC`) run
   image by image, each seeded with ``derive_seed(seed, sample_id)``: correct, but
   without batching;
-- runs targeted attacks with ``set_mode_targeted_by_label`` on the target mask.
+- runs targeted attacks with ``set_mode_targeted_by_label`` on the target mask;
+- runs float64 images in float32 (torchattacks makes float32 tensors of its own) and
+  projects the result onto the eps ball around the float64 images.
 
 Classes that do not work on dense logits are not registered; :data:`UNSUPPORTED` says
 why, and ``TorchAttack("APGD")`` raises a :class:`ConfigError` with that reason.
@@ -41,6 +43,7 @@ from torch import Tensor, nn
 
 from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
+from robustseg.attacks.steps import project_
 from robustseg.errors import ConfigError, MissingDependencyError
 from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource, derive_seed
@@ -232,9 +235,20 @@ class TorchAttack(Attack):
     def _perturb(
         self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
     ) -> Tensor:
+        if images.dtype == torch.float32:
+            return self._run(forward, images, labels, rng)
+        # torchattacks builds float32 tensors of its own (PIFGSM's kernel, ...): run it in
+        # float32 and project the result onto the ball around the images in their dtype.
+        adv = self._run(forward, images.float(), labels, rng).to(images.dtype)
+        project_(adv, images, self.eps, self.norm)
+        return adv
+
+    def _run(
+        self, forward: CheckedForward, images: Tensor, labels: Tensor, rng: RandomSource
+    ) -> Tensor:
         attack = self._build(forward, images.device)
         ta_labels = labels.masked_fill(labels == self.ignore_index, TA_IGNORE_INDEX)
-        run: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = attack
+        run: Callable[[Tensor, Tensor], Tensor] = attack
         if rng.sample_ids is None or self.attack_class not in STOCHASTIC:
             with _seeded(self.seed, images.device):
                 return run(images, ta_labels).detach()

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
+import os
+from types import ModuleType
 from typing import Any
 
 import pytest
@@ -50,10 +53,28 @@ def make_batch(
     return images, labels
 
 
+def require_torchattacks() -> ModuleType:
+    """torchattacks, the one optional dependency of these tests.
+
+    Without it the test is skipped on a developer machine, but fails under CI (``CI``
+    set), where .ci/setup installs it: a missing built-in never turns into a skip there.
+    """
+    if not HAVE_TORCHATTACKS:
+        if os.environ.get("CI"):
+            raise RuntimeError(
+                "torchattacks is not installed, but CI is set (.ci/setup installs it)"
+            )
+        pytest.skip(
+            "torchattacks is not installed (pip install --no-deps torchattacks)",
+            allow_module_level=True,
+        )
+    return importlib.import_module("torchattacks")
+
+
 def requires(name: str) -> None:
-    """Skip ``ta:*`` entries where torchattacks is not installed."""
-    if name.startswith("ta:") and not HAVE_TORCHATTACKS:
-        pytest.skip("torchattacks is not installed")
+    """torchattacks for ``ta:*`` entries (see :func:`require_torchattacks`)."""
+    if name.startswith("ta:"):
+        require_torchattacks()
 
 
 def create_attack(name: str, **kwargs: Any) -> Any:

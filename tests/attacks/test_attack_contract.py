@@ -9,6 +9,7 @@ import torch
 from attack_helpers import HEIGHT, NUM_CLASSES, WIDTH, create_attack, make_batch, make_tiny
 
 from robustseg import ATTACKS, MODELS
+from robustseg.errors import ConfigError
 
 NAMES = ATTACKS.list()
 TOL = 1e-6
@@ -119,15 +120,37 @@ def test_describe_is_json(name: str) -> None:
     json.dumps(described, allow_nan=False)
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_float64_images_attacked_in_float64(name: str, batch: Any) -> None:
+    """float64 images, float32 model: the result is float64 and inside the ball measured
+    in float64; a float64 model gets float64 images unchanged. (A raw torch dtype error
+    before.)"""
+    images, labels = batch
+    images = images.double()
+    attack = create_attack(name, eps=0.03)
+    for model in (make_tiny(), make_tiny().double()):
+        adv = attack(model, images, labels)
+        _check_output(attack, adv, images)
+        assert float((adv - images).abs().max()) > 0.0
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_images_refused(name: str, dtype: torch.dtype, batch: Any) -> None:
+    images, labels = batch
+    attack = create_attack(name, eps=0.03)
+    with pytest.raises(ConfigError, match=rf"float32 or torch.float64.*but got {dtype}"):
+        attack(make_tiny(), images.to(dtype), labels)
+
+
 FAMILIES = ["segformer", "deeplabv3", "pspnet"]
 
 
 @pytest.fixture(scope="module")
 def family_models() -> dict[str, torch.nn.Module]:
+    """Built-in model families, one tiny model each: a missing one fails (no skip)."""
     models = {}
     for family in FAMILIES:
-        if family not in MODELS:
-            continue
         kwargs = dict(getattr(MODELS.get(family), "tiny_kwargs", {}))
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(0)
@@ -138,8 +161,6 @@ def family_models() -> dict[str, torch.nn.Module]:
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("name", NAMES)
 def test_model_families(name: str, family: str, family_models: dict[str, Any]) -> None:
-    if family not in family_models:
-        pytest.skip(f"model '{family}' is not registered")
     model = family_models[family]
     images, labels = make_batch(2, seed=6, height=36, width=44)  # small, not divisible by 32
     attack = create_attack(name, eps=0.02)

@@ -139,3 +139,55 @@ def test_callable_loss_accepted() -> None:
     assert attack.describe()["loss"] == "cross_entropy_loss"
     ref = ATTACKS.create("pgd", eps=0.03, steps=2)(model, images, labels)
     assert torch.equal(attack(model, images, labels), ref)
+
+
+class _CountingModel(torch.nn.Module):
+    """The tiny model, counting its forwards."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.inner = make_tiny(seed=2)
+        self.calls = 0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        return self.inner(x)
+
+
+@pytest.mark.parametrize("name", ["pgd", "fgsm"])
+def test_loss_asking_for_clean_logits_gets_them_once_per_batch(name: str) -> None:
+    """A loss that declares ``clean_logits`` receives the clean prediction, computed once
+    (one forward more than the steps); a loss that does not declare it costs no forward."""
+    model = _CountingModel()
+    images, labels = make_batch(2, seed=3)
+    with torch.no_grad():
+        expected = model.inner(images)
+    received: list[torch.Tensor] = []
+    with LOSSES.scope():
+
+        @LOSSES.register("kl-to-clean")
+        def kl_to_clean(
+            logits: torch.Tensor,
+            labels: torch.Tensor,
+            *,
+            clean_logits: torch.Tensor,
+            **unused: object,
+        ) -> torch.Tensor:
+            """KL(softmax(clean) || softmax(adv))."""
+            received.append(clean_logits)
+            log_p = clean_logits.log_softmax(dim=1)
+            return (log_p.exp() * (log_p - logits.log_softmax(dim=1))).sum(dim=1).mean()
+
+        steps = {"steps": 3} if name == "pgd" else {}
+        attack = ATTACKS.create(name, loss="kl-to-clean", eps=0.03, **steps)
+        model.calls = 0
+        adv = attack(model, images, labels)
+        assert model.calls == 1 + steps.get("steps", 1)
+    assert len(received) == steps.get("steps", 1)
+    assert all(r is received[0] for r in received)
+    torch.testing.assert_close(received[0], expected)
+    assert not received[0].requires_grad
+    assert float((adv - images).abs().max()) > 0.0
+    model.calls = 0
+    ATTACKS.create(name, eps=0.03, **steps)(model, images, labels)
+    assert model.calls == steps.get("steps", 1)

@@ -14,11 +14,11 @@ from typing import Any
 
 import pytest
 import torch
-from attack_helpers import NUM_CLASSES, make_batch, make_tiny
+from attack_helpers import NUM_CLASSES, make_batch, make_tiny, require_torchattacks
 
 from robustseg import ATTACKS, MODELS
 
-torchattacks = pytest.importorskip("torchattacks")
+torchattacks = require_torchattacks()
 
 ATOL = 1e-6
 
@@ -31,8 +31,6 @@ def _ta_labels(labels: torch.Tensor) -> torch.Tensor:
 def _model(name: str) -> Any:
     if name == "tiny-conv":
         return make_tiny(seed=1)
-    if name not in MODELS:
-        pytest.skip(f"model '{name}' is not registered")
     kwargs = dict(getattr(MODELS.get(name), "tiny_kwargs", {}))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(2)

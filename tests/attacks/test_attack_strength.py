@@ -15,9 +15,7 @@ from typing import Any
 import pytest
 import torch
 
-from robustseg import ATTACKS, DATASETS, DEFENSES, MODELS
-
-engine = pytest.importorskip("robustseg.engine")
+from robustseg import ATTACKS, DATASETS, DEFENSES, MODELS, engine
 
 EPS = (0.01, 0.02, 0.04)
 STEPS = 10
@@ -26,8 +24,6 @@ IMAGE_SIZE = 48
 
 @functools.cache
 def _data() -> tuple[Any, Any]:
-    if "synthetic-indoor" not in DATASETS:
-        pytest.skip("synthetic-indoor is not registered")
     train_set = DATASETS.create(
         "synthetic-indoor", split="train", image_size=IMAGE_SIZE, num_items=64
     )
@@ -39,8 +35,6 @@ def _data() -> tuple[Any, Any]:
 
 @functools.cache
 def _trained(name: str) -> Any:
-    if name not in MODELS:
-        pytest.skip(f"model '{name}' is not registered")
     train_set, _ = _data()
     kwargs = dict(getattr(MODELS.get(name), "tiny_kwargs", {}))
     with torch.random.fork_rng(devices=[]):
@@ -79,6 +73,7 @@ def _check(table: dict[str, dict[float, float]], *, family_tolerance: float) -> 
     assert table["pgd"][0.04] < clean - 0.2  # the attack really hurts
 
 
+@pytest.mark.slow
 def test_strength_on_trained_conv_net() -> None:
     """A TinyConvNet (the ``module`` entry's test configuration): every ordering strictly.
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from attack_helpers import create_attack, make_batch, make_tiny
+from attack_helpers import create_attack, make_batch, make_tiny, require_torchattacks
 
 from robustseg import ATTACKS
 from robustseg.attacks.targets import TARGET_GOALS, make_target
@@ -100,7 +100,7 @@ def test_no_target_pixels_returns_input() -> None:
 
 @pytest.mark.parametrize("name", ["ta:TPGD", "ta:PIFGSM"])
 def test_torchattacks_without_targeted_mode(name: str) -> None:
-    pytest.importorskip("torchattacks")
+    require_torchattacks()
     images, labels = _free_space_batch()
     attack = ATTACKS.create(name, target="obstacle-to-free")
     with pytest.raises(ConfigError, match="has no targeted mode"):

@@ -6,7 +6,7 @@ from typing import Any
 
 import pytest
 import torch
-from attack_helpers import NUM_CLASSES, make_batch, make_tiny
+from attack_helpers import NUM_CLASSES, make_batch, make_tiny, require_torchattacks
 from torch import nn
 
 from robustseg import ATTACKS
@@ -74,7 +74,7 @@ def test_l2_eps_may_exceed_one() -> None:
 @pytest.mark.parametrize("name", [*NATIVE, "ta:PGD"])
 def test_bad_inputs(name: str) -> None:
     if name.startswith("ta:"):
-        pytest.importorskip("torchattacks")
+        require_torchattacks()
     attack = ATTACKS.create(name, eps=0.03)
     model = make_tiny()
     images, labels = make_batch(2)
@@ -101,7 +101,7 @@ def test_bad_inputs(name: str) -> None:
 @pytest.mark.parametrize("name", [*NATIVE, "ta:PGD"])
 def test_label_values_checked_after_first_forward(name: str) -> None:
     if name.startswith("ta:"):
-        pytest.importorskip("torchattacks")
+        require_torchattacks()
     attack = ATTACKS.create(name, eps=0.03)
     images, labels = make_batch(2)
     labels[0, 5, 5] = NUM_CLASSES
@@ -130,7 +130,7 @@ class _Broken(nn.Module):
 @pytest.mark.parametrize("name", [*NATIVE, "ta:PGD"])
 def test_nan_and_constant_logits(name: str) -> None:
     if name.startswith("ta:"):
-        pytest.importorskip("torchattacks")
+        require_torchattacks()
     attack = ATTACKS.create(name, eps=0.03)
     images, labels = make_batch(1)
     with pytest.raises(AttackError, match="model output is NaN"):

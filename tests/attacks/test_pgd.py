@@ -122,3 +122,23 @@ def test_memory_does_not_grow_with_steps(name: str) -> None:
         assert meter.live == 0
         peaks.append(meter.peak)
     assert peaks[0] > 0 and peaks[0] == peaks[1]
+
+
+def test_fixed_parameters_are_refused_and_left_out_of_the_signature() -> None:
+    import inspect
+
+    from robustseg.attacks import BIM, PGD, SegPGD
+    from robustseg.errors import ConfigError
+
+    assert "loss" not in inspect.signature(SegPGD).parameters
+    assert {"random_start", "restarts"}.isdisjoint(inspect.signature(BIM).parameters)
+    # Every parameter of PGD and of the Attack base is in PGD's public signature.
+    assert {"eps", "norm", "seed", "target", "steps", "loss"} <= set(
+        inspect.signature(PGD).parameters
+    )
+    with pytest.raises(ConfigError, match=r"'segpgd' fixes `loss` = 'segpgd'"):
+        SegPGD(loss="ce")
+    with pytest.raises(ConfigError, match="`random_start`"):
+        ATTACKS.create("bim", random_start=True)
+    with pytest.raises(ConfigError, match="Did you mean `steps`"):
+        ATTACKS.create("segpgd", stepz=3)

@@ -11,7 +11,7 @@ import warnings
 
 import pytest
 import torch
-from attack_helpers import make_batch, make_tiny
+from attack_helpers import make_batch, make_tiny, require_torchattacks
 
 from robustseg import ATTACKS
 from robustseg.attacks.torchattacks_adapter import (
@@ -50,7 +50,7 @@ def test_missing_torchattacks(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_keyword_arguments_pass_through() -> None:
-    pytest.importorskip("torchattacks")
+    require_torchattacks()
     attack = ATTACKS.create("ta:MIFGSM", eps=0.02, steps=4, decay=0.5, alpha=0.01)
     assert attack.describe()["kwargs"] == {"alpha": 0.01, "decay": 0.5, "steps": 4}
     assert attack.norm == "linf" and ATTACKS.create("ta:PGDL2", eps=0.5).norm == "l2"
@@ -70,7 +70,7 @@ def _forward(model: torch.nn.Module, labels: torch.Tensor) -> object:
 
 
 def test_bad_keyword_arguments() -> None:
-    pytest.importorskip("torchattacks")
+    require_torchattacks()
     with pytest.raises(ConfigError, match=r"Unknown argument `decay` for attack 'ta:PGD'"):
         ATTACKS.create("ta:PGD", decay=1.0)
     with pytest.raises(ConfigError, match=r"`steps` to be an int >= 1"):
@@ -92,7 +92,7 @@ def test_unsupported_classes_fail_clearly() -> None:
 def test_train_mode_is_kept() -> None:
     """torchattacks switches models to eval; the adapter keeps the given mode: in train
     mode BatchNorm uses batch statistics and updates its running mean."""
-    pytest.importorskip("torchattacks")
+    require_torchattacks()
     model = make_tiny().train()
     before = model.bn.running_mean.clone()
     images, labels = make_batch(2)
@@ -103,7 +103,7 @@ def test_train_mode_is_kept() -> None:
 
 def test_ignored_pixels_do_not_count() -> None:
     """Changing the labels of ignored pixels does not change the result."""
-    pytest.importorskip("torchattacks")
+    require_torchattacks()
     model = make_tiny()
     images, labels = make_batch(2)
     attack = ATTACKS.create("ta:PGD", steps=3, seed=2)
@@ -124,7 +124,7 @@ _CRASHING = [n for n in UNSUPPORTED if UNSUPPORTED[n].startswith(("it indexes", 
 
 @pytest.mark.parametrize("name", _CRASHING)
 def test_unsupported_classes_indeed_fail_on_dense_logits(name: str) -> None:
-    torchattacks = pytest.importorskip("torchattacks")
+    torchattacks = require_torchattacks()
     cls = getattr(torchattacks, name)
     params = inspect.signature(cls.__init__).parameters
     kwargs = {k: v for k, v in {"steps": 2, "n_classes": 3, "max_iter": 2}.items() if k in params}

@@ -1,9 +1,9 @@
 """Property-based tests (hypothesis) of the attack invariants and the metrics.
 
 Attacks: the adversarial image stays in the eps-ball of the clean one (L-inf or L2) and in
-[0, 1], keeps shape and dtype, and is a pure function of (seed, sample ids). Metrics: the
-mIoU equals an independent numpy reference, is invariant to a permutation of the class
-ids, and ignores ``ignore_index`` pixels whatever is predicted there.
+[0, 1], keeps shape and dtype (float32 or float64 images), and is a pure function of
+(seed, sample ids). Metrics: the mIoU equals an independent numpy reference, is invariant
+to a permutation of the class ids, and ignores ``ignore_index`` pixels whatever is predicted there.
 
 Examples are derandomised (the same examples on every run), so CI is reproducible.
 """
@@ -53,6 +53,7 @@ def attack_cases(draw: st.DrawFn) -> tuple[str, str, float, int, torch.Tensor, t
     images = torch.where(images < 0.1, torch.zeros_like(images), images)
     labels = torch.randint(0, classes, (batch, side, side), generator=gen)
     labels[torch.rand(labels.shape, generator=gen) < 0.2] = IGNORE
+    images = images.to(draw(st.sampled_from([torch.float32, torch.float64])))
     return name, norm, eps, seed, images, labels
 
 
