@@ -53,6 +53,13 @@ class RandomSource:
         seed: the attack's seed.
         sample_ids: one id per image, or ``None``.
         device: where the tensors to fill live (generators are created there).
+
+    Example:
+        >>> import torch
+        >>> pair = RandomSource(3, [7, 8], "cpu").normal_(torch.empty(2, 4))
+        >>> alone = RandomSource(3, [8], "cpu").normal_(torch.empty(1, 4))
+        >>> torch.equal(pair[1:], alone)
+        True
     """
 
     def __init__(
