@@ -265,14 +265,19 @@ def test_show_and_cli(
     finished: tuple[BenchConfig, BenchResults], capsys: pytest.CaptureFixture[str]
 ) -> None:
     config, _ = finished
-    with pytest.raises(SystemExit) as info:
-        main(["show", str(config.out)])
-    assert info.value.code == 0
+    assert exit_code(["show", str(config.out)]) == 0
     assert "segformer / pgd: mIoU" in capsys.readouterr().out
-    with pytest.raises(SystemExit) as info:
-        main(["show", str(config.out), str(config.out)])
-    assert info.value.code == 0
+    assert exit_code(["show", str(config.out), str(config.out)]) == 0
     assert "+0.000" in capsys.readouterr().out
+
+
+def exit_code(argv: list[str]) -> int:
+    """The CLI's exit status (``main`` returns on success and exits otherwise)."""
+    try:
+        main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
 
 
 def test_cli_bench_bad_eps_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -280,7 +285,8 @@ def test_cli_bench_bad_eps_is_one_line(tmp_path: Path, capsys: pytest.CaptureFix
         main(["bench", "--out", str(tmp_path / "o"), "--eps", "0,-0.1"])
     assert info.value.code == 1
     err = capsys.readouterr().err
-    assert err.startswith("Error: Expected each `eps` to be in [0, 1]")
+    assert err.startswith("Error: Expected ") and "eps` in [0, 1]" in err and "-0.1" in err
+    assert "Traceback" not in err
 
 
 def test_unwritable_output_is_a_clear_error(tmp_path: Path) -> None:
