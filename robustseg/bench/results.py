@@ -44,8 +44,16 @@ SCHEMA = "robustseg.bench/1"
 WORST_CASE = "worst-case"
 
 
+class _Record:
+    """A record of results.json: a dataclass written as a dict of its fields."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict."""
+        return asdict(self)  # type: ignore[call-overload]
+
+
 @dataclass
-class CellResult:
+class CellResult(_Record):
     """The scores of one trained (model, defense) under one attack at one eps."""
 
     model: str
@@ -69,13 +77,9 @@ class CellResult:
         """``model/defense/attack/eps``."""
         return f"{self.model}/{self.defense}/{self.attack}/{self.eps:g}"
 
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict."""
-        return asdict(self)
-
 
 @dataclass
-class TrainingRecord:
+class TrainingRecord(_Record):
     """One trained (model, defense)."""
 
     model: str
@@ -86,13 +90,9 @@ class TrainingRecord:
     best_val_miou: float | None
     checkpoint: str
 
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict."""
-        return asdict(self)
-
 
 @dataclass
-class SanityFinding:
+class SanityFinding(_Record):
     """A check on the results: ``level`` is ``ok``, ``warning`` or ``info``."""
 
     level: str
