@@ -11,6 +11,13 @@ MODULES = [
     "robustseg.registry",
     "robustseg.metrics",
     "robustseg.engine",
+    "robustseg.visualize",
+    "robustseg.engine.attack_run",
+    "robustseg.engine.attack_setup",
+    "robustseg.engine.checkpoint_data",
+    "robustseg.models.segformer",
+    "robustseg.models.wrap",
+    "robustseg.datasets.synthetic.indoor",
 ]
 
 

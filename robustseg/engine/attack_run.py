@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from robustseg._atomic import atomic_write_bytes, atomic_write_json, make_dirs
-from robustseg.engine._runtime import resolve_device
+from robustseg.engine.distributed import resolve_device
 from robustseg.engine.evaluation import EvalResult, evaluate
 from robustseg.errors import ConfigError
 from robustseg.metrics import SegmentationScores, scores_from_confusion

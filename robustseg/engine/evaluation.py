@@ -26,7 +26,8 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from robustseg._modes import eval_mode
 from robustseg.engine import distributed as _dist
 from robustseg.engine._progress import ProgressBar
-from robustseg.engine._runtime import autocast, make_loader, resolve_device
+from robustseg.engine._runtime import autocast, make_loader
+from robustseg.engine.distributed import resolve_device
 from robustseg.errors import AttackError, ConfigError, NumericalError
 from robustseg.metrics import per_image_confusion, per_image_miou, scores_from_confusion
 from robustseg.validation import check_positive_int
@@ -319,8 +320,6 @@ def _prepare(
 ) -> tuple[torch.device, DataLoader[Any]]:
     """The device (the model moved there) and the batches in order: all, or this rank's."""
     dev = resolve_device(device)
-    if sharded:
-        dev = _dist.resolve_device(dev)
     model.to(dev)
     length = len(dataset)  # type: ignore[arg-type]
     loader = make_loader(

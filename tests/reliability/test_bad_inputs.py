@@ -423,7 +423,8 @@ def test_cli_errors_are_one_clear_line(case: str, tmp_path: Path) -> None:
         timeout=120,
         env={**os.environ, "ROBUSTSEG_NO_PLUGINS": "1"},
     )
-    assert proc.returncode in (1, 2), proc.stderr
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.startswith("Error: "), proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     assert culprit in proc.stderr, proc.stderr
 
