@@ -37,7 +37,10 @@ __all__ = [
 ]
 
 #: The help text of ``--image-size`` in every command.
-IMAGE_SIZE_HELP = "Resize images to SIDE or HxW pixels (e.g. 64 or 48x64)."
+IMAGE_SIZE_HELP = (
+    "Resize images to SIDE or HxW pixels (e.g. 64 or 48x64), or 'native' to keep each "
+    "image's own size (mixed sizes are batched by size)."
+)
 
 DataRootOption = Annotated[str | None, typer.Option(help="Dataset root directory.")]
 DatasetArgOption = Annotated[
@@ -62,6 +65,8 @@ TargetOption = Annotated[
 #: Attack arguments that have their own option, and that option.
 _ATTACK_OPTIONS = {"eps": "--eps", "seed": "--seed", "steps": "--steps", "target": "--target"}
 
+#: ``--image-size native``: every image at its own size (robustseg.datasets.transforms.NATIVE).
+_NATIVE = "native"
 _SIZE = re.compile(r"^\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?$")
 
 
@@ -104,25 +109,31 @@ def parse_assignments(items: list[str] | None, *, option: str) -> dict[str, Any]
     return parsed
 
 
-def parse_image_size(text: str | None) -> int | list[int] | None:
-    """``"64"`` -> ``64``; ``"48x64"`` -> ``[48, 64]`` (height, width); ``None`` -> ``None``.
+def parse_image_size(text: str | None) -> int | list[int] | str | None:
+    """``"64"`` -> ``64``; ``"48x64"`` -> ``[48, 64]`` (height, width); ``"native"`` kept.
+
+    ``"native"`` (any case) keeps each image's own size; the datasets' ``image_size``
+    argument takes it as it is.
 
     Args:
         text: the ``--image-size`` value as typed.
 
     Returns:
-        The side, ``[height, width]``, or ``None`` when no size was given.
+        The side, ``[height, width]``, ``"native"``, or ``None`` when no size was given.
 
     Raises:
-        ConfigError: anything but SIDE or HxW with positive integers.
+        ConfigError: anything but SIDE, HxW with positive integers, or native.
     """
     if text is None:
         return None
+    if text.strip().lower() == _NATIVE:
+        return _NATIVE
     match = _SIZE.match(text)
     sizes = [int(group) for group in match.groups() if group is not None] if match else []
     if not sizes or any(size < 1 for size in sizes):
         raise ConfigError(
-            f"Expected `--image-size` as SIDE or HxW (e.g. 64 or 48x64), but got {text!r}"
+            f"Expected `--image-size` as SIDE or HxW (e.g. 64 or 48x64), or native, but got "
+            f"{text!r}"
         )
     return sizes[0] if len(sizes) == 1 else sizes
 

@@ -82,6 +82,7 @@ class FilePairsDataset(PipelineDataset):
     pairs: Pairs
     _mapper: MaskMapper
     _colour_masks_to_gray = False
+    _sizes: list[tuple[int, int]] | None = None
 
     def _set_pairs(
         self,
@@ -111,6 +112,33 @@ class FilePairsDataset(PipelineDataset):
         """
         _, image, mask = self.pairs[self._index(index)]
         return image, mask
+
+    def _native_sizes(self) -> list[tuple[int, int]]:
+        """Each image's ``(H, W)`` from its file header (cached; a bad header loads the item,
+        whose error names the file)."""
+        cached = self._sizes
+        if cached is None:
+            cached = [self._header_size(i) for i in range(len(self.pairs))]
+            self._sizes = cached
+        return list(cached)
+
+    def _header_size(self, index: int) -> tuple[int, int]:
+        size = _io.image_size(self.pairs[index][1])
+        if size is None:
+            height, width = self._load(index)[0].shape[:2]  # raises the item's DataError
+            return int(height), int(width)
+        return size
+
+    @staticmethod
+    def _scene_of(stem: str) -> str | None:
+        """The scene of the item with this stem: the folder it is in (``None`` at the top)."""
+        folder, sep, _ = stem.rpartition("/")
+        return folder if sep else None
+
+    def item_scenes(self) -> list[str | None] | None:
+        """Each item's scene (see ``_scene_of``), or ``None`` when no item has one."""
+        scenes = [self._scene_of(stem) for stem, _, _ in self.pairs]
+        return scenes if any(s is not None for s in scenes) else None
 
     def _load_pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         _, image_path, mask_path = self.pairs[index]

@@ -41,6 +41,7 @@ __all__ = [
     "check_same_size",
     "display_path",
     "files_digest",
+    "image_size",
     "list_files",
     "load_image",
     "load_mask",
@@ -111,6 +112,18 @@ def _open(path: Path, kind: str) -> Any:
             hint="the file is corrupt or truncated",
         ) from None
     return img
+
+
+def image_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """An image file's ``(H, W)`` from its header (nothing decoded); ``None`` if unreadable."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            width, height = img.size
+    except Exception:  # PIL raises OSError, SyntaxError, ValueError, ...: load_image says why
+        return None
+    return int(height), int(width)
 
 
 def load_image(path: str | os.PathLike[str]) -> np.ndarray:

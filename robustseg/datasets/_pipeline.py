@@ -46,7 +46,7 @@ class PipelineDataset(SegDataset):
         split: str,
         class_names: Sequence[str],
         *,
-        image_size: int | Sequence[int] | None,
+        image_size: int | Sequence[int] | str | None,
         augment: bool | SegTransform,
         seed: int,
         ignore_index: int = IGNORE_INDEX,
@@ -75,6 +75,22 @@ class PipelineDataset(SegDataset):
 
     def _load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
+
+    def _native_sizes(self) -> list[tuple[int, int]] | None:
+        """Each item's size before the pipeline (``None``: unknown without loading)."""
+        return None
+
+    def item_sizes(self) -> list[tuple[int, int]] | None:
+        """The output size of every item: ``image_size`` when given, else the native sizes.
+
+        The default augmentation keeps the size it is given; a custom ``SegTransform``
+        without ``image_size`` may change it, so then the sizes are unknown (``None``).
+        """
+        if self.image_size is not None:
+            return [self.image_size] * len(self)
+        if isinstance(self.augment, SegTransform):
+            return None
+        return self._native_sizes()
 
     def _index(self, index: int) -> int:
         try:

@@ -65,6 +65,24 @@ class SegDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         """Tell the dataset the training epoch, so random augmentation differs per epoch."""
         self.epoch = epoch
 
+    def item_sizes(self) -> list[tuple[int, int]] | None:
+        """The ``(H, W)`` of every item's image, in index order, or ``None`` when unknown.
+
+        The loaders batch items of one size together when the sizes differ (images of
+        mixed sizes at their native size); a dataset that cannot tell without loading every
+        item returns ``None`` (the default).
+        """
+        return None
+
+    def item_scenes(self) -> list[str | None] | None:
+        """The scene of every item, in index order, or ``None`` when items have no scenes.
+
+        Items of one scene (frames of one sequence, images of one room) are near-duplicates:
+        :func:`~robustseg.datasets.val_split.carve_validation` keeps them on one side of a
+        split. ``None`` entries are items of their own; the default is ``None``.
+        """
+        return None
+
     def describe(self) -> dict[str, object]:
         """A JSON-serialisable description (used in config hashes and reports)."""
         return {

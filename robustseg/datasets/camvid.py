@@ -114,7 +114,7 @@ class CamVid(FilePairsDataset):
         root: str | os.PathLike[str] | None = None,
         mode: str = "binary",
         free_classes: Sequence[int | str] = ("road",),
-        image_size: int | Sequence[int] | None = None,
+        image_size: int | Sequence[int] | str | None = None,
         augment: bool | SegTransform = False,
         seed: int = 0,
         strict: bool = True,
@@ -211,6 +211,12 @@ class CamVid(FilePairsDataset):
                 raise DataError(message, hint="pass strict=False to skip them")
             logger.warning("%s; skipped", message)
         return pairs
+
+    @staticmethod
+    def _scene_of(stem: str) -> str | None:
+        """A frame's sequence: the part of ``0001TP_006690`` before the underscore."""
+        sequence, sep, _ = Path(stem).name.partition("_")
+        return sequence if sep and sequence else None
 
     def describe(self) -> dict[str, Any]:
         """The base description plus mode and free classes."""

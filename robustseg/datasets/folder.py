@@ -128,7 +128,7 @@ class FolderDataset(FilePairsDataset):
         split_file: PathLike | Mapping[str, PathLike] | None = None,
         mask_suffix: str = "",
         recursive: bool = False,
-        image_size: int | Sequence[int] | None = None,
+        image_size: int | Sequence[int] | str | None = None,
         augment: bool | SegTransform = False,
         seed: int = 0,
         strict: bool = True,

@@ -86,7 +86,7 @@ class FreeSpaceFolder(FilePairsDataset):
         scenes: str | Sequence[str] | None = None,
         threshold: bool = False,
         strict: bool = True,
-        image_size: int | Sequence[int] | None = None,
+        image_size: int | Sequence[int] | str | None = None,
         augment: bool | SegTransform = False,
         seed: int = 0,
     ) -> None:

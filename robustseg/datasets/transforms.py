@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from robustseg.errors import ConfigError
 
 __all__ = [
+    "NATIVE",
     "ColorJitter",
     "Compose",
     "RandomHorizontalFlip",
@@ -49,15 +50,21 @@ __all__ = [
 _AUGMENT_STREAM = 0x5E6A
 
 
+#: The size argument that keeps every image at its own size (like ``None``).
+NATIVE = "native"
+
+
 def parse_size(
-    size: int | Sequence[int] | None, *, name: str = "image_size"
+    size: int | Sequence[int] | str | None, *, name: str = "image_size"
 ) -> tuple[int, int] | None:
     """Normalise a size argument: ``int`` -> ``(s, s)``, ``(H, W)`` kept, ``None`` kept.
 
+    ``"native"`` (any case) is ``None``: every image keeps its own size.
+
     Raises:
-        ConfigError: not a positive int or a pair of positive ints.
+        ConfigError: not a positive int, a pair of positive ints, ``"native"`` or ``None``.
     """
-    if size is None:
+    if size is None or (isinstance(size, str) and size.strip().lower() == NATIVE):
         return None
     if isinstance(size, int) and not isinstance(size, bool):
         pair: tuple[Any, ...] = (size, size)
@@ -65,7 +72,8 @@ def parse_size(
         pair = tuple(size)
     else:
         raise ConfigError(
-            f"Expected argument `{name}` to be an int or a pair (H, W) of ints, but got {size!r}"
+            f"Expected argument `{name}` to be an int, a pair (H, W) of ints or 'native', but "
+            f"got {size!r}"
         )
     if not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in pair):
         raise ConfigError(f"Expected argument `{name}` to hold positive ints, but got {size!r}")
@@ -332,7 +340,7 @@ def default_augmentation(size: int | Sequence[int] | None = None) -> Compose:
 
 
 def build_transform(
-    image_size: int | Sequence[int] | None, augment: bool | SegTransform
+    image_size: int | Sequence[int] | str | None, augment: bool | SegTransform
 ) -> Compose:
     """The pipeline a dataset applies to each item.
 

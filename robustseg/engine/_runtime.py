@@ -1,5 +1,10 @@
 """Seeding, autocast and the DataLoader plumbing shared by train and evaluate.
 
+:func:`make_loader` batches a dataset whose images differ in size (``image_size="native"``
+on a folder of mixed sizes) by size, with
+:class:`~robustseg.datasets.size_batches.SizeBatchSampler`; :func:`collate` refuses a
+batch of mixed sizes with a message naming the items, where the stacking error would not.
+
 The device choice is :func:`robustseg.engine.distributed.resolve_device` (it depends on the
 process's rank), re-exported here for the modules that import it from this one.
 """
@@ -13,13 +18,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, default_collate
 
+from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
 from robustseg.engine.distributed import resolve_device
+from robustseg.errors import DataError
 
 __all__ = [
     "IndexedDataset",
     "autocast",
+    "collate",
     "make_loader",
     "resolve_device",
     "seed_everything",
@@ -55,6 +63,26 @@ class IndexedDataset(Dataset[tuple[torch.Tensor, torch.Tensor, int]]):
         return image, mask, index
 
 
+def collate(batch: list[tuple[torch.Tensor, torch.Tensor, int]]) -> Any:
+    """Stack ``(image, mask, index)`` items into batch tensors, as the default collate does.
+
+    Raises:
+        DataError: the images differ in size, naming two of the items and their sizes.
+    """
+    first = tuple(batch[0][0].shape[-2:]) if batch else ()
+    for image, _, index in batch[1:]:
+        size = tuple(image.shape[-2:])
+        if size != first:
+            shown = "x".join(map(str, first)), "x".join(map(str, size))
+            raise DataError(
+                f"Expected the images of one batch to have one size, but dataset item "
+                f"{batch[0][2]} is {shown[0]} and item {index} is {shown[1]}",
+                hint="give an image_size to resize them; a dataset whose item_sizes() "
+                "reports each size is batched by size",
+            )
+    return default_collate(batch)
+
+
 def make_loader(
     dataset: Dataset[Any],
     *,
@@ -65,11 +93,16 @@ def make_loader(
     drop_last: bool,
     pin_memory: bool,
     batch_sampler: Iterable[list[int]] | None = None,
+    in_order: bool = True,
 ) -> DataLoader[Any]:
     """A DataLoader over :class:`IndexedDataset` with a seeded generator and workers.
 
     With ``batch_sampler`` (the batches of dataset indices to load, e.g. one rank's shard),
-    ``batch_size``, ``shuffle`` and ``drop_last`` are not used.
+    ``batch_size``, ``shuffle`` and ``drop_last`` are not used. Without one, a dataset whose
+    :func:`~robustseg.datasets.size_batches.image_sizes` differ is batched by size
+    (:class:`~robustseg.datasets.size_batches.SizeBatchSampler` with ``batch_size``,
+    ``shuffle``, ``drop_last``, ``seed`` and ``in_order``: unshuffled batches then give the
+    items in dataset order).
     """
     generator = torch.Generator()
     generator.manual_seed(seed)
@@ -79,7 +112,19 @@ def make_loader(
         "generator": generator,
         "worker_init_fn": worker_init_fn if num_workers > 0 else None,
         "persistent_workers": False,
+        "collate_fn": collate,
     }
+    if batch_sampler is None:
+        sizes = image_sizes(dataset)
+        if sizes is not None and len(set(sizes)) > 1:
+            batch_sampler = SizeBatchSampler(
+                sizes,
+                batch_size,
+                shuffle=shuffle,
+                drop_last=drop_last,
+                seed=seed,
+                in_order=in_order,
+            )
     if batch_sampler is not None:
         return DataLoader(IndexedDataset(dataset), batch_sampler=batch_sampler, **common)
     return DataLoader(

@@ -35,7 +35,7 @@ import numpy as np
 
 from robustseg.datasets._pipeline import FREE_SPACE, PipelineDataset
 from robustseg.datasets.synthetic._indoor_scene import SceneInfo, render_indoor_scene
-from robustseg.datasets.transforms import SegTransform
+from robustseg.datasets.transforms import SegTransform, parse_size
 from robustseg.errors import ConfigError
 from robustseg.registry import DATASETS
 from robustseg.validation import parse_bool
@@ -85,15 +85,15 @@ class SyntheticIndoor(PipelineDataset):
         split: str = "train",
         *,
         num_items: int | None = None,
-        image_size: int | Sequence[int] = 128,
+        image_size: int | Sequence[int] | str = 128,
         augment: bool | SegTransform = False,
         seed: int = 0,
         cache: bool = False,
     ) -> None:
-        if image_size is None:
+        if parse_size(image_size) is None:  # None or "native": rendered scenes have no size
             raise ConfigError(
                 "Expected argument `image_size` to be an int or (H, W) for synthetic-indoor, "
-                "but got None",
+                f"but got {image_size!r}",
                 hint="scenes are rendered at this size",
             )
         super().__init__(split, image_size=image_size, augment=augment, seed=seed, **FREE_SPACE)
