@@ -34,7 +34,13 @@ from torch import nn
 
 from robustseg._provenance import library_versions
 from robustseg._version import __version__
-from robustseg.engine._io import atomic_write_text, dumps, read_safetensors, write_safetensors
+from robustseg.engine._io import (
+    atomic_write_text,
+    dumps,
+    jsonable,
+    read_safetensors,
+    write_safetensors,
+)
 from robustseg.engine.build import SPEC_ATTRIBUTE, model_spec
 from robustseg.errors import CheckpointError, RobustSegError
 from robustseg.registry import MODELS
@@ -62,13 +68,23 @@ def versions() -> dict[str, str | None]:
 
 
 def model_metadata(model: nn.Module) -> dict[str, Any]:
-    """What a checkpoint records about ``model``: spec, class and number of classes."""
+    """What a checkpoint records about ``model``: spec, architecture, class, number of classes.
+
+    ``architecture`` (when the model has an ``architecture()`` method, as every built-in
+    model source does) holds the keyword arguments that replace the recorded ones when the
+    model is rebuilt: the network's full configuration instead of the directory, hub id or
+    weights file it was first loaded from, so :func:`load_model` needs none of them.
+    """
     cls = type(model)
-    return {
+    meta = {
         **(model_spec(model) or {"name": None, "kwargs": None}),
         "class": f"{cls.__module__}.{cls.__qualname__}",
         "num_classes": getattr(model, "num_classes", None),
     }
+    architecture = getattr(model, "architecture", None)
+    if callable(architecture):
+        meta["architecture"] = jsonable(architecture())
+    return meta
 
 
 def save_model(
@@ -195,9 +211,12 @@ def load_model(
 
     The model is rebuilt with ``MODELS.create(name, **kwargs)`` from the spec recorded when
     it was made (``metadata["model"]``: ``name`` and ``kwargs``, see
-    :func:`~robustseg.engine.build.model_spec`); a recorded ``pretrained`` argument is replaced
-    by ``None`` (the weights come from the checkpoint, nothing is downloaded). The model is
-    returned in eval mode on ``map_location``.
+    :func:`~robustseg.engine.build.model_spec`), with the recorded ``architecture``
+    arguments on top (the network's own configuration in place of the directory, hub id or
+    weights file it came from: the weights come from the checkpoint, nothing is read from
+    elsewhere or downloaded). Checkpoints without ``architecture`` (older ones) get a
+    recorded ``pretrained`` argument replaced by ``None``. The model is returned in eval mode
+    on ``map_location``.
 
     Args:
         path: the ``.safetensors`` checkpoint (a sidecar ``.json`` path works too).
@@ -223,7 +242,10 @@ def load_model(
             hint="build the model yourself and call load_state(model, path)",
         )
     kwargs = dict(kwargs)
-    if kwargs.get("pretrained") is not None:
+    architecture = spec.get("architecture")
+    if isinstance(architecture, dict):
+        kwargs.update(architecture)
+    elif kwargs.get("pretrained") is not None:
         kwargs["pretrained"] = None
     try:
         model: nn.Module = MODELS.create(name, **kwargs)

@@ -11,20 +11,19 @@ from __future__ import annotations
 
 import logging
 import os
-import pickle
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any, ClassVar, cast
 
 import torch
 from torch import nn
 
-from robustseg.errors import CheckpointError, ConfigError, RobustSegError
+from robustseg.errors import ConfigError, RobustSegError
+from robustseg.models._hf_loading import load_pretrained
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel
 from robustseg.registry import MODELS
 from robustseg.validation import unknown_choice
 
-__all__ = ["SEGFORMER_VARIANTS", "SegFormer"]
+__all__ = ["SEGFORMER_VARIANTS", "SegFormer", "segformer_aliases", "segformer_fields"]
 
 logger = logging.getLogger(__name__)
 
@@ -148,78 +147,6 @@ def _config_fields() -> set[str]:
     return set(SegformerConfig().to_dict())
 
 
-def _is_pathlike(text: str) -> bool:
-    """Whether ``text`` can only be meant as a filesystem path (not a hub id)."""
-    if os.path.isabs(text) or text.startswith(("~", ".")) or "\\" in text:
-        return True
-    parts = text.split("/")
-    return len(parts) > 2 or any(not part for part in parts)
-
-
-def _unpickler_reason(exc: Exception) -> str:
-    """The line of torch's weights-only error that says what was refused."""
-    for line in str(exc).splitlines():
-        if "WeightsUnpickler error:" in line:
-            return line.split("WeightsUnpickler error:", 1)[1].strip()
-    return type(exc).__name__
-
-
-def _load_pretrained(pretrained: str, num_classes: int, overrides: Mapping[str, Any]) -> nn.Module:
-    from transformers import SegformerForSemanticSegmentation
-
-    local = Path(pretrained).expanduser()
-    is_dir = local.is_dir()
-    if is_dir:
-        if not (local / "config.json").is_file():
-            raise CheckpointError(
-                f"Expected the SegFormer checkpoint directory `pretrained`='{pretrained}' to "
-                "contain config.json, but it does not",
-                hint="save checkpoints with model.net.save_pretrained(directory)",
-            )
-        source = str(local)
-    elif local.exists():
-        raise CheckpointError(
-            f"Expected argument `pretrained` to be a checkpoint directory, but '{pretrained}' "
-            "is a file",
-            hint="pass the directory that holds config.json and the weights",
-        )
-    elif _is_pathlike(pretrained):
-        raise CheckpointError(
-            f"Expected argument `pretrained` to be a checkpoint directory or a Hugging Face hub "
-            f"id, but the directory '{pretrained}' does not exist"
-        )
-    else:
-        source = pretrained
-    try:
-        net = SegformerForSemanticSegmentation.from_pretrained(
-            source, num_labels=num_classes, ignore_mismatched_sizes=True, **dict(overrides)
-        )
-    except pickle.UnpicklingError as exc:
-        # torch.load(weights_only=True) refused a pickle that needs arbitrary code to load.
-        raise CheckpointError(
-            f"Refusing to load SegFormer weights from `pretrained`='{pretrained}': a pickle "
-            "weights file (.bin) there needs code execution to load "
-            f"({_unpickler_reason(exc)})",
-            hint="only load checkpoints you trust; prefer model.safetensors "
-            "(save_pretrained writes it)",
-        ) from None
-    except (OSError, ValueError, KeyError, RuntimeError) as exc:
-        where = "directory" if is_dir else "hub id"
-        offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() not in ("", "0", "false")
-        hint = (
-            "hub ids need network access (HF_HUB_OFFLINE is set); pass a local directory "
-            "saved with save_pretrained instead"
-            if offline and where == "hub id"
-            else "pass a directory saved with save_pretrained, or a hub id such as 'nvidia/mit-b0'"
-        )
-        raise CheckpointError(
-            f"Could not load SegFormer weights from {where} `pretrained`='{pretrained}': "
-            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
-            hint=hint,
-        ) from exc
-    return net
-
-
 def _check_overrides(config: Mapping[str, Any] | None) -> dict[str, Any]:
     overrides = dict(config or {})
     for key in ("num_labels", "id2label", "label2id"):
@@ -316,7 +243,9 @@ class SegFormer(SegModel):
                     "Expected argument `pretrained` to be None, a hub id or a directory, "
                     f"but got {pretrained!r}"
                 )
-            self.net = _load_pretrained(os.fspath(pretrained), num_classes, overrides)
+            self.net = load_pretrained(
+                os.fspath(pretrained), num_classes=num_classes, overrides=overrides
+            )
             if self.variant is not None:
                 self._check_variant(os.fspath(pretrained))
             # from_pretrained returns eval mode; keep the nn.Module convention (train mode)
@@ -327,14 +256,7 @@ class SegFormer(SegModel):
             self.net = _build_random(fields, num_classes)
         self.net.train(self.training)
         hf_cfg = self.hf_config
-        if not getattr(hf_cfg, "reshape_last_stage", True):
-            raise ConfigError(
-                "Expected SegFormer `reshape_last_stage` to be True, but got False",
-                hint="robustseg needs every stage output as a [B, C, h, w] map",
-            )
-        self._stage_paths = self._find_stage_paths(int(hf_cfg.num_encoder_blocks))
-        self._patch_sizes = list(hf_cfg.patch_sizes)
-        self._strides = list(hf_cfg.strides)
+        self._aliases = segformer_aliases(self.net, hf_cfg)
 
     def _check_variant(self, pretrained: str) -> None:
         expected = SEGFORMER_VARIANTS[self.variant or "b0"]
@@ -349,16 +271,13 @@ class SegFormer(SegModel):
                 hint="leave `variant` out to use the checkpoint's own configuration",
             )
 
-    def _find_stage_paths(self, blocks: int) -> list[str]:
-        modules = dict(self.net.named_modules())
-        if "segformer.stages.0" in modules:  # transformers >= 5: stages return [B, C, h, w]
-            return [f"net.segformer.stages.{i}" for i in range(blocks)]
-        if "segformer.encoder.layer_norm.0" in modules:  # transformers 4: [B, N, C] tokens
-            return [f"net.segformer.encoder.layer_norm.{i}" for i in range(blocks)]
-        raise RobustSegError(
-            "Cannot find the SegFormer encoder stages in this transformers version",
-            hint="please report the installed transformers version",
-        )
+    def architecture(self) -> dict[str, Any]:
+        """Arguments that rebuild this network without ``pretrained``: its full config.
+
+        A checkpoint records them, so a model made from a directory or hub id is rebuilt
+        from the checkpoint alone (the directory may be gone, nothing is downloaded).
+        """
+        return {"variant": None, "pretrained": None, "config": segformer_fields(self.hf_config)}
 
     @property
     def hf_config(self) -> Any:
@@ -373,14 +292,56 @@ class SegFormer(SegModel):
 
     def layer_aliases(self) -> dict[str, LayerTap]:
         """``encoder.stage1`` .. ``encoder.stage4`` and ``decoder`` (see the class docstring)."""
-        aliases = {
-            f"encoder.stage{i + 1}": LayerTap(
-                path, _StageFeature(i, self._patch_sizes, self._strides)
-            )
-            for i, path in enumerate(self._stage_paths)
-        }
-        aliases["decoder"] = LayerTap("net.decode_head.activation")
-        return aliases
+        return dict(self._aliases)
+
+
+def segformer_fields(hf_config: Any) -> dict[str, Any]:
+    """The architecture fields of a ``SegformerConfig`` (those the variants set), as JSON."""
+    return {key: _plain(getattr(hf_config, key)) for key in SEGFORMER_VARIANTS["b0"]}
+
+
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def segformer_aliases(net: nn.Module, hf_config: Any, prefix: str = "net") -> dict[str, LayerTap]:
+    """The layer aliases of a transformers SegFormer ``net`` held as attribute ``prefix``.
+
+    Args:
+        net: a ``SegformerForSemanticSegmentation``.
+        hf_config: its config.
+        prefix: the attribute path of ``net`` inside the :class:`SegModel`.
+
+    Returns:
+        ``encoder.stage1`` .. ``encoder.stageN`` and ``decoder`` (see :class:`SegFormer`).
+
+    Raises:
+        ConfigError: ``reshape_last_stage`` is False.
+        RobustSegError: the stages are not found in this transformers version.
+    """
+    if not getattr(hf_config, "reshape_last_stage", True):
+        raise ConfigError(
+            "Expected SegFormer `reshape_last_stage` to be True, but got False",
+            hint="robustseg needs every stage output as a [B, C, h, w] map",
+        )
+    blocks = int(hf_config.num_encoder_blocks)
+    modules = dict(net.named_modules())
+    if "segformer.stages.0" in modules:  # transformers >= 5: stages return [B, C, h, w]
+        paths = [f"{prefix}.segformer.stages.{i}" for i in range(blocks)]
+    elif "segformer.encoder.layer_norm.0" in modules:  # transformers 4: [B, N, C] tokens
+        paths = [f"{prefix}.segformer.encoder.layer_norm.{i}" for i in range(blocks)]
+    else:
+        raise RobustSegError(
+            "Cannot find the SegFormer encoder stages in this transformers version",
+            hint="please report the installed transformers version",
+        )
+    patch_sizes, strides = list(hf_config.patch_sizes), list(hf_config.strides)
+    aliases = {
+        f"encoder.stage{i + 1}": LayerTap(path, _StageFeature(i, patch_sizes, strides))
+        for i, path in enumerate(paths)
+    }
+    aliases["decoder"] = LayerTap(f"{prefix}.decode_head.activation")
+    return aliases
 
 
 def _as_list(value: Any) -> list[Any]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+import os
 from collections.abc import Sequence
 from functools import partial
 from typing import Any, ClassVar
@@ -20,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from robustseg.errors import CheckpointError, ConfigError
+from robustseg.models._weights import load_weights
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel
 from robustseg.registry import MODELS
 from robustseg.validation import check_positive_int, close_names, unknown_choice
@@ -77,6 +79,14 @@ def _check_encoder(name: object) -> str:
     )
 
 
+def _check_weights_path(weights: object) -> str:
+    if not isinstance(weights, (str, os.PathLike)) or not str(weights):
+        raise ConfigError(
+            f"Expected argument `weights` to be None or a weights file path, but got {weights!r}"
+        )
+    return os.fspath(weights)
+
+
 def _pick(output: Any, _x: torch.Tensor, *, index: int) -> torch.Tensor:
     feature: torch.Tensor = output[index]
     return feature
@@ -108,6 +118,11 @@ class SMPModel(SegModel):
         encoder_weights: ``None`` for random initialisation (default, offline), or smp's
             weights name (e.g. ``"imagenet"``, downloads).
         encoder_depth: number of encoder stages; ``None`` keeps the architecture's default.
+        weights: a weights file for the whole network (``state_dict`` of the same smp
+            architecture): ``.safetensors``, or a torch file read with
+            ``torch.load(weights_only=True)`` (a pickle that needs code to load is refused).
+            A Lightning ``{"state_dict": ...}`` wrapper and the key prefixes ``model.``,
+            ``module.`` and ``net.`` are accepted; keys that do not fit are named.
         pad_mode: how inputs are padded to the output stride: ``"reflect"`` (default; falls
             back to ``"replicate"`` for inputs smaller than the padding), ``"replicate"`` or
             ``"constant"`` (zeros in normalised space, i.e. the mean colour).
@@ -119,7 +134,8 @@ class SMPModel(SegModel):
     Raises:
         ConfigError: unknown architecture, encoder or argument (with suggestions), bad
             ``num_classes``/``encoder_depth``, or an smp construction error.
-        CheckpointError: ``encoder_weights`` could not be loaded (e.g. offline).
+        CheckpointError: ``encoder_weights`` could not be loaded (e.g. offline), or the
+            ``weights`` file is missing, refused or does not fit.
 
     Example:
         >>> import torch
@@ -143,6 +159,7 @@ class SMPModel(SegModel):
         encoder_name: str = DEFAULT_ENCODER,
         encoder_weights: str | None = None,
         encoder_depth: int | None = None,
+        weights: str | None = None,
         pad_mode: str = "reflect",
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
@@ -170,6 +187,8 @@ class SMPModel(SegModel):
             )
         self.net = self._build(cls, num_classes, encoder_weights, kwargs)
         self.encoder_weights = encoder_weights
+        if weights is not None:
+            load_weights(self.net, _check_weights_path(weights), what="weights")
         self._stages = [
             i for i, channels in enumerate(self.net.encoder.out_channels) if i >= 1 and channels > 0
         ]
@@ -234,6 +253,10 @@ class SMPModel(SegModel):
                     hint=f"accepted: {', '.join(a for a in accepted if a not in _RESERVED)}",
                 )
         return dict(arch_kwargs)
+
+    def architecture(self) -> dict[str, Any]:
+        """Arguments that rebuild this network without files: no weights file, no download."""
+        return {"weights": None, "encoder_weights": None}
 
     @property
     def encoder_depth(self) -> int:

@@ -14,7 +14,7 @@ from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegMode
 from robustseg.registry import MODELS
 from robustseg.validation import close_names
 
-__all__ = ["WrappedModule", "wrap_module"]
+__all__ = ["WrappedModule", "check_layer_aliases", "wrap_module"]
 
 # Keys looked up, in order, when a module returns a dict / ModelOutput and no output_key is set.
 _LOGIT_KEYS = ("logits", "out")
@@ -88,36 +88,7 @@ class WrappedModule(SegModel):
             )
         self.net = module
         self.output_key = output_key
-        self._aliases = self._check_aliases(layer_aliases or {})
-
-    def _check_aliases(self, aliases: Mapping[str, str | LayerTap]) -> dict[str, LayerTap]:
-        if not isinstance(aliases, Mapping):
-            raise ConfigError(
-                "Expected argument `layer_aliases` to be a dict {alias: module path}, but got "
-                f"{type(aliases).__name__}"
-            )
-        paths = [name for name, _ in self.net.named_modules() if name]
-        known = set(paths)
-        taps: dict[str, LayerTap] = {}
-        for alias, target in aliases.items():
-            tap = target if isinstance(target, LayerTap) else LayerTap(target)
-            if not isinstance(alias, str) or not alias:
-                raise ConfigError(f"Expected layer aliases to be non-empty str, but got {alias!r}")
-            if not isinstance(tap.path, str) or not tap.path:
-                raise ConfigError(
-                    f"Expected `layer_aliases[{alias!r}]` to be a non-empty module path, but "
-                    f"got {tap.path!r}"
-                )
-            if tap.path not in known:
-                close = close_names(tap.path, paths, n=3)
-                more = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-                raise ConfigError(
-                    f"Expected `layer_aliases[{alias!r}]` to name a submodule of the wrapped "
-                    f"module, but '{tap.path}' is not one.{more}",
-                    hint="module paths are those of module.named_modules()",
-                )
-            taps[alias] = LayerTap(f"net.{tap.path}", tap.transform)
-        return taps
+        self._aliases = check_layer_aliases(self.net, layer_aliases or {})
 
     def predict(self, x_normalized: torch.Tensor) -> torch.Tensor:
         """The wrapped module's logits for normalised images.
@@ -181,6 +152,52 @@ class WrappedModule(SegModel):
     def layer_aliases(self) -> dict[str, LayerTap]:
         """The aliases given as ``layer_aliases`` (paths prefixed with ``net.``)."""
         return dict(self._aliases)
+
+
+def check_layer_aliases(
+    net: nn.Module, aliases: Mapping[str, str | LayerTap], prefix: str = "net"
+) -> dict[str, LayerTap]:
+    """Layer aliases naming submodules of ``net``, as taps of the model holding it.
+
+    Args:
+        net: the network.
+        aliases: alias -> module path in ``net.named_modules()`` (or a :class:`LayerTap`).
+        prefix: the attribute path of ``net`` in the model; tap paths get it in front.
+
+    Returns:
+        alias -> :class:`LayerTap` with the prefixed path.
+
+    Raises:
+        ConfigError: not a mapping, an empty alias or path, or a path naming no submodule
+            (with suggestions).
+    """
+    if not isinstance(aliases, Mapping):
+        raise ConfigError(
+            "Expected argument `layer_aliases` to be a dict {alias: module path}, but got "
+            f"{type(aliases).__name__}"
+        )
+    paths = [name for name, _ in net.named_modules() if name]
+    known = set(paths)
+    taps: dict[str, LayerTap] = {}
+    for alias, target in aliases.items():
+        tap = target if isinstance(target, LayerTap) else LayerTap(target)
+        if not isinstance(alias, str) or not alias:
+            raise ConfigError(f"Expected layer aliases to be non-empty str, but got {alias!r}")
+        if not isinstance(tap.path, str) or not tap.path:
+            raise ConfigError(
+                f"Expected `layer_aliases[{alias!r}]` to be a non-empty module path, but "
+                f"got {tap.path!r}"
+            )
+        if tap.path not in known:
+            close = close_names(tap.path, paths, n=3)
+            more = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+            raise ConfigError(
+                f"Expected `layer_aliases[{alias!r}]` to name a submodule of the wrapped "
+                f"module, but '{tap.path}' is not one.{more}",
+                hint="module paths are those of module.named_modules()",
+            )
+        taps[alias] = LayerTap(f"{prefix}.{tap.path}", tap.transform)
+    return taps
 
 
 def wrap_module(

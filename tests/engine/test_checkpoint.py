@@ -39,6 +39,7 @@ def test_reload_gives_identical_predictions(name: str, tmp_path: Path) -> None:
         "kwargs": {"num_classes": 2, **kwargs},
         "class": f"{type(model).__module__}.{type(model).__qualname__}",
         "num_classes": 2,
+        "architecture": json.loads(json.dumps(model.architecture())),
     }
     assert again._robustseg_spec == model._robustseg_spec
     assert (
@@ -88,7 +89,8 @@ def test_recorded_spec_that_no_longer_fits(tmp_path: Path) -> None:
     path = save_model(model, tmp_path / "m.safetensors")
     with pytest.raises(CheckpointError, match="does not fit"):
         load_model(path)
-    model._robustseg_spec = {"name": "segformer", "args": {"variant": "b9", "num_classes": 2}}
+    # The recorded architecture replaces `variant`; an argument the model lacks cannot.
+    model._robustseg_spec = {"name": "segformer", "args": {"depth": 9, "num_classes": 2}}
     path = save_model(model, tmp_path / "m.safetensors")
     with pytest.raises(CheckpointError, match="Cannot rebuild"):
         load_model(path)
@@ -153,8 +155,9 @@ def test_checkpoint_written_before_models_recorded_their_spec_still_loads(tmp_pa
     x = torch.rand(1, 3, 32, 32)
     with torch.no_grad():
         assert torch.equal(model(x), again(x))
-    # Saved again, it records the same spec.
-    assert read_metadata(save_model(again, tmp_path / "new.safetensors"))["model"] == old["model"]
+    # Saved again, it records the same spec, and now the architecture too.
+    new = read_metadata(save_model(again, tmp_path / "new.safetensors"))["model"]
+    assert new == {**old["model"], "architecture": json.loads(json.dumps(again.architecture()))}
 
 
 def test_load_model_keeps_the_recorded_pretrained_argument(tmp_path: Path) -> None:
