@@ -9,6 +9,12 @@ rank must call :func:`evaluate`: each rank attacks and scores a contiguous run o
 batches a single process would run, and the per-image confusion matrices are gathered back
 into dataset order on every rank, so the result (mIoU, per-image scores) is exactly the
 single-process one.
+
+With ``max_memory`` (bytes, or text like ``"4GiB"``) each batch runs as micro-batches sized
+to fit that budget (see :mod:`robustseg.engine._microbatch` for how the cost of an image is
+measured); with or without it, an out-of-memory error halves the micro-batch and retries.
+The attack gets each micro-batch's own ``sample_ids`` and images are scored one by one, so
+the result is the one of the unsplit batches.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 
 from robustseg._modes import eval_mode
 from robustseg.engine import distributed as _dist
+from robustseg.engine._microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.engine._progress import ProgressBar
 from robustseg.engine._runtime import autocast, make_loader
 from robustseg.engine.distributed import resolve_device
@@ -220,14 +227,13 @@ def evaluate(
     distributed: bool | None = None,
     limit: int | None = None,
     keep_inputs: bool = False,
+    max_memory: int | str | None = None,
 ) -> EvalResult:
     """Evaluate ``model`` on ``dataset``, clean or under ``attack`` (see the module docs).
 
     Args:
-        model: a SegModel (images in [0, 1] -> logits ``[B, C, H, W]``); it runs in eval
-            mode (each module's mode restored after) and is moved to ``device``.
-        dataset: a SegDataset (``num_classes``, ``class_names``, ``ignore_index``,
-            ``free_class``); items ``(image, mask)``.
+        model: a SegModel, run in eval mode (modes restored after), moved to ``device``.
+        dataset: a SegDataset (``num_classes``, ``class_names``, ...); items ``(image, mask)``.
         attack: an attack (``attack(model, images, labels, sample_ids=...)``), or ``None``.
         batch_size: images per batch.
         device: ``"auto"``, ``"cpu"``, ``"cuda"``, ...
@@ -240,23 +246,25 @@ def evaluate(
             a group of more than one process is initialised, ``False`` never does.
         limit: evaluate only the first ``limit`` items (``None``: all of them).
         keep_inputs: keep the images the model was scored on (adversarial under an attack).
+        max_memory: device memory budget per micro-batch, bytes or text (``"500MiB"``).
 
     Returns:
         The :class:`EvalResult`.
 
     Raises:
-        ConfigError: a dataset without classes, an empty dataset, a bad batch size or limit.
+        ConfigError: no classes, no items, a bad batch size, limit or memory budget.
         NumericalError: the model outputs NaN or infinite logits (naming the images).
         AttackError: the attack cannot run meaningfully (NaN or constant logits).
     """
     check_positive_int(batch_size, "batch_size")
+    budget = parse_memory(max_memory)
     info = _DataInfo.of(dataset, model)
     sharded = _sharded(distributed)
     dev, loader = _prepare(
         model, _first_items(dataset, limit), device, sharded, batch_size, num_workers
     )
     label = description or ("clean" if attack is None else f"attack {getattr(attack, 'name', '')}")
-    run = _Run(model, attack, dev, amp, label, info, keep_predictions, keep_inputs)
+    run = _Run(model, attack, dev, amp, label, info, keep_predictions, keep_inputs, budget)
     shown = progress and (not sharded or _dist.is_main())
     start = time.perf_counter()
     with eval_mode(model), ProgressBar(label, len(loader), enabled=shown) as bar:
@@ -352,8 +360,11 @@ class _Run:
         info: _DataInfo,
         keep_predictions: bool,
         keep_inputs: bool,
+        max_memory: int | None = None,
     ) -> None:
         self.model, self.attack, self.dev, self.amp = model, attack, dev, amp
+        self.batcher = MicroBatcher(max_memory, dev, self._estimate)
+        self._images = torch.empty(0)
         self.label, self.info = label, info
         self.keep_predictions, self.keep_inputs = keep_predictions, keep_inputs
         self.matrices: list[torch.Tensor] = []
@@ -370,10 +381,26 @@ class _Run:
                 f"{self.label}: {exc.message} (dataset images {_span(index)})", hint=exc.hint
             ) from exc
 
+    def _estimate(self, start: int, stop: int) -> int:
+        with autocast(self.dev, self.amp):
+            return estimate_bytes(self.model, self._images[start:stop])
+
     def score(self, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor) -> None:
-        """Attack (if any) and score one batch."""
+        """Attack (if any) and score one batch, as micro-batches (see the module docs)."""
         images = images.to(self.dev, non_blocking=True)
         masks = masks.to(self.dev, non_blocking=True)
+        self._images = images
+
+        def step(start: int, stop: int) -> None:
+            self._score(images[start:stop], masks[start:stop], index[start:stop])
+
+        try:
+            self.batcher.run(images.shape[0], images.shape[-2] * images.shape[-1], step)
+        finally:
+            self._images = torch.empty(0)
+
+    def _score(self, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor) -> None:
+        """Attack (if any) and score one micro-batch; keeps nothing until it is done."""
         with autocast(self.dev, self.amp):
             images = self._attacked(images, masks, index)
             with torch.no_grad():

@@ -1,0 +1,164 @@
+"""Sliding-window inference for a model trained at a smaller size than the data.
+
+:class:`SlidingWindow` wraps a :class:`~robustseg.models.SegModel` the way mmsegmentation's
+``slide`` test mode does: windows of ``crop`` pixels every ``stride`` pixels cover the image
+(the last window of a row or column is moved back to end at the border, so every window but
+those of an image smaller than the crop is a full crop); each window's logits are upsampled
+to the window, added into the image's logits and divided by the number of windows covering
+each pixel. A window larger than the image (an image smaller than the crop) is padded at
+its bottom and right with the model's mean colour (0 after normalisation, as
+mmsegmentation's pad value) and its logits cropped back.
+
+It is differentiable, so attacks run through it, and honours the SegModel contract (its own
+checks and normalisation with the wrapped model's mean/std).
+
+Example:
+    >>> import torch
+    >>> from robustseg.engine import build_model
+    >>> from robustseg.models.sliding_window import SlidingWindow
+    >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0).eval()
+    >>> slide = SlidingWindow(model, crop=32, stride=16)
+    >>> slide(torch.rand(1, 3, 48, 80)).shape
+    torch.Size([1, 2, 48, 80])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from robustseg.errors import ConfigError
+from robustseg.models.base import LayerTap, SegModel
+
+__all__ = ["SlidingWindow", "window_starts"]
+
+
+def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
+    pair = (value, value) if isinstance(value, int) else tuple(value)
+    if len(pair) != 2 or not all(
+        isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in pair
+    ):
+        raise ConfigError(
+            f"Expected argument `{name}` to be a positive int or (height, width), but got {value!r}"
+        )
+    return pair[0], pair[1]
+
+
+def window_starts(size: int, crop: int, stride: int) -> list[int]:
+    """Where the windows along one axis start (mmsegmentation's grid).
+
+    Args:
+        size: the image's size along the axis.
+        crop: the window's size.
+        stride: the step between windows.
+
+    Returns:
+        The start of each window; the last ends at ``size`` (or the only one starts at 0).
+    """
+    count = max(size - crop + stride - 1, 0) // stride + 1
+    return sorted({max(min(i * stride + crop, size) - crop, 0) for i in range(count)})
+
+
+class SlidingWindow(SegModel):
+    """A SegModel that predicts by sliding ``model`` over the image (see the module docs).
+
+    Args:
+        model: the wrapped SegModel (its ``predict`` runs on each window).
+        crop: window size, an int or ``(height, width)``: the size the model was trained at.
+        stride: step between windows (default: two thirds of the crop, rounded up, as in
+            mmsegmentation's usual ``crop 512, stride 341``).
+
+    Raises:
+        ConfigError: a model that is not a SegModel, a bad crop or stride, or a stride
+            larger than the crop (pixels no window covers).
+    """
+
+    def __init__(
+        self,
+        model: SegModel,
+        crop: int | Sequence[int],
+        stride: int | Sequence[int] | None = None,
+    ) -> None:
+        if not isinstance(model, SegModel):
+            raise ConfigError(
+                f"Expected argument `model` to be a SegModel, but got {type(model).__name__}",
+                hint="wrap your own network with robustseg.models.wrap_module first",
+            )
+        super().__init__(
+            model.num_classes,
+            mean=model.mean.flatten().tolist(),
+            std=model.std.flatten().tolist(),
+            check_inputs=model.check_inputs,
+        )
+        self.model = model
+        self.crop = _pair(crop, "crop")
+        self.stride = (
+            _pair(stride, "stride")
+            if stride is not None
+            else (-(-2 * self.crop[0] // 3), -(-2 * self.crop[1] // 3))
+        )
+        if any(s > c for s, c in zip(self.stride, self.crop, strict=True)):
+            raise ConfigError(
+                f"Expected argument `stride` {self.stride} no larger than `crop` {self.crop}, "
+                "or some pixels are in no window"
+            )
+
+    def _window(self, x: torch.Tensor, top: int, left: int) -> torch.Tensor:
+        """The logits of the window at ``(top, left)``, at the window's size in the image."""
+        window = x[:, :, top : top + self.crop[0], left : left + self.crop[1]]
+        height, width = window.shape[-2:]
+        pad = (0, self.crop[1] - width, 0, self.crop[0] - height)
+        if any(pad):
+            window = F.pad(window, pad, value=0.0)  # 0 is the mean colour once normalised
+        logits = self.model.predict(window)
+        if logits.shape[-2:] != window.shape[-2:]:
+            logits = F.interpolate(
+                logits, size=window.shape[-2:], mode="bilinear", align_corners=False
+            )
+        return logits[:, :, :height, :width]
+
+    def predict(self, x_normalized: torch.Tensor) -> torch.Tensor:
+        """Logits ``[B, C, H, W]`` of normalised images, averaged over the windows."""
+        height, width = x_normalized.shape[-2:]
+        tops = window_starts(height, self.crop[0], self.stride[0])
+        lefts = window_starts(width, self.crop[1], self.stride[1])
+        if len(tops) == 1 and len(lefts) == 1 and (height, width) == self.crop:
+            return self._window(x_normalized, 0, 0)
+        total = x_normalized.new_zeros(())
+        count = x_normalized.new_zeros((1, 1, height, width))
+        for top in tops:
+            for left in lefts:
+                logits = self._window(x_normalized, top, left)
+                pad = (left, width - left - logits.shape[-1], top, height - top - logits.shape[-2])
+                total = total + F.pad(logits, pad)
+                count[:, :, top : top + logits.shape[-2], left : left + logits.shape[-1]] += 1
+        return total / count
+
+    def layer_aliases(self) -> dict[str, LayerTap]:
+        """The wrapped model's aliases, tapping its modules (under ``model.``)."""
+        return {
+            name: LayerTap(f"model.{tap.path}", tap.transform)
+            for name, tap in self.model.layer_aliases().items()
+        }
+
+    def forward_features(
+        self, x: torch.Tensor, layers: str | Iterable[str]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Logits and hidden features, for an image that is a single window.
+
+        Features of several windows are not one feature map, so this works only where the
+        image fits one window; hidden-feature training runs at the crop size anyway.
+
+        Raises:
+            ConfigError: the image is larger than the crop.
+        """
+        if x.shape[-2] > self.crop[0] or x.shape[-1] > self.crop[1]:
+            raise ConfigError(
+                f"Expected images no larger than the sliding window {self.crop} for hidden "
+                f"features, but got {tuple(x.shape[-2:])}",
+                hint="train and tap features on crops of the window's size; the sliding "
+                "window is for inference",
+            )
+        return super().forward_features(x, layers)
