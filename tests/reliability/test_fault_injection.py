@@ -325,6 +325,7 @@ def test_disk_full_while_training_is_a_clear_error(tmp_path: Path, n: int) -> No
     assert "No space left on device" in err
 
 
+@pytest.mark.slow  # two bench runs in subprocesses: about 20 s on 2 cores
 def test_disk_full_in_the_bench_is_a_clear_error(tmp_path: Path) -> None:
     config = tmp_path / "tiny.toml"
     config.write_text(BENCH_TOML)
