@@ -72,7 +72,7 @@ def test_one_scene_falls_back_to_items_with_a_warning(caplog: pytest.LogCaptureF
         _, val, used = holdout_indices(10, fraction=0.2, scenes=["room"] * 10)
     assert used == "item" and len(val) == 2
     assert "near-duplicate" in caplog.text
-    with pytest.raises(ConfigError, match="at least 2 scenes.*has 1"):
+    with pytest.raises(ConfigError, match=r"at least 2 scenes.*has 1"):
         holdout_indices(10, fraction=0.2, scenes=["room"] * 10, by="scene")
 
 
@@ -83,7 +83,7 @@ def test_bad_fractions(fraction: object) -> None:
 
 
 def test_too_small_or_bad_grouping() -> None:
-    with pytest.raises(ConfigError, match="at least 2 items.*has 1"):
+    with pytest.raises(ConfigError, match=r"at least 2 items.*has 1"):
         holdout_indices(1, fraction=0.5)
     with pytest.raises(ConfigError, match="Did you mean 'scene'"):
         holdout_indices(10, by="scen")
