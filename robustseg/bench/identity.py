@@ -115,7 +115,8 @@ def _module_file(module: Any) -> Path | None:
 
 
 def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
-    """The resolved model: bound arguments with defaults, local-file digests, source digest."""
+    """The resolved model: bound arguments with defaults (a local file or directory as the
+    digest of its content), and the digest of its source."""
     entry = MODELS.get(spec.name)
     args: dict[str, Any] = {"num_classes": num_classes, **spec.args}
     try:
@@ -124,17 +125,11 @@ def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
         args = dict(bound.arguments)
     except (TypeError, ValueError):
         pass  # no signature (a builtin) or arguments check_arguments already refused
-    files = {
-        key: digest
-        for key, value in args.items()
-        if isinstance(value, (str, os.PathLike)) and (digest := path_digest(value)) is not None
-    }
-    return {
-        "name": spec.name,
-        "args": args,
-        "files": files,
-        "source": source_digest(_files_of(entry)),
-    }
+    for key, value in args.items():
+        # A local file or directory stands for its content, wherever it is.
+        if isinstance(value, (str, os.PathLike)) and (digest := path_digest(value)) is not None:
+            args[key] = {"local_content": digest}
+    return {"name": spec.name, "args": args, "source": source_digest(_files_of(entry))}
 
 
 def defense_identity(spec: ComponentSpec) -> dict[str, Any]:

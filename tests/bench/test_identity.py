@@ -107,6 +107,11 @@ def test_a_local_pretrained_directory_is_keyed_on_its_content(tmp_path: Path) ->
     first = grid_keys(prepare(config))
     (weights / "config.json").write_text('{"hidden_sizes": [8]}')
     assert changed(first, grid_keys(prepare(config))) == {f"none/{k}" for k in first["none"]}
+    edited = grid_keys(prepare(config))
+    moved = tmp_path / "elsewhere"
+    weights.rename(moved)  # the same content at another path is the same model
+    spec = ComponentSpec("segformer", {"variant": "tiny", "pretrained": str(moved)})
+    assert grid_keys(prepare(replace(config, models=(spec,)))) == edited
     assert path_digest(tmp_path / "no-such-dir") is None
 
 
