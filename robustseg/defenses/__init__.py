@@ -1,16 +1,18 @@
 """Defenses (training objectives); registry ``DEFENSES``. Feature distances: ``DISTANCES``.
 
 Built-in defenses: ``none``, ``at`` (Madry et al. 2018), ``mixed-at`` (Goodfellow et al.
-2015 / Kannan et al. 2018) and ``hidden-at`` (An et al. 2024). Built-in distances for
+2015 / Kannan et al. 2018), ``hidden-at`` (An et al. 2024) and ``as-is`` (no training: the
+given model as it is). Built-in distances for
 ``hidden-at``: ``mse``, ``l1``, ``cosine``, ``kl``, ``infonce``.
 
 Example:
     >>> from robustseg import DEFENSES
-    >>> DEFENSES.list()[:4]
-    ['at', 'hidden-at', 'mixed-at', 'none']
+    >>> DEFENSES.list()[:5]
+    ['as-is', 'at', 'hidden-at', 'mixed-at', 'none']
 """
 
 from robustseg.defenses import distances
+from robustseg.defenses.as_is import AsIs
 from robustseg.defenses.at import AdversarialTraining
 from robustseg.defenses.base import (
     DEFAULT_TRAINING_ATTACK,
@@ -27,6 +29,7 @@ from robustseg.defenses.none import NoDefense
 __all__ = [
     "DEFAULT_TRAINING_ATTACK",
     "AdversarialTraining",
+    "AsIs",
     "Defense",
     "Distance",
     "HiddenAdversarialTraining",

@@ -151,6 +151,8 @@ class Defense:
     Attributes:
         name: the registry name.
         uses_attack: whether the objective needs adversarial examples.
+        trains: whether the defense is a training objective at all; ``as-is`` is not (the
+            model is evaluated as it is, see :func:`robustseg.engine.prepare_as_is`).
         attack: the training attack (``None`` when ``uses_attack`` is false).
 
     Raises:
@@ -159,6 +161,7 @@ class Defense:
 
     name: str = ""
     uses_attack: bool = True
+    trains: bool = True
 
     def __init__(
         self,

@@ -18,7 +18,7 @@ from robustseg.engine.checkpoint import load_model, load_state, read_metadata, s
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.distributed import resolve_device
 from robustseg.engine.evaluation import EvalResult, evaluate
-from robustseg.engine.training import TrainResult, train
+from robustseg.engine.training import TrainResult, prepare_as_is, train
 
 __all__ = [
     "EvalResult",
@@ -29,6 +29,7 @@ __all__ = [
     "load_model",
     "load_state",
     "model_spec",
+    "prepare_as_is",
     "read_metadata",
     "resolve_device",
     "save_model",

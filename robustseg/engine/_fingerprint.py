@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from typing import Any
 
+import torch
 from torch import nn
 
 from robustseg._provenance import stable_hash
@@ -12,7 +14,15 @@ from robustseg.engine._io import jsonable
 from robustseg.engine.checkpoint import model_metadata
 from robustseg.engine.config import TrainConfig
 
-__all__ = ["TRAINING_FORMAT", "describe_dataset", "fingerprint", "mismatch", "run_hash"]
+__all__ = [
+    "TRAINING_FORMAT",
+    "describe_dataset",
+    "fingerprint",
+    "initial_weights",
+    "mismatch",
+    "run_hash",
+    "weights_digest",
+]
 
 #: What a saved training state means (seeding, schedule, state layout). Changed whenever a
 #: resumed run would continue differently than the run that wrote it, so that such a folder
@@ -31,6 +41,34 @@ def describe_dataset(dataset: Any) -> dict[str, Any] | None:
     return {"class": type(dataset).__name__, "num_items": len(dataset)}
 
 
+def weights_digest(model: nn.Module) -> str:
+    """The SHA-256 of ``model``'s ``state_dict``: every name, dtype, shape and byte.
+
+    Equal for equal weights on any device; one changed bit of any tensor changes it.
+    """
+    digest = hashlib.sha256()
+    for name, tensor in model.state_dict().items():
+        flat = tensor.detach().to("cpu").contiguous().reshape(-1)
+        digest.update(f"{name}|{tensor.dtype}|{list(tensor.shape)}|".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def initial_weights(model: nn.Module) -> dict[str, Any]:
+    """Where a run starts from: the model entry that made the weights and their digest.
+
+    Returns:
+        ``{"model": {"name", "kwargs"}, "weights_sha256": ...}``: the registry entry and
+        its arguments (a ``pretrained`` directory or hub id, a weights file, ... as given)
+        and :func:`weights_digest` of the weights the first step starts from.
+    """
+    meta = model_metadata(model)
+    return {
+        "model": {"name": meta.get("name"), "kwargs": meta.get("kwargs")},
+        "weights_sha256": weights_digest(model),
+    }
+
+
 def fingerprint(
     model: nn.Module, defense: Any, train_set: Any, val_set: Any, config: TrainConfig
 ) -> dict[str, Any]:
@@ -45,6 +83,8 @@ def fingerprint(
 
     Returns:
         A JSON-serialisable mapping; checkpoints record it next to its :func:`run_hash`.
+        ``init`` is :func:`initial_weights`, so a run folder resumes only from the weights
+        it started from.
     """
     meta = model_metadata(model)
     if meta.get("name") is None:
@@ -57,6 +97,7 @@ def fingerprint(
         "dataset": describe_dataset(train_set),
         "val_dataset": describe_dataset(val_set),
         "train_config": config.hashed(),
+        "init": initial_weights(model),
     }
 
 

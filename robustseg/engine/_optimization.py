@@ -1,4 +1,4 @@
-"""How the trainer updates the weights: SGD, the poly learning rate and the gradient scaler."""
+"""How the trainer updates the weights: the optimiser, the learning-rate schedule, the scaler."""
 
 from __future__ import annotations
 
@@ -9,31 +9,25 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.optim.lr_scheduler import PolynomialLR
+from torch.optim.lr_scheduler import CosineAnnealingLR, LRScheduler, PolynomialLR
 
 from robustseg.engine.config import TrainConfig
+from robustseg.errors import ConfigError
 
-__all__ = ["ClosedFormPolynomialLR", "Optimization", "scaler_step"]
+__all__ = ["ClosedFormCosineLR", "ClosedFormPolynomialLR", "Optimization", "scaler_step"]
 
 
-class ClosedFormPolynomialLR(PolynomialLR):
-    """:class:`torch.optim.lr_scheduler.PolynomialLR`, computed in closed form at every step.
+class _ClosedForm(LRScheduler):
+    """A torch scheduler whose rate is its closed form, a function of the step counter alone.
 
-    After ``t`` calls of :meth:`step` the learning rate is exactly
-    ``base_lr * (1 - min(t, total_iters) / total_iters) ** power`` (torch's own closed form;
-    the recursive update of ``PolynomialLR`` drifts from it by rounding). Because the rate is
-    a function of the step counter alone, restoring ``state_dict()`` continues the schedule
-    exactly.
-
-    Args:
-        optimizer: the optimizer whose ``lr`` is scheduled.
-        total_iters: the number of steps over which the rate decays to 0.
-        power: the exponent of the decay.
+    The recursive updates of torch's schedulers drift from their closed forms by rounding;
+    computing the closed form at every step makes the rate exact, and restoring
+    ``state_dict()`` continues the schedule exactly.
     """
 
     def get_lr(self) -> list[float | torch.Tensor]:
         """The learning rates of the current step, in closed form."""
-        return self._get_closed_form_lr()
+        return self._get_closed_form_lr()  # type: ignore[attr-defined,no-any-return]
 
     def step(self, epoch: int | None = None) -> None:
         """Advance the schedule by one optimiser step (``epoch`` is not supported).
@@ -56,46 +50,92 @@ class ClosedFormPolynomialLR(PolynomialLR):
             super().step()
 
 
+class ClosedFormPolynomialLR(_ClosedForm, PolynomialLR):
+    """:class:`torch.optim.lr_scheduler.PolynomialLR`, computed in closed form at every step.
+
+    After ``t`` calls of :meth:`step` the learning rate is exactly
+    ``base_lr * (1 - min(t, total_iters) / total_iters) ** power`` (torch's own closed form).
+
+    Args:
+        optimizer: the optimizer whose ``lr`` is scheduled.
+        total_iters: the number of steps over which the rate decays to 0.
+        power: the exponent of the decay (0: a constant rate).
+    """
+
+
+class ClosedFormCosineLR(_ClosedForm, CosineAnnealingLR):
+    """:class:`torch.optim.lr_scheduler.CosineAnnealingLR`, computed in closed form.
+
+    After ``t`` calls of :meth:`step` the learning rate is exactly
+    ``base_lr * (1 + cos(pi * t / T_max)) / 2`` (``eta_min`` 0).
+
+    Args:
+        optimizer: the optimizer whose ``lr`` is scheduled.
+        T_max: the number of steps over which the rate decays to 0.
+    """
+
+
+def _optimizer(params: list[nn.Parameter], config: TrainConfig) -> torch.optim.Optimizer:
+    """``config.optimizer`` over ``params`` with its learning rate and weight decay."""
+    if config.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    return torch.optim.SGD(
+        params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+    )
+
+
+def _scheduler(optimizer: torch.optim.Optimizer, config: TrainConfig, total: int) -> _ClosedForm:
+    """``config.schedule`` over ``total`` optimiser steps."""
+    if config.schedule == "cosine":
+        return ClosedFormCosineLR(optimizer, T_max=max(total, 1))
+    power = 0.0 if config.schedule == "constant" else config.poly_power
+    return ClosedFormPolynomialLR(optimizer, total_iters=total, power=power)
+
+
 @dataclass
 class Optimization:
     """The optimizer, gradient scaler and schedule of a run: what it restores on resume.
 
     Attributes:
-        optimizer: SGD with momentum and weight decay.
+        optimizer: SGD (momentum, weight decay) or AdamW, over the trainable parameters.
         scaler: the gradient scaler (enabled for mixed precision on CUDA only).
-        scheduler: the poly learning rate, stepped once per optimiser step.
+        scheduler: the learning rate schedule, stepped once per optimiser step.
     """
 
     optimizer: torch.optim.Optimizer
     scaler: torch.amp.GradScaler
-    scheduler: ClosedFormPolynomialLR
+    scheduler: _ClosedForm
 
     @classmethod
     def create(
         cls, model: nn.Module, config: TrainConfig, device: torch.device, total_steps: int
     ) -> Optimization:
-        """SGD over ``model``'s parameters with ``config``'s settings and poly schedule.
+        """``config``'s optimiser over the trainable parameters, with its schedule.
+
+        Parameters with ``requires_grad=False`` (frozen parts) are left out.
 
         Args:
             model: the model being trained (on its device).
-            config: ``lr``, ``momentum``, ``weight_decay``, ``poly_power`` and ``amp``.
+            config: ``optimizer``, ``lr``, ``momentum``, ``weight_decay``, ``schedule``,
+                ``poly_power`` and ``amp``.
             device: the training device (the scaler is enabled on CUDA with ``amp``).
             total_steps: the optimiser steps of the whole run (the schedule's length).
 
         Returns:
             The optimisation state at step 0.
+
+        Raises:
+            ConfigError: every parameter of the model is frozen.
         """
-        optimizer = torch.optim.SGD(
-            model.parameters(),
-            lr=config.lr,
-            momentum=config.momentum,
-            weight_decay=config.weight_decay,
-        )
+        params = [p for p in model.parameters() if p.requires_grad]
+        if not params:
+            raise ConfigError(
+                "Expected the model to have parameters to train, but all of them are frozen",
+                hint="freeze fewer parts (TrainConfig.freeze)",
+            )
+        optimizer = _optimizer(params, config)
         scaler = torch.amp.GradScaler("cuda", enabled=config.amp and device.type == "cuda")
-        scheduler = ClosedFormPolynomialLR(
-            optimizer, total_iters=total_steps, power=config.poly_power
-        )
-        return cls(optimizer, scaler, scheduler)
+        return cls(optimizer, scaler, _scheduler(optimizer, config, total_steps))
 
     @property
     def lr(self) -> float:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Annotated, Any
 
 from pydantic import ConfigDict
 from pydantic.dataclasses import dataclass
 
+from robustseg.errors import ConfigError
 from robustseg.validation import (
     check_float,
     check_int,
@@ -16,9 +18,15 @@ from robustseg.validation import (
     config_errors,
     field_check,
     parse_bool,
+    unknown_choice,
 )
 
-__all__ = ["TrainConfig"]
+__all__ = ["OPTIMIZERS", "SCHEDULES", "TrainConfig"]
+
+#: The optimisers :class:`TrainConfig` can name.
+OPTIMIZERS = ("sgd", "adamw")
+#: The learning-rate schedules :class:`TrainConfig` can name.
+SCHEDULES = ("poly", "cosine", "constant")
 
 # Fields that do not change what is learned: left out of the config hash, so a run can be
 # resumed on another device, with more workers or another logging interval.
@@ -30,6 +38,28 @@ _Rate = Annotated[float, field_check(check_float, low=0.0)]
 _Flag = Annotated[bool, field_check(parse_bool)]
 
 
+def _check_choice(name: str, value: Any, *, choices: Sequence[str]) -> str:
+    """``value`` as one of ``choices`` (an unknown one suggests the closest)."""
+    text = check_str(name, value)
+    if text not in choices:
+        raise unknown_choice(name, text, list(choices))
+    return text
+
+
+def _check_names(name: str, value: Any) -> tuple[str, ...]:
+    """``value`` as a tuple of non-empty, distinct strings (one string is a list of one)."""
+    items = [value] if isinstance(value, str) else value
+    if not isinstance(items, (list, tuple)):
+        raise ConfigError(
+            f"Expected argument `{name}` to be a list of layer names, but got {value!r}"
+        )
+    for item in items:
+        check_str(f"{name}[]", item)
+    if len(set(items)) != len(items):
+        raise ConfigError(f"Expected argument `{name}` without repeated names, but got {value!r}")
+    return tuple(items)
+
+
 @config_errors("TrainConfig argument")
 @dataclass(frozen=True, config=ConfigDict(extra="forbid", strict=True))
 class TrainConfig:
@@ -38,11 +68,21 @@ class TrainConfig:
     Attributes:
         epochs: number of epochs (an upper bound with early stopping).
         batch_size: images per step.
-        lr: initial learning rate of SGD.
+        optimizer: ``"sgd"`` (with ``momentum``, L2 ``weight_decay``) or ``"adamw"``
+            (torch's default betas, decoupled ``weight_decay``; ``momentum`` is unused).
+        lr: initial learning rate.
         momentum: SGD momentum.
-        weight_decay: SGD weight decay (L2).
-        poly_power: the poly schedule ``lr_t = lr * (1 - t / T) ** poly_power`` over the
-            ``T = epochs * steps_per_epoch`` optimiser steps, updated every step.
+        weight_decay: weight decay (SGD: L2 added to the gradient; AdamW: decoupled).
+        schedule: the learning rate over the ``T = epochs * steps_per_epoch`` optimiser
+            steps, updated every step: ``"poly"`` (``lr_t = lr * (1 - t / T) ** poly_power``),
+            ``"cosine"`` (``lr_t = lr * (1 + cos(pi * t / T)) / 2``) or ``"constant"``.
+        poly_power: the exponent of the poly schedule.
+        freeze: parts of the model that are not trained, e.g. ``["encoder.stage1",
+            "encoder.stage2"]`` when fine-tuning: layer aliases of the model
+            (``model.layer_names()``) or module paths (``named_modules()``). Their
+            parameters keep ``requires_grad=False`` and stay out of the optimiser, their
+            BatchNorm layers stay in eval mode (running statistics unchanged). An unknown
+            name is a ConfigError with the closest names, raised before training.
         patience: early stopping: stop after this many epochs without an improvement of the
             clean validation mIoU by more than ``min_delta``; ``None`` never stops early.
             Needs a validation set.
@@ -75,10 +115,13 @@ class TrainConfig:
 
     epochs: _Count = 50
     batch_size: _Count = 16
+    optimizer: Annotated[str, field_check(_check_choice, choices=OPTIMIZERS)] = "sgd"
     lr: Annotated[float, field_check(check_positive_float)] = 0.01
     momentum: _Rate = 0.9
     weight_decay: _Rate = 5e-4
+    schedule: Annotated[str, field_check(_check_choice, choices=SCHEDULES)] = "poly"
     poly_power: _Rate = 0.9
+    freeze: Annotated[tuple[str, ...], field_check(_check_names)] = ()
     patience: Annotated[int | None, field_check(check_int, minimum=1, optional=True)] = 10
     min_delta: _Rate = 0.0
     device: Annotated[str, field_check(check_str)] = "auto"

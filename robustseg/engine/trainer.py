@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader, Dataset
 from robustseg.engine import distributed as _dist
 from robustseg.engine._early_stopping import EarlyStopping
 from robustseg.engine._fingerprint import fingerprint, run_hash
+from robustseg.engine._freezing import Frozen
 from robustseg.engine._io import dumps
 from robustseg.engine._optimization import Optimization
 from robustseg.engine._progress import ProgressBar, format_terms
@@ -131,8 +132,9 @@ class Trainer:
 
     Raises:
         ConfigError: a config that is not a TrainConfig, a model and dataset that do not
-            fit, a defense that cannot work with the model, or a batch size that does not
-            split over the processes (before anything is written).
+            fit, a defense that cannot work with the model or does not train (``as-is``),
+            a part to freeze that the model lacks, or a batch size that does not split over
+            the processes (before anything is written).
     """
 
     def __init__(
@@ -153,6 +155,7 @@ class Trainer:
                 f"Expected `config` to be a TrainConfig, but got {type(config).__name__}"
             )
         self.config = config
+        _check_trains(defense)
         _check_compatible(model, train_set, val_set)
         defense.check_model(model)
         self.defense, self.train_set, self.val_set = defense, train_set, val_set
@@ -167,13 +170,22 @@ class Trainer:
         self.folder = Path(out_dir) if out_dir is not None else None
         self.writes = self.folder is not None and _dist.is_main()
         self.model = self._place(model)
+        self.frozen = Frozen(self.model, self.config.freeze)
+        if self.config.freeze:
+            self.metadata["frozen"] = self.frozen.record()
         self.train_len = len(train_set)  # type: ignore[arg-type]
         self.batch_size = self._batch_size()
         # Drop the ragged last batch (a batch of 1 breaks BatchNorm and contrastive distances).
         batches = self.train_len // self.batch_size
         self.steps_per_epoch = min(batches, self.config.steps_per_epoch or batches)
         total_steps = self.config.epochs * self.steps_per_epoch
-        self.optimization = Optimization.create(self.model, self.config, self.device, total_steps)
+        try:
+            self.optimization = Optimization.create(
+                self.model, self.config, self.device, total_steps
+            )
+        except ConfigError:
+            self.frozen.release()
+            raise
         self.history: list[dict[str, Any]] = []
         self.completed = 0
         self.global_step = 0
@@ -193,14 +205,10 @@ class Trainer:
             NumericalError: the loss became NaN or infinite (epoch, step and terms named).
             KeyboardInterrupt: re-raised after an interrupt; the last completed epoch is kept.
         """
-        self._resume()
-        if self.folder is not None and self.writes:
-            write_metrics(self.folder, self.history)
-        # After the resume: DDP's initial broadcast gives every rank rank 0's loaded weights.
-        self.objective = self._objective()
-        while not self.stopping.stopped_early and self.completed < self.config.epochs:
-            self._run_epoch(self.completed)
-        _dist.barrier()  # rank 0's files exist when train returns on any rank
+        try:
+            self._train_epochs()
+        finally:
+            self.frozen.release()
         return TrainResult(
             model=self.model,
             history=self.history,
@@ -213,6 +221,17 @@ class Trainer:
             out_dir=self.folder,
             seconds=time.perf_counter() - self.start_time,
         )
+
+    def _train_epochs(self) -> None:
+        """Resume, then run the remaining epochs."""
+        self._resume()
+        if self.folder is not None and self.writes:
+            write_metrics(self.folder, self.history)
+        # After the resume: DDP's initial broadcast gives every rank rank 0's loaded weights.
+        self.objective = self._objective()
+        while not self.stopping.stopped_early and self.completed < self.config.epochs:
+            self._run_epoch(self.completed)
+        _dist.barrier()  # rank 0's files exist when train returns on any rank
 
     # ------------------------------------------------------------------ setting up
     def _place(self, model: nn.Module) -> nn.Module:
@@ -444,6 +463,16 @@ class Trainer:
             "history": self.history,
         }
         write_epoch(self.folder, self.model, self.optimization, meta, best=best)
+
+
+def _check_trains(defense: Any) -> None:
+    """Refuse a defense that does not train (``as-is``: the model is evaluated as it is)."""
+    if not getattr(defense, "trains", True):
+        raise ConfigError(
+            f"Expected a defense that trains, but '{getattr(defense, 'name', defense)}' does "
+            "not: its model is evaluated as it is",
+            hint="save the model with robustseg.engine.prepare_as_is(model, out_dir) instead",
+        )
 
 
 def _check_compatible(model: nn.Module, train_set: Any, val_set: Any) -> None:

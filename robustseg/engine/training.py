@@ -48,10 +48,14 @@ from typing import Any
 from torch import nn
 from torch.utils.data import Dataset
 
+from robustseg._atomic import make_dirs
+from robustseg.engine._fingerprint import initial_weights
 from robustseg.engine._optimization import scaler_step
 from robustseg.engine._run_folder import BEST, LAST, METRICS, PREVIOUS_STATE, STATE
+from robustseg.engine.checkpoint import save_model
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.trainer import Trainer, TrainResult
+from robustseg.registry import DEFENSES
 
 __all__ = [
     "BEST",
@@ -61,6 +65,7 @@ __all__ = [
     "STATE",
     "TrainResult",
     "Trainer",
+    "prepare_as_is",
     "scaler_step",
     "train",
 ]
@@ -125,3 +130,46 @@ def train(
         metadata=metadata,
     )
     return trainer.run()
+
+
+def prepare_as_is(
+    model: nn.Module, out_dir: str | Path, *, metadata: Mapping[str, Any] | None = None
+) -> TrainResult:
+    """The ``as-is`` "training": save ``model`` once, unchanged, as the run's best checkpoint.
+
+    A bench row of the ``as-is`` defense is the given model itself; this writes it where a
+    training would write its best epoch (``out_dir/best.safetensors`` and ``best.json``), so
+    its cells are evaluated and cached like any other. Nothing is trained or validated;
+    the metadata records the defense and the digest of the weights (``init``, as a training
+    records where it started from).
+
+    Args:
+        model: the model to evaluate as it is (built with
+            :func:`robustseg.engine.build_model`, it can be rebuilt from the checkpoint).
+        out_dir: the run folder (created).
+        metadata: extra JSON-serialisable entries for the checkpoint's metadata.
+
+    Returns:
+        A :class:`TrainResult` of 0 epochs whose ``best_checkpoint`` is the saved model.
+
+    Example:
+        >>> import tempfile
+        >>> from robustseg.engine import build_model, load_model, prepare_as_is
+        >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+        >>> result = prepare_as_is(model, tempfile.mkdtemp())
+        >>> again, meta = load_model(result.best_checkpoint)
+        >>> result.epochs_completed, meta["defense"]["name"], meta["kind"]
+        (0, 'as-is', 'as-is')
+    """
+    folder = Path(out_dir)
+    make_dirs(folder)
+    meta = {
+        **dict(metadata or {}),
+        "defense": DEFENSES.create("as-is").describe(),
+        "init": initial_weights(model),
+        "epoch": 0,
+        "kind": "as-is",
+        "history": [],
+    }
+    save_model(model, folder / BEST, metadata=meta)
+    return TrainResult(model=model, epochs_completed=0, out_dir=folder)

@@ -13,11 +13,21 @@ from torch import nn
 
 from robustseg import DATASETS, DEFENSES
 from robustseg._provenance import stable_hash
-from robustseg.engine import TrainConfig, build_model, load_model, read_metadata, train
+from robustseg.engine import (
+    TrainConfig,
+    build_model,
+    load_model,
+    prepare_as_is,
+    read_metadata,
+    train,
+)
 from robustseg.engine._early_stopping import EarlyStopping
+from robustseg.engine._fingerprint import weights_digest
 from robustseg.engine._io import read_safetensors, write_safetensors
 from robustseg.engine._optimization import ClosedFormPolynomialLR
-from robustseg.errors import CheckpointError, ConfigError
+from robustseg.errors import CheckpointError, ConfigError, UnknownNameError
+from robustseg.models import wrap_module
+from robustseg.models._tinynet import TinyConvNet
 
 ATTACK = {"name": "pgd", "eps": 0.02, "steps": 1, "seed": 0}
 
@@ -300,7 +310,7 @@ def test_amp_channels_last_and_workers() -> None:
     assert all(math.isfinite(v) for v in fast.history[0]["train"].values())
 
 
-@pytest.mark.parametrize("name", DEFENSES.list())
+@pytest.mark.parametrize("name", [n for n in DEFENSES.list() if DEFENSES.create(n).trains])
 def test_every_defense_trains_and_reloads(name: str, tmp_path: Path) -> None:
     data = dataset(num_items=4)
     result = train(
@@ -392,7 +402,8 @@ def test_resume_hash_is_the_library_hash_of_what_the_checkpoint_records(tmp_path
     result = train(tiny_model(), DEFENSES.create("none"), data, config=cfg, out_dir=tmp_path)
     meta = read_metadata(tmp_path / "last.safetensors")
     recorded = {
-        key: meta[key] for key in ("training_format", "model", "defense", "dataset", "val_dataset")
+        key: meta[key]
+        for key in ("training_format", "model", "defense", "dataset", "val_dataset", "init")
     }
     recorded["train_config"] = cfg.hashed()
     assert result.config_hash == meta["config_hash"] == stable_hash(recorded)
@@ -450,3 +461,187 @@ def test_early_stopping_rules(metrics: list[Any], best: list[bool], stopped: boo
     again = EarlyStopping(patience=2, min_delta=0.1)
     again.restore(json.loads(json.dumps(stopping.state())))
     assert again == stopping
+
+
+# --------------------------------------------------------------------------- fine-tuning
+FROZEN = ("encoder.stage1", "encoder.stage2")
+FROZEN_PATHS = ("net.segformer.stages.0.", "net.segformer.stages.1.")
+
+
+def test_frozen_parts_stay_bit_identical_while_the_rest_trains(tmp_path: Path) -> None:
+    model = tiny_model()
+    before = parameters(model)
+    result = train(
+        model,
+        DEFENSES.create("none"),
+        dataset(num_items=4),
+        config=config(epochs=1, batch_size=2, lr=0.1, freeze=FROZEN),
+        out_dir=tmp_path,
+    )
+    after = parameters(result.model)
+    frozen = [k for k in before if k.startswith(FROZEN_PATHS)]
+    trained = [
+        k for k in before if not k.startswith(FROZEN_PATHS) and before[k].is_floating_point()
+    ]
+    assert frozen and trained
+    assert all(torch.equal(before[k], after[k]) for k in frozen)
+    changed = [k for k in trained if not torch.equal(before[k], after[k])]
+    assert len(changed) > 0.5 * len(trained), changed
+    # requires_grad is given back after the run; the record names the parts.
+    assert all(p.requires_grad for p in result.model.parameters())
+    meta = read_metadata(tmp_path / "last.safetensors")
+    assert meta["frozen"]["parts"] == {
+        "encoder.stage1": "net.segformer.stages.0",
+        "encoder.stage2": "net.segformer.stages.1",
+    }
+    assert meta["frozen"]["parameters"] == len([k for k in frozen if "running" not in k])
+    assert meta["train_config"]["freeze"] == list(FROZEN)
+
+
+def test_frozen_batchnorm_keeps_its_running_statistics() -> None:
+    torch.manual_seed(0)
+    model = wrap_module(TinyConvNet(2), num_classes=2, layer_aliases=TinyConvNet.ALIASES)
+    before = parameters(model)
+    result = train(
+        model,
+        DEFENSES.create("at", attack=ATTACK),
+        dataset(num_items=4),
+        config=config(epochs=1, batch_size=2, freeze=["net.stage1"]),
+    )
+    after = parameters(result.model)
+    stage1 = [k for k in before if k.startswith("net.stage1.")]
+    assert any("running_mean" in k for k in stage1)
+    assert all(torch.equal(before[k], after[k]) for k in stage1), stage1
+    # An unfrozen BatchNorm did learn its statistics.
+    assert not torch.equal(before["net.stage2.1.running_mean"], after["net.stage2.1.running_mean"])
+
+
+def test_unknown_or_ambiguous_parts_to_freeze_are_refused(tmp_path: Path) -> None:
+    data = dataset(num_items=4)
+    with pytest.raises(
+        UnknownNameError, match=r"'encoder\.stag1'\. Did you mean 'encoder\.stage1'"
+    ):
+        train(
+            tiny_model(),
+            DEFENSES.create("none"),
+            data,
+            config=config(freeze=["encoder.stag1"]),
+            out_dir=tmp_path,
+        )
+    assert not any(tmp_path.iterdir())
+    # An smp encoder's stages are outputs of one module: module paths are asked for.
+    deeplab = build_model("deeplabv3", num_classes=2, seed=0)
+    with pytest.raises(ConfigError, match=r"taps 'net\.encoder'") as info:
+        train(deeplab, DEFENSES.create("none"), data, config=config(freeze=["encoder.stage2"]))
+    assert "net.encoder.layer1" in (info.value.hint or "")
+    with pytest.raises(ConfigError, match="all of them are frozen"):
+        train(tiny_model(), DEFENSES.create("none"), data, config=config(freeze=["net"]))
+
+
+def test_globs_and_module_paths_freeze_the_same_parameters() -> None:
+    from robustseg.engine._freezing import resolve_frozen
+
+    model = tiny_model()
+    by_glob = resolve_frozen(model, ["encoder.stage[12]"])
+    assert list(by_glob) == list(FROZEN)
+    assert resolve_frozen(model, ["net.segformer.stages.0"]) == {
+        "net.segformer.stages.0": by_glob["encoder.stage1"]
+    }
+
+
+def test_adamw_takes_effect() -> None:
+    """AdamW's first step moves every weight with a gradient by about lr (SGD does not)."""
+
+    def one_step(optimizer: str) -> list[torch.Tensor]:
+        model = tiny_model()
+        before = parameters(model)
+        cfg = config(
+            epochs=1,
+            batch_size=2,
+            steps_per_epoch=1,
+            lr=1e-3,
+            weight_decay=0.0,
+            optimizer=optimizer,
+            schedule="constant",
+        )
+        after = parameters(
+            train(model, DEFENSES.create("none"), dataset(num_items=4), config=cfg).model
+        )
+        return [
+            (after[k] - before[k]).flatten()
+            for k in before
+            if before[k].is_floating_point() and "running" not in k
+        ]
+
+    # Adam's first step is lr * g / (|g| + eps): about lr unless the gradient is tiny,
+    # never more. SGD's first step is lr * g.
+    adamw = torch.cat(one_step("adamw")).abs()
+    moved = adamw[adamw > 0]
+    assert float(moved.max()) <= 1e-3 * 1.0001
+    assert float(moved.median()) == pytest.approx(1e-3, rel=0.01)
+    sgd = torch.cat(one_step("sgd")).abs()
+    assert float(sgd[sgd > 0].median()) < 1e-4
+
+
+@pytest.mark.parametrize(
+    ("schedule", "expected"),
+    [
+        ("cosine", [0.05 * (1 + math.cos(math.pi * t / 4)) / 2 for t in range(4)]),
+        ("constant", [0.05] * 4),
+    ],
+)
+def test_schedules(schedule: str, expected: list[float]) -> None:
+    cfg = config(epochs=4, batch_size=2, steps_per_epoch=1, schedule=schedule)
+    result = train(tiny_model(), DEFENSES.create("none"), dataset(num_items=2), config=cfg)
+    assert [r["lr"] for r in result.history] == pytest.approx(expected, rel=1e-12)
+
+
+def test_fine_tuning_records_its_start_and_resumes_exactly(tmp_path: Path) -> None:
+    cfg = config(
+        epochs=2,
+        batch_size=2,
+        steps_per_epoch=2,
+        optimizer="adamw",
+        schedule="cosine",
+        freeze=["encoder.stage1"],
+    )
+
+    def run(data: Any, out: Path | None, seed: int = 0) -> Any:
+        return train(tiny_model(seed), DEFENSES.create("none"), data, config=cfg, out_dir=out)
+
+    reference = run(dataset(), None)
+    with pytest.raises(KeyboardInterrupt):
+        run(Interrupting(dataset(), epoch=1), tmp_path)
+    meta = read_metadata(tmp_path / "last.safetensors")
+    assert meta["init"] == {
+        "model": {"name": "segformer", "kwargs": {"variant": "tiny", "num_classes": 2}},
+        "weights_sha256": weights_digest(tiny_model()),
+    }
+    assert weights_digest(tiny_model(1)) != meta["init"]["weights_sha256"]
+    # Other starting weights are another run: the folder is not continued from them.
+    with pytest.raises(CheckpointError, match=r"init\.weights_sha256"):
+        run(dataset(), tmp_path, seed=1)
+    resumed = run(dataset(), tmp_path)
+    assert resumed.resumed_from == 1
+    assert [r["lr"] for r in resumed.history] == [r["lr"] for r in reference.history]
+    for key, value in parameters(reference.model).items():
+        assert torch.equal(value, parameters(resumed.model)[key]), key
+
+
+# --------------------------------------------------------------------------- as-is
+def test_as_is_is_not_trained_but_saved_once(tmp_path: Path) -> None:
+    model = tiny_model()
+    with pytest.raises(ConfigError, match="'as-is' does not"):
+        train(model, DEFENSES.create("as-is"), dataset(num_items=4), out_dir=tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    result = prepare_as_is(model, tmp_path / "run", metadata={"note": "deployed"})
+    assert result.epochs_completed == 0 and result.history == []
+    assert result.best_checkpoint == tmp_path / "run" / "best.safetensors"
+    again, meta = load_model(result.best_checkpoint)
+    assert meta["defense"] == {"name": "as-is", "attack": None}
+    assert meta["note"] == "deployed"
+    assert meta["init"]["weights_sha256"] == weights_digest(model) == weights_digest(again)
+    x = torch.rand(2, 3, 32, 32)
+    model.eval()
+    with torch.no_grad():
+        assert torch.equal(model(x), again(x))
