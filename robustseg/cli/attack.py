@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from robustseg.cli import _options as opt
+from robustseg.cli.eval import SlidingWindowOption, inference_settings, windowed
 from robustseg.errors import ConfigError
 
 __all__ = ["attack_command", "register"]
@@ -99,6 +100,7 @@ def attack_command(
     seed: Annotated[int, typer.Option(help="Seed of the attack (and of a fresh model).")] = 0,
     device: opt.DeviceOption = "auto",
     no_progress: opt.NoProgressOption = False,
+    sliding_window: SlidingWindowOption = None,
 ) -> None:
     """Attack a model on a dataset split; write adversarial images, perturbations, panels
     and a metrics summary."""
@@ -109,10 +111,12 @@ def attack_command(
     opt.check_count(batch_size, "--batch-size")
     check_attack_name(attack)  # before loading anything
     attack_args = opt.parse_attack_args(attack_arg)
+    _, window = inference_settings(None, sliding_window)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     net, model_info, data = _model_and_data(
         checkpoint, (model, model_arg, seed), split=split, dataset=dataset, overrides=overrides
     )
+    net = windowed(net, window)
     adversary = attack_for(
         attack, data.dataset, eps=eps, seed=seed, steps=steps, target=target, args=attack_args
     )

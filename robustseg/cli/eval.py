@@ -13,7 +13,48 @@ from rich.table import Table
 
 from robustseg.cli import _options as opt
 
-__all__ = ["eval_command", "register"]
+__all__ = ["MaxMemoryOption", "SlidingWindowOption", "eval_command", "register"]
+
+MaxMemoryOption = Annotated[
+    str | None,
+    typer.Option(
+        "--max-memory",
+        help="Device memory budget, e.g. 4GiB or 500MiB: each batch is split into "
+        "micro-batches that fit it (scores unchanged). An out-of-memory error halves the "
+        "micro-batch and retries, with or without it.",
+    ),
+]
+SlidingWindowOption = Annotated[
+    str | None,
+    typer.Option(
+        "--sliding-window",
+        help="Predict with windows CROP or CROP,STRIDE (N or HxW pixels, e.g. 512,341) slid "
+        "over each image, logits averaged where they overlap: for a model trained at a "
+        "smaller size than the images.",
+    ),
+]
+
+
+def inference_settings(
+    max_memory: str | None, sliding_window: str | None
+) -> tuple[int | None, Any]:
+    """``--max-memory`` in bytes and ``--sliding-window`` as ``(crop, stride)`` (or ``None``).
+
+    Raises:
+        ConfigError: a value that is not a memory size or a window.
+    """
+    from robustseg.engine._microbatch import parse_memory
+    from robustseg.models.sliding_window import parse_window
+
+    budget = parse_memory(max_memory, "--max-memory")
+    return budget, parse_window(sliding_window) if sliding_window else None
+
+
+def windowed(model: Any, window: Any) -> Any:
+    """``model`` itself, or wrapped in a sliding window ``(crop, stride)``."""
+    from robustseg.models.sliding_window import SlidingWindow
+
+    return model if window is None else SlidingWindow(model, *window)
 
 
 def _fmt(value: Any) -> str:
@@ -51,6 +92,8 @@ def eval_command(
         typer.Option(help="JSON results file (default: next to the checkpoint)."),
     ] = None,
     no_progress: opt.NoProgressOption = False,
+    max_memory: MaxMemoryOption = None,
+    sliding_window: SlidingWindowOption = None,
 ) -> None:
     """Evaluate a checkpoint clean and under an attack at each eps; print a table, write JSON."""
     from robustseg.engine import resolve_device
@@ -61,9 +104,11 @@ def eval_command(
     opt.check_count(batch_size, "--batch-size")
     attack_args = opt.parse_attack_args(attack_arg)
     check_attack_name(attack)  # unknown names fail before the model is loaded
+    budget, window = inference_settings(max_memory, sliding_window)
     dev = resolve_device(device)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     model, data = _load(checkpoint, dev, split=split, dataset=dataset, overrides=overrides)
+    model = windowed(model, window)
     spec = {"seed": seed, "steps": steps, "target": target}
     results = [
         _evaluate_at(
@@ -75,10 +120,11 @@ def eval_command(
             device=dev,
             progress=not no_progress,
             limit=max_images,
+            max_memory=budget,
         )
         for value in eps_list
     ]
-    _report(checkpoint, out, data, results, {"name": attack, **attack_args, **spec})
+    _report(checkpoint, out, data, results, {"name": attack, **attack_args, **spec}, window)
 
 
 def _load(
@@ -119,8 +165,9 @@ def _report(
     data: Any,
     results: list[dict[str, Any]],
     attack: dict[str, Any],
+    window: Any = None,
 ) -> None:
-    """Print the table and write the JSON document."""
+    """Print the table and write the JSON document (with the sliding ``window``, if any)."""
     from robustseg._atomic import atomic_write_text
     from robustseg.engine._io import dumps
 
@@ -154,6 +201,8 @@ def _report(
         "attack": {k: v for k, v in attack.items() if v is not None},
         "results": results,
     }
+    if window is not None:
+        document["sliding_window"] = {"crop": window[0], "stride": window[1]}
     atomic_write_text(target, dumps(document, indent=2) + "\n")
     console.print(f"results: {target}")
 

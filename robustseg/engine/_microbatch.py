@@ -81,7 +81,8 @@ def parse_memory(value: Any, name: str = "max_memory") -> int | None:
             return max(1, int(float(match.group(1)) * unit))
     raise ConfigError(
         f"Expected argument `{name}` to be a positive memory size like '4GiB' or '500MiB' "
-        f"(or a number of bytes), but got {value!r}"
+        f"(or a number of bytes), but got {value!r}",
+        hint="units: KiB/MiB/GiB/TiB (powers of 1024), KB/MB/GB/TB (powers of 1000)",
     )
 
 

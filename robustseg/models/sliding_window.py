@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from robustseg.errors import ConfigError
 from robustseg.models.base import LayerTap, SegModel
 
-__all__ = ["SlidingWindow", "window_starts"]
+__all__ = ["SlidingWindow", "parse_window", "window_starts"]
 
 
 def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
@@ -44,6 +44,46 @@ def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
             f"Expected argument `{name}` to be a positive int or (height, width), but got {value!r}"
         )
     return pair[0], pair[1]
+
+
+def _side(text: str, option: str, whole: str) -> tuple[int, int]:
+    height, _, width = text.strip().lower().partition("x")
+    try:
+        pair = (int(height), int(width or height))
+    except ValueError:
+        pair = (0, 0)
+    if min(pair) < 1:
+        raise ConfigError(
+            f"Expected `{option}` as CROP or CROP,STRIDE with sizes N or HxW (e.g. 512 or "
+            f"512x1024,341), but got {whole!r}",
+            hint="CROP is the size the model was trained at; STRIDE defaults to 2/3 of it",
+        )
+    return pair
+
+
+def parse_window(
+    text: str, option: str = "--sliding-window"
+) -> tuple[tuple[int, int], tuple[int, int] | None]:
+    """Parse ``"CROP"`` or ``"CROP,STRIDE"``, each ``N`` or ``HxW`` (``"512"``, ``"512,341"``).
+
+    Args:
+        text: the option's value.
+        option: the option's name, for the error.
+
+    Returns:
+        ``(crop, stride)``, stride ``None`` when not given.
+
+    Raises:
+        ConfigError: not of that form.
+    """
+    parts = text.split(",")
+    if len(parts) > 2:
+        raise ConfigError(
+            f"Expected `{option}` as CROP or CROP,STRIDE, but got {text!r}",
+            hint="e.g. 512 or 512,341 (HxW for a rectangle: 512x1024,341x682)",
+        )
+    crop = _side(parts[0], option, text)
+    return crop, _side(parts[1], option, text) if len(parts) == 2 else None
 
 
 def window_starts(size: int, crop: int, stride: int) -> list[int]:

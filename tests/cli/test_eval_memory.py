@@ -1,0 +1,81 @@
+"""``--max-memory`` and ``--sliding-window`` of ``robustseg eval`` and ``robustseg attack``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from robustseg.cli.app import main
+from robustseg.engine import build_model, save_model
+from robustseg.engine.checkpoint_data import training_data_metadata
+
+
+def run(args: list[str]) -> int:
+    try:
+        main(args)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+@pytest.fixture
+def checkpoint(tmp_path: Path) -> Path:
+    net = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    meta = training_data_metadata("synthetic-indoor", {"image_size": 32, "num_items": 3})
+    return save_model(net, tmp_path / "model.safetensors", metadata=meta)
+
+
+def _eval(checkpoint: Path, out: Path, *extra: str) -> dict:
+    args = [
+        "eval", "--checkpoint", str(checkpoint), "--image-size", "48",
+        "--eps", "0,0.02", "--steps", "1", "--batch-size", "3",
+        "--out", str(out), "--no-progress", *extra,
+    ]  # fmt: skip
+    assert run(args) == 0
+    return json.loads(out.read_text())
+
+
+def test_eval_with_a_budget_and_a_sliding_window(checkpoint: Path, tmp_path: Path) -> None:
+    window = ["--sliding-window", "32,16"]
+    whole = _eval(checkpoint, tmp_path / "whole.json", *window)
+    split = _eval(checkpoint, tmp_path / "split.json", *window, "--max-memory", "1KiB")
+    plain = _eval(checkpoint, tmp_path / "plain.json")
+    assert whole["sliding_window"] == {"crop": [32, 32], "stride": [16, 16]}
+    assert "sliding_window" not in plain
+    # One-image micro-batches score exactly what whole batches score, clean and attacked.
+    for a, b in zip(whole["results"], split["results"], strict=True):
+        assert a["confusion"] == b["confusion"] and a["per_image_miou"] == b["per_image_miou"]
+    # The windows over 48 px images (32 px crops) predict differently from one whole pass.
+    assert whole["results"][0]["confusion"] != plain["results"][0]["confusion"]
+
+
+def test_attack_with_a_sliding_window(checkpoint: Path, tmp_path: Path) -> None:
+    out = tmp_path / "attack"
+    args = [
+        "attack", "--checkpoint", str(checkpoint), "--image-size", "48", "--out", str(out),
+        "--num-images", "2", "--steps", "1", "--eps", "0.02", "--sliding-window", "32",
+        "--no-progress",
+    ]  # fmt: skip
+    assert run(args) == 0
+    assert len(list((out / "adversarial").glob("*.png"))) == 2
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--max-memory", "4 lots"], "Expected argument `--max-memory` to be a positive"),
+        (["--max-memory", "0"], "Expected argument `--max-memory` to be a positive"),
+        (["--sliding-window", "32,16,8"], "`--sliding-window` as CROP or CROP,STRIDE"),
+        (["--sliding-window", "abc"], "`--sliding-window` as CROP or CROP,STRIDE"),
+        (["--sliding-window", "16,32"], "no larger than `crop`"),
+    ],
+)
+def test_bad_values_are_one_error_line(
+    extra: list[str], message: str, checkpoint: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["eval", "--checkpoint", str(checkpoint), "--eps", "0", "--no-progress", *extra]
+    assert run(args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("Error: ") and message in err, err
