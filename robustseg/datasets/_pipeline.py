@@ -30,7 +30,8 @@ class PipelineDataset(SegDataset):
     Args:
         split: the split's name.
         class_names: one name per class.
-        image_size: output size (int or ``(H, W)``), ``None`` for the native size.
+        image_size: output size (int or ``(H, W)``), ``None`` or ``"native"`` for the native
+            size.
         augment: train-time augmentation (``True``, ``False`` or a ``SegTransform``); the
             strings true/false, yes/no, on/off, 1/0 are accepted, anything else is an error.
         seed: the augmentation seed.

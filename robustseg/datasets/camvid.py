@@ -88,7 +88,8 @@ class CamVid(FilePairsDataset):
         mode: ``"binary"`` (free space) or ``"multiclass"`` (11 classes).
         free_classes: the classes that are free space, by name (case-insensitive) or id;
             default Road. In multiclass mode a single free class becomes ``free_class``.
-        image_size: resize to this size (int or ``(H, W)``); ``None`` keeps 240x180.
+        image_size: resize to this size (int or ``(H, W)``); ``None`` or ``"native"`` keeps
+            240x180.
         augment: train-time augmentation (``True`` or a ``SegTransform``).
         seed: the augmentation seed.
         strict: images without a label (or the reverse) are an error; otherwise skipped.

@@ -99,7 +99,8 @@ class FolderDataset(FilePairsDataset):
         mask_suffix: the masks' stems are the images' stems plus this (e.g. ``"_mask"``).
         recursive: also pair files in sub-directories (matched by relative path; symbolic
             links to directories are not followed).
-        image_size: resize to this size; ``None`` keeps each image's size.
+        image_size: resize to this size; ``None`` or ``"native"`` keeps each image's size
+            (mixed sizes are batched by size).
         augment: train-time augmentation (``True`` or a ``SegTransform``).
         seed: the augmentation seed.
         strict: unpaired files are an error; otherwise skipped with a logged warning.

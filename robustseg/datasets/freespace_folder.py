@@ -60,7 +60,8 @@ class FreeSpaceFolder(FilePairsDataset):
         threshold: binarise labels at 128 instead of requiring exactly 0/255.
         strict: images without a label (or labels without an image) are an error;
             otherwise they are skipped with a logged warning.
-        image_size: resize to this size (int or ``(H, W)``); ``None`` keeps each image's size.
+        image_size: resize to this size (int or ``(H, W)``); ``None`` or ``"native"`` keeps
+            each image's size (mixed sizes are batched by size).
         augment: train-time augmentation (``True`` or a ``SegTransform``).
         seed: the augmentation seed.
 

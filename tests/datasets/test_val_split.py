@@ -146,3 +146,24 @@ def test_camvid_is_held_out_by_sequence(camvid: Path) -> None:
     assert val.describe()["carved"]["by"] == "scene"
     assert not {scenes[i] for i in train.indices} & {scenes[i] for i in val.indices}
     assert len(train) + len(val) == len(data)
+
+
+def test_folder_scenes_are_sub_directories(tmp_path: Path, save_image: Callable[..., Path]) -> None:
+    for site in ("site1", "site2", "site3"):
+        for i in range(2):
+            save_image(tmp_path / "images" / site / f"{i}.png", np.zeros((8, 8, 3), np.uint8))
+            save_image(tmp_path / "masks" / site / f"{i}.png", np.zeros((8, 8), np.uint8))
+    data = DATASETS.create("folder", root=tmp_path, class_names=["a", "b"], recursive=True)
+    assert data.item_scenes() == ["site1", "site1", "site2", "site2", "site3", "site3"]
+    train, val = carve_validation(data, fraction=0.3, seed=1)
+    assert (
+        len(train) == 4 and len(val) == 2 and len({data.item_scenes()[i] for i in val.indices}) == 1
+    )
+    flat = DATASETS.create(
+        "folder",
+        root=tmp_path,
+        class_names=["a", "b"],
+        images_dir="images/site1",
+        masks_dir="masks/site1",
+    )
+    assert flat.item_scenes() is None  # no sub-directories: items of their own
