@@ -39,6 +39,7 @@ from robustseg._provenance import (
 )
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.datasets.base import SegDataset
+from robustseg.errors import ConfigError
 from robustseg.registry import ATTACKS, DEFENSES, MODELS
 
 __all__ = [
@@ -51,6 +52,7 @@ __all__ = [
 ]
 
 _ROOT = Path(__file__).resolve().parents[1]
+_PLAIN_HINT = "the bench caches results under their arguments; name components, not objects"
 #: The shared code every training and cell runs through (relative to the package).
 _PIPELINE = ("engine", "datasets", "metrics.py", "seeding.py", "_modes.py", "bench/_data.py")
 
@@ -174,7 +176,13 @@ def config_hash(config: BenchConfig) -> str:
     """The hash of a bench config: every key but ``out`` (where results are written is no
     part of what they are), with the library versions."""
     typed = {k: v for k, v in config.to_dict().items() if k != "out"}
-    return stable_hash({"config": typed, "versions": versions_key()})
+    try:
+        return stable_hash({"config": typed, "versions": versions_key()})
+    except TypeError as exc:
+        raise ConfigError(
+            f"Expected plain values (numbers, strings, lists, tables) in a bench config: {exc}",
+            hint=_PLAIN_HINT,
+        ) from None
 
 
 class CacheKeys:
@@ -249,5 +257,18 @@ class CacheKeys:
 
 
 def _spec_key(spec: ComponentSpec) -> str:
+    """The memo key of a component; its arguments must be plain values (as in TOML).
+
+    Raises:
+        ConfigError: an argument that is not a JSON value (an object cannot be identified
+            across runs, so it cannot be cached).
+    """
     args: Mapping[str, Any] = spec.args
-    return stable_hash({"name": spec.name, "args": dict(args)})
+    try:
+        return stable_hash({"name": spec.name, "args": dict(args)})
+    except TypeError as exc:
+        raise ConfigError(
+            f"Expected plain values (numbers, strings, lists, tables) as the arguments of "
+            f"'{spec.name}' in a bench config: {exc}",
+            hint=_PLAIN_HINT,
+        ) from None

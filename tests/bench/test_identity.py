@@ -22,6 +22,7 @@ from robustseg._provenance import path_digest, stable_hash
 from robustseg.bench import BenchConfig, ComponentSpec
 from robustseg.bench.grid import PreparedGrid, prepare
 from robustseg.bench.identity import config_hash
+from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES
 
 
@@ -113,6 +114,12 @@ def test_a_local_pretrained_directory_is_keyed_on_its_content(tmp_path: Path) ->
     spec = ComponentSpec("segformer", {"variant": "tiny", "pretrained": str(moved)})
     assert grid_keys(prepare(replace(config, models=(spec,)))) == edited
     assert path_digest(tmp_path / "no-such-dir") is None
+
+
+def test_an_object_argument_is_refused_with_its_component_named(tmp_path: Path) -> None:
+    model = ComponentSpec("segformer", {"variant": "tiny", "config": {"act": object()}})
+    with pytest.raises(ConfigError, match=r"Expected plain values .*\['act'\] is a object"):
+        prepare(keys_config(tmp_path / "out", models=(model,)))
 
 
 # ---------------------------------------------------------------------- source fingerprints
