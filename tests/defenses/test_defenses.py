@@ -16,6 +16,8 @@ from robustseg.engine import build_model
 from robustseg.errors import ConfigError, UnknownNameError
 
 ALL = DEFENSES.list()
+#: The defenses that are training objectives (``as-is`` is not: its model is not trained).
+TRAINING = [name for name in ALL if DEFENSES.create(name).trains]
 FAST_ATTACK = {"name": "pgd", "eps": 0.03, "steps": 2, "seed": 0}
 # No dropout / drop-path: train-mode forwards are deterministic, so losses can be compared.
 DETERMINISTIC = {"drop_path_rate": 0.0, "classifier_dropout_prob": 0.0}
@@ -63,10 +65,23 @@ def counted() -> Iterator[tuple[nn.Module, ForwardCounter]]:
 
 
 def test_builtins_are_registered() -> None:
-    assert {"none", "at", "mixed-at", "hidden-at"} <= set(ALL)
+    assert {"none", "at", "mixed-at", "hidden-at", "as-is"} <= set(ALL)
+    assert "as-is" not in TRAINING and {"none", "at", "mixed-at", "hidden-at"} <= set(TRAINING)
 
 
-@pytest.mark.parametrize("name", ALL)
+def test_as_is_has_no_loss(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
+    images, labels = batch
+    defense = DEFENSES.create("as-is", attack={"name": "pgd", "steps": 1})
+    assert defense.attack is None and not defense.uses_attack and not defense.trains
+    assert defense.describe() == {"name": "as-is", "attack": None}
+    with pytest.raises(ConfigError, match="'as-is' has no training loss") as info:
+        defense.loss(tiny_model(), images, labels)
+    assert "prepare_as_is" in (info.value.hint or "")
+    with pytest.raises(ConfigError, match="Unknown argument `lam` for defense 'as-is'"):
+        DEFENSES.create("as-is", lam=1.0)
+
+
+@pytest.mark.parametrize("name", TRAINING)
 @pytest.mark.parametrize("start_training", [True, False])
 def test_contract(
     name: str, start_training: bool, batch: tuple[torch.Tensor, torch.Tensor]

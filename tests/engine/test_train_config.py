@@ -30,6 +30,12 @@ from robustseg.errors import ConfigError
         ({"amp": "nope"}, "Expected argument `amp` to be a bool (true/false, 1/0, yes/no)"),
         ({"progress": 2}, "Expected argument `progress` to be a bool"),
         ({"batchsize": 4}, "Unknown TrainConfig argument `batchsize`. Did you mean `batch_size`?"),
+        ({"optimizer": "adam"}, "Unknown optimizer 'adam'. Did you mean 'adamw'?"),
+        ({"optimizer": "rmsprop"}, "Unknown optimizer 'rmsprop'"),
+        ({"schedule": "cos"}, "Unknown schedule 'cos'. Did you mean 'cosine'?"),
+        ({"freeze": 3}, "Expected argument `freeze` to be a list of layer names, but got 3"),
+        ({"freeze": ["a", ""]}, "Expected argument `freeze[]` to be a non-empty string"),
+        ({"freeze": ["a", "a"]}, "Expected argument `freeze` without repeated names"),
     ],
 )
 def test_bad_values_are_one_config_error(changes: dict[str, object], message: str) -> None:
@@ -75,3 +81,15 @@ def test_to_dict_hashed_and_pickle() -> None:
     assert {"device", "num_workers", "log_every", "progress"}.isdisjoint(hashed)
     assert hashed == TrainConfig(epochs=2, device="cuda", progress=False).hashed()
     assert pickle.loads(pickle.dumps(config)) == config
+
+
+def test_freeze_from_a_list_or_one_name() -> None:
+    assert TrainConfig(freeze=["encoder.stage1", "encoder.stage2"]).freeze == (
+        "encoder.stage1",
+        "encoder.stage2",
+    )
+    assert TrainConfig(freeze="decoder").freeze == ("decoder",)  # type: ignore[arg-type]
+    config = TrainConfig(freeze=["decoder"], optimizer="adamw", schedule="cosine")
+    assert TrainConfig(**config.to_dict()) == config
+    assert {"freeze", "optimizer", "schedule"} <= set(config.hashed())
+    assert config.hashed() != TrainConfig().hashed()
