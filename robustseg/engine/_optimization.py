@@ -27,7 +27,7 @@ class _ClosedForm(LRScheduler):
 
     def get_lr(self) -> list[float | torch.Tensor]:
         """The learning rates of the current step, in closed form."""
-        return self._get_closed_form_lr()  # type: ignore[attr-defined,no-any-return]
+        return self._get_closed_form_lr()  # type: ignore[attr-defined]
 
     def step(self, epoch: int | None = None) -> None:
         """Advance the schedule by one optimiser step (``epoch`` is not supported).
