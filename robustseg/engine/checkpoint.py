@@ -71,9 +71,10 @@ def model_metadata(model: nn.Module) -> dict[str, Any]:
     """What a checkpoint records about ``model``: spec, architecture, class, number of classes.
 
     ``architecture`` (when the model has an ``architecture()`` method, as every built-in
-    model source does) holds the keyword arguments that replace the recorded ones when the
-    model is rebuilt: the network's full configuration instead of the directory, hub id or
-    weights file it was first loaded from, so :func:`load_model` needs none of them.
+    model class does, and was made by its own class's entry) holds the keyword arguments
+    that replace the recorded ones when the model is rebuilt: the network's full
+    configuration instead of the directory, hub id or weights file it was first loaded from,
+    so :func:`load_model` needs none of them.
     """
     cls = type(model)
     meta = {
@@ -82,9 +83,19 @@ def model_metadata(model: nn.Module) -> dict[str, Any]:
         "num_classes": getattr(model, "num_classes", None),
     }
     architecture = getattr(model, "architecture", None)
-    if callable(architecture):
+    if callable(architecture) and _made_by_its_class(model, meta.get("name")):
         meta["architecture"] = jsonable(architecture())
     return meta
+
+
+def _made_by_its_class(model: nn.Module, name: Any) -> bool:
+    """Whether the entry ``name`` is the model's own class (not a factory returning it)."""
+    if not isinstance(name, str):
+        return False
+    try:
+        return MODELS.get(name) is type(model)
+    except RobustSegError:
+        return False
 
 
 def save_model(

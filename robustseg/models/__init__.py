@@ -1,27 +1,37 @@
 """Segmentation models honouring the :class:`SegModel` contract; registry ``MODELS``.
 
-Built-ins: ``segformer`` (transformers), ``deeplabv3``, ``pspnet`` and ``smp`` (any
-segmentation-models-pytorch architecture), and ``module`` (your own ``nn.Module``, see
-:func:`wrap_module`). Every registered factory has a ``tiny_kwargs`` dict giving a
-CPU-test-sized configuration. transformers and smp are imported only when a model is built.
+Built-ins: ``segformer`` (transformers), ``transformers`` (any transformers
+``AutoModelForSemanticSegmentation`` from a directory or hub id), ``deeplabv3``, ``pspnet``
+and ``smp`` (any segmentation-models-pytorch architecture, optionally from a weights file),
+and ``module`` (your own ``nn.Module``, see :func:`wrap_module`). Every registered factory
+has a ``tiny_kwargs`` dict giving a CPU-test-sized configuration. transformers and smp are
+imported only when a model is built.
 """
 
+from robustseg.models import checkpoint_entry, factory, torchscript
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel, check_images
+from robustseg.models.class_map import ClassMap
 from robustseg.models.segformer import SEGFORMER_VARIANTS, SegFormer
 from robustseg.models.smp_models import DeepLabV3, PSPNet, SMPModel
+from robustseg.models.transformers_auto import TransformersModel
 from robustseg.models.wrap import WrappedModule, wrap_module
 
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "SEGFORMER_VARIANTS",
+    "ClassMap",
     "DeepLabV3",
     "LayerTap",
     "PSPNet",
     "SMPModel",
     "SegFormer",
     "SegModel",
+    "TransformersModel",
     "WrappedModule",
     "check_images",
+    "checkpoint_entry",
+    "factory",
+    "torchscript",
     "wrap_module",
 ]

@@ -9,8 +9,10 @@ import torch
 from torch import nn
 
 from robustseg.errors import ConfigError
+from robustseg.models._outputs import check_dense_logits
 from robustseg.models._tinynet import TinyConvNet
 from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel
+from robustseg.models.class_map import ClassMap
 from robustseg.registry import MODELS
 from robustseg.validation import close_names
 
@@ -40,6 +42,9 @@ class WrappedModule(SegModel):
             :class:`LayerTap` with a path inside ``module`` is accepted too.
         output_key: the key (or attribute) holding the logits in the module's output.
         check_inputs: validate every input batch (shape, dtype, NaN, range).
+        class_map: map the module's own classes onto the ``num_classes`` dataset classes
+            (see :class:`~robustseg.models.class_map.ClassMap`); needs ``model_classes``.
+        model_classes: the module's class names in output order, or their number.
 
     Raises:
         ConfigError: ``module`` is not a module, an alias names no submodule, or (at the first
@@ -67,8 +72,11 @@ class WrappedModule(SegModel):
         layer_aliases: Mapping[str, str | LayerTap] | None = None,
         output_key: str | None = None,
         check_inputs: bool = True,
+        class_map: Any = None,
+        model_classes: Sequence[str] | int | None = None,
     ) -> None:
         super().__init__(num_classes, mean=mean, std=std, check_inputs=check_inputs)
+        self.classes = _class_map(class_map, num_classes, model_classes)
         if not isinstance(module, nn.Module):
             if not callable(module):
                 raise ConfigError(
@@ -96,12 +104,12 @@ class WrappedModule(SegModel):
         Raises:
             ConfigError: the output holds no logits tensor ``[B, num_classes, h, w]``.
         """
-        logits = self._logits(self.net(x_normalized))
-        if logits.ndim != 4 or logits.shape[0] != x_normalized.shape[0]:
-            raise ConfigError(
-                f"Expected the wrapped module to return logits [B, C, h, w] with B="
-                f"{x_normalized.shape[0]}, but got shape {list(logits.shape)}"
-            )
+        output = self.net(x_normalized)
+        logits = check_dense_logits(
+            self._logits(output), x_normalized.shape[0], what="the wrapped module", returned=output
+        )
+        if self.classes is not None:
+            return self.classes(logits)
         if logits.shape[1] != self.num_classes:
             raise ConfigError(
                 f"Expected the wrapped module to output `num_classes`={self.num_classes} "
@@ -154,6 +162,21 @@ class WrappedModule(SegModel):
         return dict(self._aliases)
 
 
+def _class_map(
+    class_map: Any, num_classes: int, model_classes: Sequence[str] | int | None
+) -> ClassMap | None:
+    if class_map is None:
+        return None
+    if isinstance(model_classes, int) and not isinstance(model_classes, bool):
+        model_classes = [str(i) for i in range(model_classes)]
+    if not isinstance(model_classes, Sequence) or isinstance(model_classes, str):
+        raise ConfigError(
+            "Expected argument `model_classes` (the module's class names, or their number) "
+            f"with `class_map`, but got {model_classes!r}"
+        )
+    return ClassMap(class_map, num_classes, model_classes)
+
+
 def check_layer_aliases(
     net: nn.Module, aliases: Mapping[str, str | LayerTap], prefix: str = "net"
 ) -> dict[str, LayerTap]:
@@ -175,6 +198,13 @@ def check_layer_aliases(
         raise ConfigError(
             "Expected argument `layer_aliases` to be a dict {alias: module path}, but got "
             f"{type(aliases).__name__}"
+        )
+    if aliases and isinstance(net, torch.jit.ScriptModule):
+        raise ConfigError(
+            "Expected no `layer_aliases` for a TorchScript module, but got "
+            f"{sorted(aliases)}: scripted modules take no forward hooks, so no hidden "
+            "layer can be tapped",
+            hint="use the Python module (e.g. the `factory` entry) to tap hidden layers",
         )
     paths = [name for name, _ in net.named_modules() if name]
     known = set(paths)

@@ -1,13 +1,20 @@
 """The SegModel contract, checked for every registered model (built-ins and plugins).
 
-Each model is built from its factory's ``tiny_kwargs`` with ``num_classes=3``.
+Each model is built from its factory's ``tiny_kwargs`` with ``num_classes=3``; an entry that
+needs a file (a TorchScript file, a checkpoint) has ``tiny_files(folder, num_classes)`` instead,
+which writes one into a temporary folder and returns the arguments. An entry whose networks
+take no forward hooks (TorchScript) declares ``taps_layers = False`` and skips the hidden-layer
+checks only.
 """
 
 from __future__ import annotations
 
 import re
+import tempfile
 from collections import Counter
 from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -19,17 +26,46 @@ from robustseg.models import SegModel
 
 NUM_CLASSES = 3
 #: The built-in models: a missing one fails every contract test (it is never skipped).
-BUILTIN = ("deeplabv3", "module", "pspnet", "segformer", "smp")
+BUILTIN = (
+    "checkpoint",
+    "deeplabv3",
+    "factory",
+    "module",
+    "pspnet",
+    "segformer",
+    "smp",
+    "torchscript",
+    "transformers",
+)
 NAMES = sorted({*BUILTIN, *MODELS.list()})
 SIZES = [(64, 64), (50, 70)]
 STAGE = re.compile(r"^encoder\.stage(\d+)$")
 
 
-def build(name: str) -> SegModel:
+_FILES = Path(tempfile.mkdtemp(prefix="robustseg-contract-"))
+
+
+def tiny_args(name: str, num_classes: int = NUM_CLASSES) -> dict[str, Any]:
+    """The entry's test arguments: ``tiny_kwargs``, plus the files ``tiny_files`` writes."""
     factory = MODELS.get(name)
     kwargs = dict(getattr(factory, "tiny_kwargs", {}))
+    make_files = getattr(factory, "tiny_files", None)
+    if make_files is not None:
+        kwargs.update(make_files(_FILES, num_classes if isinstance(num_classes, int) else 2))
+    return kwargs
+
+
+def build(name: str) -> SegModel:
+    kwargs = tiny_args(name)
     torch.manual_seed(0)
-    return MODELS.create(name, **kwargs, num_classes=NUM_CLASSES)
+    model: SegModel = MODELS.create(name, **kwargs, num_classes=NUM_CLASSES)
+    return model
+
+
+def require_taps(model: SegModel) -> None:
+    name = model._robustseg_spec["name"]  # type: ignore[index]
+    if not getattr(MODELS.get(name), "taps_layers", True):
+        pytest.skip(f"model '{name}' declares that it has no hidden layers to tap")
 
 
 @pytest.fixture(scope="module", params=NAMES)
@@ -56,8 +92,10 @@ def test_builtin_models_are_registered() -> None:
 
 def test_every_factory_has_tiny_kwargs() -> None:
     for name in NAMES:
-        tiny = getattr(MODELS.get(name), "tiny_kwargs", None)
-        assert isinstance(tiny, dict), f"{name} has no tiny_kwargs dict"
+        factory = MODELS.get(name)
+        tiny = getattr(factory, "tiny_kwargs", None)
+        files = getattr(factory, "tiny_files", None)
+        assert isinstance(tiny, dict) or callable(files), f"{name} has no tiny_kwargs dict"
 
 
 def test_is_segmodel(model: SegModel) -> None:
@@ -79,6 +117,7 @@ def test_logits_shape_and_finite(model: SegModel, batch: int, size: tuple[int, i
 
 
 def test_layer_names_have_stages_and_decoder(model: SegModel) -> None:
+    require_taps(model)
     aliases = list(model.layer_aliases())
     stages = stage_aliases(model)
     assert stages, f"no encoder.stageN alias in {aliases}"
@@ -104,6 +143,7 @@ def _count_calls(model: nn.Module) -> tuple[Counter[str], list[torch.utils.hooks
 
 
 def test_forward_features_single_pass_same_logits(model: SegModel) -> None:
+    require_taps(model)
     model.eval()
     x = images(2, (50, 70), seed=1)
     counts, handles = _count_calls(model)
@@ -137,11 +177,16 @@ def test_gradients_reach_input_and_parameters(model: SegModel) -> None:
     model.train()
     x = images(2, (32, 48), seed=2).requires_grad_(True)
     params = [p for p in model.parameters() if p.requires_grad]
-    logits, feats = model.forward_features(x, ["encoder.*", "decoder"])
+    if getattr(MODELS.get(model._robustseg_spec["name"]), "taps_layers", True):  # type: ignore[index]
+        logits, feats = model.forward_features(x, ["encoder.*", "decoder"])
+    else:
+        logits, feats = model(x), {}
     labels = torch.randint(0, NUM_CLASSES, (2, 32, 48), generator=torch.Generator().manual_seed(0))
     loss = nn.functional.cross_entropy(logits, labels)
     (grad_x,) = torch.autograd.grad(loss, x, retain_graph=True)
     assert grad_x.abs().sum() > 0
+    grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads), "no gradient from the logits"
     for name, feat in feats.items():
         loss = feat.pow(2).mean()
         grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
@@ -151,6 +196,7 @@ def test_gradients_reach_input_and_parameters(model: SegModel) -> None:
 
 @pytest.mark.parametrize("training", [True, False])
 def test_forward_features_keeps_modes(model: SegModel, training: bool) -> None:
+    require_taps(model)
     model.train(training)
     before = {name: m.training for name, m in model.named_modules()}
     flags = {name: p.requires_grad for name, p in model.named_parameters()}
@@ -161,6 +207,7 @@ def test_forward_features_keeps_modes(model: SegModel, training: bool) -> None:
 
 
 def test_resolve_layers(model: SegModel) -> None:
+    require_taps(model)
     stages = stage_aliases(model)
     assert model.resolve_layers("encoder.*") == stages
     assert model.resolve_layers(["decoder", "encoder.stage1"]) == ["decoder", "encoder.stage1"]
@@ -192,13 +239,14 @@ def test_rejects_bad_inputs(model: SegModel, bad: object) -> None:
     x = bad()  # type: ignore[operator]
     with pytest.raises(ConfigError, match="images"):
         model(x)
+    taps = getattr(MODELS.get(model._robustseg_spec["name"]), "taps_layers", True)  # type: ignore[index]
     with pytest.raises(ConfigError, match="images"):
-        model.forward_features(x, ["decoder"])
+        model.forward_features(x, ["decoder"] if taps else [])
 
 
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("num_classes", [0, -1, 2.5, True])
 def test_rejects_bad_num_classes(name: str, num_classes: object) -> None:
-    kwargs = dict(getattr(MODELS.get(name), "tiny_kwargs", {}))
+    kwargs = tiny_args(name)
     with pytest.raises(ConfigError, match="num_classes"):
         MODELS.create(name, **kwargs, num_classes=num_classes)
