@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Sampler, Subset
 
+from robustseg.errors import ConfigError
 from robustseg.seeding import derive_seed
 from robustseg.validation import check_bool, check_int, check_positive_int
 
@@ -77,12 +78,12 @@ class SizeBatchSampler(Sampler[list[int]]):
         shuffle: random order (training).
         drop_last: drop each size's incomplete last batch (as a DataLoader drops its
             last); a size with fewer than ``batch_size`` items then gives no batch at all
-            (logged as a warning).
+            (logged as a warning; an error when no size fills a batch).
         seed: the seed of the random order.
         in_order: without shuffle, keep dataset order (see above).
 
     Raises:
-        ConfigError: invalid arguments.
+        ConfigError: invalid arguments, or ``drop_last`` with no size filling a batch.
     """
 
     def __init__(
@@ -106,16 +107,25 @@ class SizeBatchSampler(Sampler[list[int]]):
         for index, size in enumerate(self.sizes):
             self.groups.setdefault(size, []).append(index)
         if self.drop_last:
-            small = [
-                f"{h}x{w} ({len(g)})" for (h, w), g in self.groups.items() if len(g) < batch_size
-            ]
-            if small:
-                logger.warning(
-                    "images of sizes %s are fewer than a batch of %d and are dropped "
-                    "(drop_last); resize them or lower the batch size",
-                    ", ".join(small),
-                    batch_size,
-                )
+            self._check_full_batches()
+
+    def _check_full_batches(self) -> None:
+        """Warn about the sizes ``drop_last`` leaves out; refuse when it leaves out all."""
+        size = self.batch_size
+        small = [f"{h}x{w} ({len(g)})" for (h, w), g in self.groups.items() if len(g) < size]
+        if len(small) == len(self.groups):
+            raise ConfigError(
+                f"Expected at least one image size with a full batch of {size} images, but "
+                f"the {len(self.sizes)} images have {len(small)} sizes of fewer (drop_last)",
+                hint="resize the images (image_size=...) or lower the batch size",
+            )
+        if small:
+            logger.warning(
+                "images of sizes %s are fewer than a batch of %d and are dropped "
+                "(drop_last); resize them or lower the batch size",
+                ", ".join(small),
+                size,
+            )
 
     def set_epoch(self, epoch: int) -> None:
         """Use the random order of training epoch ``epoch``."""

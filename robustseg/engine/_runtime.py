@@ -28,6 +28,7 @@ __all__ = [
     "IndexedDataset",
     "autocast",
     "collate",
+    "count_batches",
     "make_loader",
     "resolve_device",
     "seed_everything",
@@ -134,6 +135,25 @@ def make_loader(
         drop_last=drop_last,
         **common,
     )
+
+
+def count_batches(
+    dataset: Dataset[Any], *, batch_size: int, shuffle: bool, drop_last: bool, in_order: bool = True
+) -> int:
+    """How many batches :func:`make_loader` yields for ``dataset`` (without a batch sampler).
+
+    ``len(dataset) // batch_size`` (or its ceiling without ``drop_last``) for images of one
+    size; the batches of :class:`~robustseg.datasets.size_batches.SizeBatchSampler` when
+    the sizes differ (e.g. for a training schedule's number of steps).
+    """
+    sizes = image_sizes(dataset)
+    if sizes is not None and len(set(sizes)) > 1:
+        sampler = SizeBatchSampler(
+            sizes, batch_size, shuffle=shuffle, drop_last=drop_last, in_order=in_order
+        )
+        return len(sampler)
+    length = len(dataset)  # type: ignore[arg-type]
+    return length // batch_size if drop_last else -(-length // batch_size)
 
 
 def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[Any]:

@@ -17,7 +17,7 @@ from robustseg import DATASETS, DEFENSES
 from robustseg.datasets import size_batches
 from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
 from robustseg.engine import TrainConfig, build_model, evaluate, train
-from robustseg.engine._runtime import make_loader
+from robustseg.engine._runtime import count_batches, make_loader
 from robustseg.errors import ConfigError, DataError
 
 # Interleaved sizes (as files sorted by name often are): 9 images of 3 sizes.
@@ -93,6 +93,20 @@ def test_grouped_batches_hold_every_item_once(mixed_root: Path) -> None:
     assert len(list(loader(data, batch_size=4))) == 8  # in dataset order: runs of one size
 
 
+def test_batch_counts(mixed_root: Path) -> None:
+    data = mixed(mixed_root)
+    for kwargs in ({"shuffle": True, "drop_last": True}, {"shuffle": False, "drop_last": False}):
+        assert count_batches(data, batch_size=2, **kwargs) == len(
+            list(loader(data, batch_size=2, **kwargs))
+        )
+    # 4, 3 and 2 images of the three sizes: one full batch of 3 each for two of them, where
+    # 9 images of one size would give 3.
+    assert count_batches(data, batch_size=3, shuffle=True, drop_last=True) == 2
+    same = DATASETS.create("folder", root=mixed_root, class_names=["a", "b"], image_size=16)
+    assert count_batches(same, batch_size=2, shuffle=True, drop_last=True) == 4
+    assert count_batches(same, batch_size=2, shuffle=False, drop_last=False) == 5
+
+
 def test_training_batches_are_shuffled_by_seed(mixed_root: Path) -> None:
     data = mixed(mixed_root)
 
@@ -114,6 +128,12 @@ def test_drop_last_drops_incomplete_batches(caplog: pytest.LogCaptureFixture) ->
     assert "40x40 (2)" in caplog.text  # fewer than a batch: never trained on, said so
     sampler.set_epoch(1)
     assert list(sampler) != batches or len(batches) < 2
+
+
+def test_drop_last_without_a_full_batch_is_an_error() -> None:
+    with pytest.raises(ConfigError, match=r"full batch of 5 images.*3 sizes of fewer"):
+        SizeBatchSampler(SIZES, 5, drop_last=True)
+    assert len(SizeBatchSampler(SIZES, 5)) == 8  # without drop_last every item is kept
 
 
 def test_sampler_arguments_are_checked() -> None:
