@@ -34,6 +34,7 @@ logger = logging.getLogger(__name__)
 Size = tuple[int, int]
 
 _BATCH_STREAM = 0x512E
+_WARNED: set[str] = set()
 
 
 def image_sizes(dataset: Any) -> list[Size] | None:
@@ -119,13 +120,13 @@ class SizeBatchSampler(Sampler[list[int]]):
                 f"the {len(self.sizes)} images have {len(small)} sizes of fewer (drop_last)",
                 hint="resize the images (image_size=...) or lower the batch size",
             )
-        if small:
-            logger.warning(
-                "images of sizes %s are fewer than a batch of %d and are dropped "
-                "(drop_last); resize them or lower the batch size",
-                ", ".join(small),
-                size,
-            )
+        warning = (
+            f"images of sizes {', '.join(small)} are fewer than a batch of {size} and are "
+            f"dropped (drop_last); resize them or lower the batch size"
+        )
+        if small and warning not in _WARNED:  # once, not every epoch's loader again
+            _WARNED.add(warning)
+            logger.warning(warning)
 
     def set_epoch(self, epoch: int) -> None:
         """Use the random order of training epoch ``epoch``."""

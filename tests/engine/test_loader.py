@@ -126,6 +126,10 @@ def test_drop_last_drops_incomplete_batches(caplog: pytest.LogCaptureFixture) ->
     batches = list(sampler)
     assert all(len(b) == 3 for b in batches) and len(batches) == len(sampler) == 2
     assert "40x40 (2)" in caplog.text  # fewer than a batch: never trained on, said so
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="robustseg.datasets.size_batches"):
+        SizeBatchSampler(SIZES, 3, shuffle=True, drop_last=True, seed=1)  # the next epoch
+    assert "40x40" not in caplog.text  # said once
     sampler.set_epoch(1)
     assert list(sampler) != batches or len(batches) < 2
 
