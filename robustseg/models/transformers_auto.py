@@ -23,6 +23,7 @@ from robustseg.models.class_map import ClassMap
 from robustseg.models.segformer import SEGFORMER_VARIANTS, segformer_aliases
 from robustseg.models.wrap import check_layer_aliases
 from robustseg.registry import MODELS
+from robustseg.validation import check_positive_int
 
 __all__ = ["TransformersModel", "preprocessor_normalization"]
 
@@ -212,13 +213,13 @@ class TransformersModel(SegModel):
                 f"Expected argument `source` to be a directory or hub id, but got {source!r}"
             )
         source = os.fspath(source) if source is not None else None
-        norm = _normalization(source, mean, std)
-        super().__init__(num_classes, mean=norm[0], std=norm[1])
-        head = None if class_map is not None else num_classes
+        head = None if class_map is not None else check_positive_int(num_classes, "num_classes")
         if source is not None:
             net = load_pretrained(source, num_classes=head, auto=True)
         else:
             net = _from_config(config or {}, head)
+        norm = _normalization(source, mean, std)
+        super().__init__(num_classes, mean=norm[0], std=norm[1])
         self.net = net.train(self.training)
         self.source = source
         self.class_map = class_map

@@ -2,7 +2,8 @@
 
 Every loader robustseg has (``load_model``, ``load_state``, ``read_metadata``, the train
 resume path, the bench cell cache, ``robustseg eval --checkpoint``, SegFormer's
-``pretrained`` directory) is handed files crafted to execute code on load; the marker file
+``pretrained`` directory, the ``transformers``, ``smp`` ``weights=`` and ``torchscript`` model
+entries) is handed files crafted to execute code on load; the marker file
 that code would write must never appear. Safetensors files with tampered headers, metadata,
 shapes and keys must give a :class:`CheckpointError` naming the file (and the key).
 """
@@ -27,7 +28,7 @@ from robustseg import DATASETS, DEFENSES, MODELS
 from robustseg.bench.store import BenchStore
 from robustseg.engine import TrainConfig, build_model, train
 from robustseg.engine.checkpoint import load_model, load_state, read_metadata, save_model
-from robustseg.errors import CheckpointError
+from robustseg.errors import CheckpointError, ConfigError
 
 PY = sys.executable
 
@@ -156,6 +157,34 @@ def test_segformer_pretrained_directory_with_a_crafted_bin(tmp_path: Path, evil)
     with pytest.raises(CheckpointError, match=r"pretrained") as err:
         MODELS.create("segformer", pretrained=str(folder), num_classes=2)
     assert str(folder) in str(err.value)
+    assert not marker.exists()
+
+
+def test_model_weights_files_with_crafted_pickles(tmp_path: Path, evil) -> None:
+    """smp `weights=`, the transformers entry's `.bin` and TorchScript: refused, nothing run."""
+    files, marker = evil
+    tiny_smp = dict(MODELS.get("smp").tiny_kwargs)
+    for suffix in (".pt", ".pth", ".bin", ".ckpt", ".pkl", ".safetensors"):
+        with pytest.raises(CheckpointError, match="weights") as err:
+            MODELS.create("smp", num_classes=2, weights=str(files[suffix]), **tiny_smp)
+        assert files[suffix].name in str(err.value)
+    source = MODELS.create("segformer", variant="tiny", num_classes=2)
+    folder = tmp_path / "hf-auto"
+    source.net.save_pretrained(folder)
+    for weights in folder.glob("*.safetensors"):
+        weights.unlink()
+    (folder / "pytorch_model.bin").write_bytes(files[".bin"].read_bytes())
+    with pytest.raises(CheckpointError, match="code execution") as err:
+        MODELS.create(
+            "transformers", source=str(folder), num_classes=2, mean=[0.5] * 3, std=[0.5] * 3
+        )
+    assert str(folder) in str(err.value)
+    # A pickle named like TorchScript: without the opt-in it is never opened ...
+    with pytest.raises(ConfigError, match="trust_code"):
+        MODELS.create("torchscript", path=str(files[".pt"]), num_classes=2)
+    # ... and with it, torch.jit.load refuses a file that is not TorchScript.
+    with pytest.raises(CheckpointError, match="TorchScript"):
+        MODELS.create("torchscript", path=str(files[".pt"]), num_classes=2, trust_code=True)
     assert not marker.exists()
 
 
