@@ -21,7 +21,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
-from robustseg.engine.distributed import resolve_device
+from robustseg.engine.distributed import resolve_device, shard_batches
 from robustseg.errors import DataError
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
     "autocast",
     "collate",
     "count_batches",
+    "eval_shard",
     "make_loader",
     "resolve_device",
     "seed_everything",
@@ -154,6 +155,23 @@ def count_batches(
         return len(sampler)
     length = len(dataset)  # type: ignore[arg-type]
     return length // batch_size if drop_last else -(-length // batch_size)
+
+
+def eval_shard(dataset: Dataset[Any], batch_size: int, *, rank: int, world: int) -> list[list[int]]:
+    """The evaluation batches of ``rank`` out of ``world``, for images of any sizes.
+
+    Images of one size: :func:`robustseg.engine.distributed.shard_batches`. Mixed sizes:
+    the unshuffled batches of :func:`make_loader` (runs of one size, in dataset order) cut
+    into ``world`` contiguous parts whose numbers of batches differ by at most one, so the
+    ranks' batches in rank order are still in dataset order. Empty when there are fewer
+    batches than ranks.
+    """
+    length = len(dataset)  # type: ignore[arg-type]
+    sizes = image_sizes(dataset)
+    if sizes is None or len(set(sizes)) < 2:
+        return shard_batches(length, batch_size, rank=rank, world=world)
+    batches = SizeBatchSampler(sizes, batch_size).batches()
+    return batches[rank * len(batches) // world : (rank + 1) * len(batches) // world]
 
 
 def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[Any]:

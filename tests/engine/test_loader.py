@@ -17,7 +17,8 @@ from robustseg import DATASETS, DEFENSES
 from robustseg.datasets import size_batches
 from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
 from robustseg.engine import TrainConfig, build_model, evaluate, train
-from robustseg.engine._runtime import count_batches, make_loader
+from robustseg.engine._runtime import count_batches, eval_shard, make_loader
+from robustseg.engine.distributed import shard_batches
 from robustseg.errors import ConfigError, DataError
 
 # Interleaved sizes (as files sorted by name often are): 9 images of 3 sizes.
@@ -86,6 +87,19 @@ def test_evaluation_batches_keep_dataset_order(mixed_root: Path) -> None:
     assert seen == list(range(len(SIZES)))  # in order, each once
 
 
+@pytest.mark.parametrize("world", [1, 2, 3, 20])
+def test_evaluation_shards_are_runs_in_dataset_order(mixed_root: Path, world: int) -> None:
+    data = mixed(mixed_root)
+    shards = [eval_shard(data, 2, rank=r, world=world) for r in range(world)]
+    assert [b for shard in shards for b in shard] == SizeBatchSampler(SIZES, 2).batches()
+    assert max(map(len, shards)) - min(map(len, shards)) <= 1
+    one_size = DATASETS.create("folder", root=mixed_root, class_names=["a", "b"], image_size=16)
+    for rank in range(world):  # one size: the shards of the single-size evaluation
+        assert eval_shard(one_size, 2, rank=rank, world=world) == shard_batches(
+            len(SIZES), 2, rank=rank, world=world
+        )
+
+
 def test_grouped_batches_hold_every_item_once(mixed_root: Path) -> None:
     data = mixed(mixed_root)
     batches = [b[2].tolist() for b in loader(data, batch_size=4, in_order=False)]
@@ -121,17 +135,22 @@ def test_training_batches_are_shuffled_by_seed(mixed_root: Path) -> None:
 
 
 def test_drop_last_drops_incomplete_batches(caplog: pytest.LogCaptureFixture) -> None:
+    sizes = [(8, 8)] * 7 + [(8, 12)] * 2  # sizes of this test only: the warning is said once
     with caplog.at_level(logging.WARNING, logger="robustseg.datasets.size_batches"):
-        sampler = SizeBatchSampler(SIZES, 3, shuffle=True, drop_last=True, seed=0)
+        sampler = SizeBatchSampler(sizes, 3, shuffle=True, drop_last=True, seed=0)
     batches = list(sampler)
     assert all(len(b) == 3 for b in batches) and len(batches) == len(sampler) == 2
-    assert "40x40 (2)" in caplog.text  # fewer than a batch: never trained on, said so
+    assert {sizes[i] for b in batches for i in b} == {(8, 8)}
+    assert "8x12 (2)" in caplog.text  # fewer than a batch: never trained on, said so
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="robustseg.datasets.size_batches"):
-        SizeBatchSampler(SIZES, 3, shuffle=True, drop_last=True, seed=1)  # the next epoch
-    assert "40x40" not in caplog.text  # said once
-    sampler.set_epoch(1)
-    assert list(sampler) != batches or len(batches) < 2
+        SizeBatchSampler(sizes, 3, shuffle=True, drop_last=True, seed=1)  # the next epoch
+    assert "8x12" not in caplog.text  # said once
+    orders = set()
+    for epoch in range(4):
+        sampler.set_epoch(epoch)
+        orders.add(str(list(sampler)))
+    assert len(orders) > 1  # another order per epoch
 
 
 def test_drop_last_without_a_full_batch_is_an_error() -> None:
