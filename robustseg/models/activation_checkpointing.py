@@ -108,6 +108,6 @@ def enable_activation_checkpointing(model: nn.Module) -> list[str]:
     done = []
     for name, child in encoder.named_children():
         if any(True for _ in child.parameters()):
-            child.forward = _checkpointed(child)  # type: ignore[method-assign]
+            child.forward = _checkpointed(child)
             done.append(f"{path}.{name}")
     return done

@@ -50,8 +50,9 @@ def test_gradients_and_statistics_equal_with_less_saved(name: str) -> None:
     assert grads.keys() == grads_ckpt.keys() and grads
     for key in grads:
         assert torch.allclose(grads[key], grads_ckpt[key], atol=1e-6, rtol=1e-5), key
-    for (key, a), (_, b) in zip(plain.state_dict().items(), checkpointed.state_dict().items()):
-        assert torch.equal(a, b), key  # BatchNorm statistics updated once, not twice
+    after = checkpointed.state_dict()
+    for key, value in plain.state_dict().items():
+        assert torch.equal(value, after[key]), key  # BatchNorm statistics updated once
     assert saved_ckpt < 0.8 * saved
     # Eval mode (attacks, evaluation) is untouched.
     plain.eval(), checkpointed.eval()
