@@ -1,8 +1,10 @@
 """The training loop: :func:`train` (a thin call of :class:`~robustseg.engine.trainer.Trainer`).
 
-SGD with momentum and weight decay, a poly learning rate updated every step
-(:class:`torch.optim.lr_scheduler.PolynomialLR`: ``lr * (1 - t / T) ** poly_power`` at step
-``t`` of the ``T`` steps of the run), early stopping on the clean validation mIoU, automatic
+SGD with momentum and weight decay (or AdamW: ``TrainConfig.optimizer``), a learning rate
+updated every step (``TrainConfig.schedule``; the default poly schedule is
+``lr * (1 - t / T) ** poly_power`` at step ``t`` of the ``T`` steps of the run), optional
+frozen parts (``TrainConfig.freeze``: no gradient, not in the optimiser, BatchNorm kept in
+eval mode), early stopping on the clean validation mIoU, automatic
 device choice, optional mixed precision and channels-last, every RNG seeded, a rich progress
 bar with the loss terms, per-epoch metrics in ``out_dir/metrics.jsonl`` and checkpoints in
 ``out_dir``:
@@ -19,7 +21,8 @@ bar with the loss terms, per-epoch metrics in ``out_dir/metrics.jsonl`` and chec
 ===============================  =====================================================
 
 Resume: calling :func:`train` again with the same ``out_dir`` and the same configuration
-(model spec, defense, datasets, train config: everything but device, workers and logging)
+(model spec and the digest of its initial weights, defense, datasets, train config:
+everything but device, workers and logging)
 continues after the last completed epoch (weights, optimizer, schedule and early-stopping
 state restored); a different configuration raises
 :class:`~robustseg.errors.CheckpointError` and nothing is overwritten. Randomness is seeded
