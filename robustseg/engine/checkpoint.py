@@ -43,6 +43,7 @@ from robustseg.engine._io import (
 )
 from robustseg.engine.build import SPEC_ATTRIBUTE, model_spec
 from robustseg.errors import CheckpointError, RobustSegError
+from robustseg.models._weights import state_problems
 from robustseg.registry import MODELS
 
 __all__ = [
@@ -180,29 +181,8 @@ def load_state(
     path = Path(path)
     tensors, metadata = read_safetensors(path, device=str(map_location))
     metadata = metadata or {}
-    expected = model.state_dict()
-    missing = [k for k in expected if k not in tensors]
-    unexpected = [k for k in tensors if k not in expected]
-    shapes = [
-        f"{k}: checkpoint {list(tensors[k].shape)} vs model {list(v.shape)}"
-        for k, v in expected.items()
-        if k in tensors and tensors[k].shape != v.shape
-    ]
-    # Float precision may differ (the tensor is cast, as load_state_dict does); a float
-    # parameter stored as integers (or the reverse) is not the same checkpoint.
-    shapes += [
-        f"{k}: checkpoint dtype {tensors[k].dtype} vs model {v.dtype}"
-        for k, v in expected.items()
-        if k in tensors and tensors[k].is_floating_point() != v.is_floating_point()
-    ]
-    if missing or unexpected or shapes:
-        problems = []
-        if shapes:
-            problems.append(f"{len(shapes)} shape mismatches (first: {shapes[0]})")
-        if missing:
-            problems.append(f"{len(missing)} keys missing (first: {missing[0]})")
-        if unexpected:
-            problems.append(f"{len(unexpected)} unexpected keys (first: {unexpected[0]})")
+    problems = state_problems(model.state_dict(), tensors, "checkpoint")
+    if problems:
         raise CheckpointError(
             f"Checkpoint '{path}' does not fit model {type(model).__name__}: "
             f"{'; '.join(problems)}. The checkpoint is from {_describe_model(metadata)}",

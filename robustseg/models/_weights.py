@@ -12,7 +12,7 @@ from torch import nn
 
 from robustseg.errors import CheckpointError
 
-__all__ = ["fit_state_dict", "load_weights", "read_weights"]
+__all__ = ["fit_state_dict", "load_weights", "read_weights", "state_problems"]
 
 # Wrappers around the state dict (Lightning, many training scripts) and key prefixes added by
 # wrappers (Lightning's `self.model`, DataParallel / DDP's `module.`), tried in this order.
@@ -115,6 +115,43 @@ def _listed(keys: list[str]) -> str:
     return ", ".join(keys[:_SHOWN]) + more
 
 
+def state_problems(
+    expected: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor], file: str = "file"
+) -> list[str]:
+    """What keeps ``given`` from loading into a model whose state dict is ``expected``.
+
+    Args:
+        expected: the model's ``state_dict()``.
+        given: the tensors of the file.
+        file: what the file is called in the messages (``"file"``, ``"checkpoint"``).
+
+    Returns:
+        One line per kind of problem (shape mismatches, float/integer mismatches, keys
+        missing, unexpected keys), each naming the first keys; empty when it fits.
+    """
+    shapes = [
+        f"{k}: {file} {list(given[k].shape)} vs model {list(v.shape)}"
+        for k, v in expected.items()
+        if k in given and given[k].shape != v.shape
+    ]
+    # Float precision may differ (the tensor is cast, as load_state_dict does); a float
+    # parameter stored as integers (or the reverse) is not the same weights.
+    kinds = [
+        f"{k}: {file} dtype {given[k].dtype} vs model {v.dtype}"
+        for k, v in expected.items()
+        if k in given and given[k].is_floating_point() != v.is_floating_point()
+    ]
+    missing = [k for k in expected if k not in given]
+    unexpected = [k for k in given if k not in expected]
+    groups = (
+        ("shape mismatches", shapes),
+        ("dtype mismatches", kinds),
+        ("keys missing", missing),
+        ("unexpected keys", unexpected),
+    )
+    return [f"{len(keys)} {label}: {_listed(keys)}" for label, keys in groups if keys]
+
+
 def fit_state_dict(
     net: nn.Module, state: Mapping[str, torch.Tensor], *, source: str
 ) -> dict[str, torch.Tensor]:
@@ -129,24 +166,12 @@ def fit_state_dict(
         The state dict ready for ``net.load_state_dict(..., strict=True)``.
 
     Raises:
-        CheckpointError: missing, unexpected or mis-shaped keys, each group named.
+        CheckpointError: missing, unexpected or mis-shaped keys, each group named
+            (see :func:`state_problems`).
     """
     expected = net.state_dict()
     fitted = _strip(state, set(expected))
-    missing = [k for k in expected if k not in fitted]
-    unexpected = [k for k in fitted if k not in expected]
-    shapes = [
-        f"{k} (file {list(fitted[k].shape)}, model {list(v.shape)})"
-        for k, v in expected.items()
-        if k in fitted and fitted[k].shape != v.shape
-    ]
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing keys: {_listed(missing)}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected keys: {_listed(unexpected)}")
-    if shapes:
-        problems.append(f"{len(shapes)} mis-shaped keys: {_listed(shapes)}")
+    problems = state_problems(expected, fitted)
     if problems:
         raise CheckpointError(
             f"Weights {source} do not fit the architecture: {'; '.join(problems)}",

@@ -259,9 +259,9 @@ def test_smp_weights_that_do_not_fit_name_the_keys(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError) as err:
         MODELS.create("smp", num_classes=2, weights=str(path), **tiny)
     text = str(err.value)
-    assert "missing keys: encoder.conv1.weight" in text
-    assert "unexpected keys: extra.weight" in text
-    assert "mis-shaped keys: segmentation_head.0.weight (file [3," in text
+    assert "1 keys missing: encoder.conv1.weight" in text
+    assert "1 unexpected keys: extra.weight" in text
+    assert "shape mismatches: segmentation_head.0.weight: file [3," in text
     assert str(path) in text
     with pytest.raises(CheckpointError, match="does not exist"):
         MODELS.create("smp", num_classes=2, weights=str(tmp_path / "nope.pt"), **tiny)
