@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -48,15 +48,10 @@ class AsIs(Defense):
     def __init__(self, *, attack: Attack | Mapping[str, Any] | str | None = None) -> None:
         super().__init__(attack=attack)
 
-    def loss(
-        self,
-        model: nn.Module,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Refused: ``as-is`` has no training loss.
+    def objective(
+        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Refused: ``as-is`` has no training loss (so :meth:`loss` raises too).
 
         Raises:
             ConfigError: always.
