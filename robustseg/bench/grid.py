@@ -87,7 +87,7 @@ def prepare(config: BenchConfig) -> PreparedGrid:
     from robustseg.engine import resolve_device
 
     _dist.init()
-    device = _dist.resolve_device(resolve_device(config.device))
+    device = resolve_device(config.device)
     for spec in config.models:
         kwargs = {"num_classes": 2, **spec.args}  # the dataset's num_classes comes later
         check_arguments(MODELS.get(spec.name), kwargs, what=f"model '{spec.name}'")
