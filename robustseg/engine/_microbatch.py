@@ -9,7 +9,8 @@ With a budget (``max_memory``, bytes) it sizes them from the cost of one image:
 - on other devices a probe estimates it: one forward pass of one image with autograd on,
   counting the bytes of every tensor autograd saves for the backward pass (weights aside)
   plus the logits, times two (the backward pass's gradients are about as large again).
-  That is the memory an attack's gradient step needs; a clean pass needs less.
+  That is the memory an attack's gradient step needs; a clean pass needs less. The
+  evaluation keeps the estimate per model, so it is probed once, not once per evaluation.
 
 The cost is kept per pixel, so batches of other image sizes (``--image-size native``) get
 micro-batches of their own size: ``budget / (cost per pixel * pixels per image)`` images,

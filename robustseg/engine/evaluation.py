@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -347,6 +348,13 @@ def _prepare(
     return dev, loader
 
 
+#: Off CUDA, the probe's estimate per model (its architecture does not change between
+#: evaluations, e.g. one per eps), so it runs once and not once per evaluation.
+_PROBED: weakref.WeakKeyDictionary[nn.Module, dict[tuple[Any, ...], int]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
 class _Run:
     """Attacks and scores batches; collects confusion matrices and what is to be kept."""
 
@@ -382,8 +390,13 @@ class _Run:
             ) from exc
 
     def _estimate(self, start: int, stop: int) -> int:
-        with autocast(self.dev, self.amp):
-            return estimate_bytes(self.model, self._images[start:stop])
+        """The probed bytes of images ``start:stop``, once per model, device, amp and size."""
+        key = (str(self.dev), self.amp, tuple(self._images.shape[1:]), stop - start)
+        known = _PROBED.setdefault(self.model, {})
+        if key not in known:
+            with autocast(self.dev, self.amp):
+                known[key] = estimate_bytes(self.model, self._images[start:stop])
+        return known[key]
 
     def score(self, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor) -> None:
         """Attack (if any) and score one batch, as micro-batches (see the module docs)."""

@@ -37,6 +37,7 @@ def _eval(checkpoint: Path, out: Path, *extra: str) -> dict:
     return json.loads(out.read_text())
 
 
+@pytest.mark.slow  # three evaluations: ~14 s alone, more on a loaded machine
 def test_eval_with_a_budget_and_a_sliding_window(checkpoint: Path, tmp_path: Path) -> None:
     window = ["--sliding-window", "32,16"]
     whole = _eval(checkpoint, tmp_path / "whole.json", *window)

@@ -138,3 +138,13 @@ def test_estimate_grows_with_the_pixels(inner: SegModel) -> None:
     assert small > 0
     assert 3.0 < large / small < 4.5
     assert all(p.grad is None for p in inner.parameters())
+
+
+def test_the_probe_runs_once_per_model(data: Any, inner: SegModel) -> None:
+    model = Limited(inner)
+    budget = 3 * estimate_bytes(inner, data[0][0][None])
+    evaluate(model, data, batch_size=6, device="cpu", max_memory=budget)
+    assert model.seen == [1, 3, 3]  # the probe, then two micro-batches of 3
+    model.seen.clear()
+    evaluate(model, data, batch_size=6, device="cpu", max_memory=budget)
+    assert model.seen == [3, 3]  # e.g. the next eps: no second probe

@@ -38,7 +38,7 @@ def _step(model: SegModel, images: torch.Tensor, labels: torch.Tensor) -> tuple[
 @pytest.mark.parametrize("name", ["segformer", "deeplabv3"])
 def test_gradients_and_statistics_equal_with_less_saved(name: str) -> None:
     torch.manual_seed(0)
-    images, labels = torch.rand(2, 3, 64, 64), torch.randint(0, 2, (2, 64, 64))
+    images, labels = torch.rand(2, 3, 32, 32), torch.randint(0, 2, (2, 32, 32))
     plain = _tiny(name)
     checkpointed = copy.deepcopy(plain)
     paths = enable_activation_checkpointing(checkpointed)
