@@ -178,6 +178,23 @@ def test_class_map_by_name_keeps_the_model_head(hf_dir: Path) -> None:
     assert torch.allclose(mapped.softmax(1)[:, 1], probs[:, 1] + probs[:, 3], atol=1e-5)
 
 
+def test_class_mapped_checkpoint_rebuilds_without_its_directory(
+    hf_dir: Path, tmp_path: Path
+) -> None:
+    copy = shutil.copytree(hf_dir, tmp_path / "dir")
+    model = build_model(
+        "transformers", source=str(copy), num_classes=2, class_map=["*", ["floor", "road"]]
+    ).eval()
+    path = save_model(model, tmp_path / "m.safetensors")
+    shutil.rmtree(copy)
+    again, _ = load_model(path)
+    assert again.classes is not None and again.classes.groups == [[0, 2], [1, 3]]
+    assert torch.allclose(again.mean.flatten(), torch.tensor(PROC_MEAN))
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        assert torch.equal(again(x), model(x))
+
+
 def test_class_map_errors_list_the_model_classes(hf_dir: Path) -> None:
     with pytest.raises(ConfigError, match=r"no class 'flor'\. Did you mean 'floor'") as err:
         MODELS.create("transformers", source=str(hf_dir), num_classes=2, class_map=["*", "flor"])
