@@ -124,7 +124,7 @@ def eval_command(
         )
         for value in eps_list
     ]
-    _report(checkpoint, out, data, results, {"name": attack, **attack_args, **spec}, window)
+    _report(checkpoint, out, data, results, {"name": attack, **attack_args, **spec}, model)
 
 
 def _load(
@@ -165,9 +165,9 @@ def _report(
     data: Any,
     results: list[dict[str, Any]],
     attack: dict[str, Any],
-    window: Any = None,
+    model: Any = None,
 ) -> None:
-    """Print the table and write the JSON document (with the sliding ``window``, if any)."""
+    """Print the table and write the JSON document (with ``model``'s sliding window, if any)."""
     from robustseg._atomic import atomic_write_text
     from robustseg.engine._io import dumps
 
@@ -201,8 +201,8 @@ def _report(
         "attack": {k: v for k, v in attack.items() if v is not None},
         "results": results,
     }
-    if window is not None:
-        document["sliding_window"] = {"crop": window[0], "stride": window[1]}
+    if hasattr(model, "crop") and hasattr(model, "stride"):  # a SlidingWindow
+        document["sliding_window"] = {"crop": model.crop, "stride": model.stride}
     atomic_write_text(target, dumps(document, indent=2) + "\n")
     console.print(f"results: {target}")
 

@@ -43,7 +43,9 @@ def test_eval_with_a_budget_and_a_sliding_window(checkpoint: Path, tmp_path: Pat
     whole = _eval(checkpoint, tmp_path / "whole.json", *window)
     split = _eval(checkpoint, tmp_path / "split.json", *window, "--max-memory", "1KiB")
     plain = _eval(checkpoint, tmp_path / "plain.json")
+    default = _eval(checkpoint, tmp_path / "default.json", "--sliding-window", "32x40")
     assert whole["sliding_window"] == {"crop": [32, 32], "stride": [16, 16]}
+    assert default["sliding_window"] == {"crop": [32, 40], "stride": [22, 27]}  # 2/3, up
     assert "sliding_window" not in plain
     # One-image micro-batches score exactly what whole batches score, clean and attacked.
     for a, b in zip(whole["results"], split["results"], strict=True):
