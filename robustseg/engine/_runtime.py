@@ -146,6 +146,16 @@ def count_batches(
     ``len(dataset) // batch_size`` (or its ceiling without ``drop_last``) for images of one
     size; the batches of :class:`~robustseg.datasets.size_batches.SizeBatchSampler` when
     the sizes differ (e.g. for a training schedule's number of steps).
+
+    Args:
+        dataset: the dataset.
+        batch_size: items per batch.
+        shuffle: as given to :func:`make_loader` (training).
+        drop_last: as given to :func:`make_loader`.
+        in_order: as given to :func:`make_loader` (unshuffled batches only).
+
+    Returns:
+        The number of batches of one epoch.
     """
     sizes = image_sizes(dataset)
     if sizes is not None and len(set(sizes)) > 1:
@@ -163,8 +173,17 @@ def eval_shard(dataset: Dataset[Any], batch_size: int, *, rank: int, world: int)
     Images of one size: :func:`robustseg.engine.distributed.shard_batches`. Mixed sizes:
     the unshuffled batches of :func:`make_loader` (runs of one size, in dataset order) cut
     into ``world`` contiguous parts whose numbers of batches differ by at most one, so the
-    ranks' batches in rank order are still in dataset order. Empty when there are fewer
-    batches than ranks.
+    ranks' batches in rank order are still in dataset order.
+
+    Args:
+        dataset: the evaluated dataset (its ``item_sizes()`` decide the batches).
+        batch_size: the most images of one batch.
+        rank: the rank whose part is returned, in ``[0, world)``.
+        world: how many ranks share the evaluation.
+
+    Returns:
+        The dataset indices of each of the rank's batches; no batch for a rank beyond
+        the number of batches.
     """
     length = len(dataset)  # type: ignore[arg-type]
     sizes = image_sizes(dataset)
