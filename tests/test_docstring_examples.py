@@ -18,6 +18,8 @@ MODULES = [
     "robustseg.models.segformer",
     "robustseg.models.wrap",
     "robustseg.datasets.synthetic.indoor",
+    "robustseg.models.sliding_window",
+    "robustseg.models.activation_checkpointing",
 ]
 
 

@@ -66,7 +66,7 @@ def _fmt(value: Any) -> str:
 
 
 def eval_command(
-    checkpoint: Annotated[Path, typer.Option(help="A checkpoint file, e.g. DIR/best.safetensors.")],
+    checkpoint: Annotated[Path, typer.Option(help="A checkpoint file, DIR/best or a run folder.")],
     dataset: Annotated[
         str | None, typer.Option(help="DATASETS name (default: the one it was trained on).")
     ] = None,
@@ -107,6 +107,7 @@ def eval_command(
     budget, window = inference_settings(max_memory, sliding_window)
     dev = resolve_device(device)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
+    checkpoint = _checkpoint_file(checkpoint)
     model, data = _load(checkpoint, dev, split=split, dataset=dataset, overrides=overrides)
     model = windowed(model, window)
     spec = {"seed": seed, "steps": steps, "target": target}
@@ -125,6 +126,13 @@ def eval_command(
         for value in eps_list
     ]
     _report(checkpoint, out, data, results, {"name": attack, **attack_args, **spec}, model)
+
+
+def _checkpoint_file(checkpoint: Path) -> Path:
+    """The file ``--checkpoint`` names (a file, ``DIR/best`` or a run folder)."""
+    from robustseg.models.checkpoint_entry import checkpoint_file
+
+    return checkpoint_file(checkpoint)
 
 
 def _load(
