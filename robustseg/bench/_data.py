@@ -7,12 +7,13 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from robustseg.datasets.base import SegDataset
+from robustseg.datasets.val_split import carve_validation
 from robustseg.registry import DATASETS
 
 if TYPE_CHECKING:
     from robustseg.bench.config import BenchConfig
 
-__all__ = ["InMemoryDataset", "SubsetDataset", "build_split"]
+__all__ = ["InMemoryDataset", "SubsetDataset", "build_split", "build_train_val"]
 
 
 class SubsetDataset(SegDataset):
@@ -39,6 +40,16 @@ class SubsetDataset(SegDataset):
         super().set_epoch(epoch)
         self.base.set_epoch(epoch)
 
+    def item_sizes(self) -> list[tuple[int, int]] | None:
+        """The base's image sizes of the first ``length`` items (``None``: unknown)."""
+        sizes = self.base.item_sizes()
+        return None if sizes is None else sizes[: self.length]
+
+    def item_scenes(self) -> list[str | None] | None:
+        """The base's scenes of the first ``length`` items (``None``: no scenes)."""
+        scenes = self.base.item_scenes()
+        return None if scenes is None else scenes[: self.length]
+
     def describe(self) -> dict[str, Any]:
         """The base dataset's description with the subset length."""
         return {**self.base.describe(), "subset": self.length}
@@ -53,7 +64,12 @@ class InMemoryDataset(SegDataset):
         like: the dataset it was loaded from (classes, ignore index, description).
     """
 
-    def __init__(self, images: torch.Tensor, masks: torch.Tensor, like: SegDataset) -> None:
+    def __init__(
+        self,
+        images: torch.Tensor | list[torch.Tensor],
+        masks: torch.Tensor | list[torch.Tensor],
+        like: SegDataset,
+    ) -> None:
         self.splits = (like.split,)
         super().__init__(
             like.split, like.class_names, ignore_index=like.ignore_index, free_class=like.free_class
@@ -64,25 +80,31 @@ class InMemoryDataset(SegDataset):
 
     @classmethod
     def from_dataset(cls, dataset: SegDataset) -> InMemoryDataset:
-        """Load every item of ``dataset`` (all items must have the same size)."""
+        """Load every item of ``dataset``: stacked, or a list when the sizes differ."""
         items = [dataset[i] for i in range(len(dataset))]
+        if len({tuple(image.shape) for image, _ in items}) > 1:
+            return cls([image for image, _ in items], [mask for _, mask in items], dataset)
         images = torch.stack([image for image, _ in items])
         masks = torch.stack([mask for _, mask in items])
         return cls(images, masks, dataset)
 
     def __len__(self) -> int:
-        return self.images.shape[0]
+        return len(self.images)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         return self.images[index], self.masks[index]
+
+    def item_sizes(self) -> list[tuple[int, int]]:
+        """The ``(H, W)`` of every image (the loaders batch mixed sizes by size)."""
+        return [(int(image.shape[-2]), int(image.shape[-1])) for image in self.images]
 
     def describe(self) -> dict[str, Any]:
         """The description of the dataset it was loaded from."""
         return self._description
 
 
-def build_split(config: BenchConfig, split: str, *, train: bool) -> SegDataset:
-    """Create one split of the configured dataset (resized; augmented if a training split)."""
+def _create(config: BenchConfig, split: str, *, train: bool) -> SegDataset:
+    """One split of the configured dataset, whole (resized; augmented if a training split)."""
     kwargs: dict[str, Any] = {
         "split": split,
         "image_size": config.image_size,
@@ -93,8 +115,37 @@ def build_split(config: BenchConfig, split: str, *, train: bool) -> SegDataset:
         kwargs["root"] = config.data_root
     if not train and "augment" in kwargs:
         kwargs["augment"] = False  # augmentation (if asked for) is for training only
-    dataset: SegDataset = DATASETS.create(config.dataset, **kwargs)
+    return DATASETS.create(config.dataset, **kwargs)
+
+
+def _first(dataset: SegDataset, limit: int) -> SegDataset:
+    return SubsetDataset(dataset, limit) if limit and limit < len(dataset) else dataset
+
+
+def build_split(config: BenchConfig, split: str, *, train: bool) -> SegDataset:
+    """Create one split of the configured dataset (resized; augmented if a training split)."""
     limit = config.max_train_items if train else config.max_test_items
-    if limit and limit < len(dataset):
-        dataset = SubsetDataset(dataset, limit)
-    return dataset
+    return _first(_create(config, split, train=train), limit)
+
+
+def build_train_val(config: BenchConfig) -> tuple[SegDataset, SegDataset | None]:
+    """The training split and the validation split: the dataset's own ``val_split``, else
+    ``val_fraction`` of the training split held out (by scene), else none.
+
+    The validation part is carved from the whole training split (before
+    ``max_train_items``) and read without augmentation.
+    """
+    splits = getattr(DATASETS.get(config.dataset), "splits", ())
+    if config.val_split and config.val_split in splits:
+        return build_split(config, config.train_split, train=True), build_split(
+            config, config.val_split, train=False
+        )
+    if not config.val_split or not config.val_fraction:
+        return build_split(config, config.train_split, train=True), None
+    train_part, val_part = carve_validation(
+        _create(config, config.train_split, train=True),
+        fraction=config.val_fraction,
+        seed=config.seed,
+        val_source=_create(config, config.train_split, train=False),
+    )
+    return _first(train_part, config.max_train_items), val_part

@@ -191,7 +191,9 @@ def _parse_out(name: str, value: Any) -> Path:
     return Path(check_str(name, value))
 
 
-def _parse_image_size(name: str, value: Any) -> int | tuple[int, int]:
+def _parse_image_size(name: str, value: Any) -> int | tuple[int, int] | str:
+    if isinstance(value, str) and value.strip().lower() == "native":
+        return "native"  # every image at its own size (mixed sizes are batched by size)
     if isinstance(value, (list, tuple)) and len(value) == 2:
         return (
             check_positive_int(value[0], name, low=16, high=4096),
@@ -200,6 +202,12 @@ def _parse_image_size(name: str, value: Any) -> int | tuple[int, int]:
     if isinstance(value, (list, tuple)):
         raise ConfigError(f"Expected `{name}` to be an int or [H, W], but got {list(value)!r}")
     return check_positive_int(value, name, low=16, high=4096)
+
+
+def _parse_val_fraction(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1:
+        raise ConfigError(f"Expected `{name}` to be a float in [0, 1), but got {value!r}")
+    return float(value)
 
 
 def _parse_table(name: str, value: Any) -> dict[str, Any]:
@@ -251,8 +259,11 @@ class BenchConfig:
         out: output directory (reports, cache of checkpoints and cells).
         dataset: DATASETS name; ``dataset_args`` are passed to every split.
         data_root: the dataset's ``root`` (for datasets that read files).
-        image_size: side (or ``[H, W]``) every image is resized to, in [16, 4096].
+        image_size: side (or ``[H, W]``) every image is resized to, in [16, 4096], or
+            ``"native"`` (each image's own size).
         train_split, val_split, test_split: split names; ``val_split`` may be empty.
+        val_fraction: for a dataset without ``val_split``: the share of the training split
+            held out for validation (by scene, seeded by ``seed``); 0 trains without one.
         max_train_items, max_test_items: use only the first N items (0 = all).
         models, defenses, attacks: the grid.
         eps: the budgets, in pixel space; 0 is the clean score.
@@ -273,9 +284,10 @@ class BenchConfig:
         default_factory=dict
     )
     data_root: Annotated[str | None, field_check(check_str, optional=True)] = None
-    image_size: Annotated[int | tuple[int, int], field_check(_parse_image_size)] = 64
+    image_size: Annotated[int | tuple[int, int] | str, field_check(_parse_image_size)] = 64
     train_split: _Name = "train"
     val_split: Annotated[str, field_check(check_str, empty=True)] = "val"
+    val_fraction: Annotated[float, field_check(_parse_val_fraction)] = 0.1
     test_split: _Name = "test"
     max_train_items: _Limit = 0
     max_test_items: _Limit = 0

@@ -7,13 +7,13 @@ from dataclasses import dataclass, field
 
 import torch
 
-from robustseg.bench._data import InMemoryDataset, build_split
+from robustseg.bench._data import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.identity import CacheKeys, config_hash
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import distributed as _dist
-from robustseg.registry import DATASETS, MODELS, check_arguments
+from robustseg.registry import MODELS, check_arguments
 
 __all__ = ["PreparedGrid", "prepare"]
 
@@ -91,13 +91,11 @@ def prepare(config: BenchConfig) -> PreparedGrid:
     for spec in config.models:
         kwargs = {"num_classes": 2, **spec.args}  # the dataset's num_classes comes later
         check_arguments(MODELS.get(spec.name), kwargs, what=f"model '{spec.name}'")
-    train_set = build_split(config, config.train_split, train=True)
-    val_set = None
-    if config.val_split and config.val_split in getattr(DATASETS.get(config.dataset), "splits", ()):
-        val_set = build_split(config, config.val_split, train=False)
-    elif config.val_split:
+    train_set, val_set = build_train_val(config)
+    if val_set is None and config.val_split:
         logger.warning(
-            "dataset %s has no split '%s': training without validation (no early stopping)",
+            "dataset %s has no split '%s' and val_fraction is 0: training without "
+            "validation (no early stopping)",
             config.dataset,
             config.val_split,
         )

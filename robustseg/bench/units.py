@@ -176,8 +176,10 @@ def capture_gallery(
     chosen = select_worst(clean[1], matrices, GALLERY_SIZE)
     indices = [i for i, _, _ in chosen]
     test_set = prep.test_set
-    images = test_set.images[indices].to(prep.device)
-    labels = test_set.masks[indices].to(prep.device)
+    sizes = test_set.item_sizes()
+    indices = [i for i in indices if sizes[i] == sizes[indices[0]]]  # one size: one batch
+    images = torch.stack([test_set.images[i] for i in indices]).to(prep.device)
+    labels = torch.stack([test_set.masks[i] for i in indices]).to(prep.device)
     adv, clean_pred, adv_pred = _predict(
         model, build_attack(prep, attack_spec, eps), images, labels, indices
     )

@@ -108,8 +108,7 @@ def eval_command(
     dev = resolve_device(device)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     checkpoint = _checkpoint_file(checkpoint)
-    model, data = _load(checkpoint, dev, split=split, dataset=dataset, overrides=overrides)
-    model = windowed(model, window)
+    model, data = _load(checkpoint, dev, window, split=split, dataset=dataset, overrides=overrides)
     spec = {"seed": seed, "steps": steps, "target": target}
     results = [
         _evaluate_at(
@@ -136,9 +135,15 @@ def _checkpoint_file(checkpoint: Path) -> Path:
 
 
 def _load(
-    checkpoint: Path, device: Any, *, split: str, dataset: str | None, overrides: dict[str, Any]
+    checkpoint: Path,
+    device: Any,
+    window: Any,
+    *,
+    split: str,
+    dataset: str | None,
+    overrides: dict[str, Any],
 ) -> tuple[Any, Any]:
-    """The checkpoint's model on ``device`` and the data to evaluate it on."""
+    """The checkpoint's model on ``device`` (in a sliding window if given) and its data."""
     from robustseg.engine import load_model
     from robustseg.engine.checkpoint_data import checkpoint_data
 
@@ -151,7 +156,7 @@ def _load(
         source=f"Checkpoint '{checkpoint}'",
     )
     data.check_model(model)
-    return model, data
+    return windowed(model, window), data
 
 
 def _evaluate_at(

@@ -30,6 +30,13 @@ _Out = Annotated[Path, typer.Option("--out", help="Output folder (checkpoints, m
 _ValSplit = Annotated[
     str, typer.Option(help="Validation split for early stopping; 'auto' or 'none'.")
 ]
+_ValFraction = Annotated[
+    float,
+    typer.Option(
+        help="With --val-split auto and a dataset without a val split: the share of the "
+        "training split held out for validation (by scene); 0: none."
+    ),
+]
 _ModelArg = Annotated[
     list[str] | None,
     typer.Option("--model-arg", help="Model argument key=value, e.g. variant=b0."),
@@ -63,6 +70,7 @@ def train_command(
     image_size: opt.ImageSizeOption = None,
     train_split: Annotated[str, typer.Option(help="Training split.")] = "train",
     val_split: _ValSplit = "auto",
+    val_fraction: _ValFraction = 0.1,
     model: Annotated[str, typer.Option(help="MODELS name.")] = "segformer",
     model_arg: _ModelArg = None,
     defense: Annotated[str, typer.Option(help="DEFENSES name.")] = "none",
@@ -87,7 +95,9 @@ def train_command(
     from robustseg.engine import TrainConfig, build_model
 
     data_kwargs = opt.dataset_overrides(dataset_arg, image_size, data_root)
-    train_set, val_set = _datasets(dataset, data_kwargs, train_split, val_split)
+    train_set, val_set = _datasets(
+        dataset, data_kwargs, (train_split, val_split), val_fraction=val_fraction, seed=seed
+    )
     model_kwargs = opt.parse_assignments(model_arg, option="--model-arg")
     model_kwargs.setdefault("num_classes", train_set.num_classes)
     net = build_model(model, seed=seed, **model_kwargs)
@@ -112,17 +122,28 @@ def train_command(
 
 
 def _datasets(
-    dataset: str, kwargs: dict[str, Any], train_split: str, val_split: str
+    dataset: str,
+    kwargs: dict[str, Any],
+    splits: tuple[str, str],
+    *,
+    val_fraction: float,
+    seed: int,
 ) -> tuple[Any, Any]:
-    """The training split and the validation split (``None`` without one)."""
+    """The training split and the validation split (``None`` without one): the dataset's
+    own, else (``auto``) ``val_fraction`` of the training split held out by scene."""
+    from robustseg.datasets.val_split import carve_validation
     from robustseg.registry import DATASETS
 
+    train_split, val_split = splits
     train_set = DATASETS.create(dataset, split=train_split, **kwargs)
+    plain_kwargs = {**kwargs, **({"augment": False} if "augment" in kwargs else {})}
     val_name = _default_val_split(dataset, val_split)
-    if val_name is None:
+    if val_name is not None:
+        return train_set, DATASETS.create(dataset, split=val_name, **plain_kwargs)
+    if val_split != "auto" or not val_fraction:
         return train_set, None
-    val_kwargs = {**kwargs, **({"augment": False} if "augment" in kwargs else {})}
-    return train_set, DATASETS.create(dataset, split=val_name, **val_kwargs)
+    plain = DATASETS.create(dataset, split=train_split, **plain_kwargs)
+    return carve_validation(train_set, fraction=val_fraction, seed=seed, val_source=plain)
 
 
 def _objective(

@@ -197,6 +197,7 @@ def test_to_dict_of_the_default_run_is_unchanged() -> None:
         "image_size": 64,
         "train_split": "train",
         "val_split": "val",
+        "val_fraction": 0.1,
         "test_split": "test",
         "max_train_items": 0,
         "max_test_items": 0,
