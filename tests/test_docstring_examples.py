@@ -20,6 +20,8 @@ MODULES = [
     "robustseg.datasets.synthetic.indoor",
     "robustseg.models.sliding_window",
     "robustseg.models.activation_checkpointing",
+    "robustseg.engine.training",
+    "robustseg.defenses.as_is",
 ]
 
 

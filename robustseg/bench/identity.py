@@ -222,12 +222,15 @@ class CacheKeys:
         """The key of the training of ``model`` with ``defense``."""
         memo = (_spec_key(model), _spec_key(defense))
         if memo not in self._train:
+            # A defense that does not train (as-is) saves the given model: the training data
+            # and settings do not determine it, so changing them must not change its key.
+            trains = getattr(DEFENSES.get(defense.name), "trains", True)
             self._train[memo] = stable_hash(
                 {
-                    "data": self.data_key,
+                    "data": self.data_key if trains else None,
                     "model": model_identity(model, self.num_classes),
                     "defense": defense_identity(defense),
-                    "train": self.train_settings,
+                    "train": self.train_settings if trains else None,
                     "seed": self.config.seed,
                     "versions": self.versions,
                     "pipeline": self.pipeline,

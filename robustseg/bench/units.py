@@ -54,7 +54,7 @@ def train_one(
         The training record (as stored in ``done.json``; its checkpoint path is relative
         to the output directory).
     """
-    from robustseg.engine import TrainConfig, build_model, train
+    from robustseg.engine import TrainConfig, TrainResult, build_model, prepare_as_is, train
     from robustseg.engine.training import BEST
 
     config = prep.config
@@ -66,14 +66,22 @@ def train_one(
         model_spec.name, num_classes=prep.train_set.num_classes, seed=config.seed, **model_spec.args
     )
     settings = {"epochs": config.epochs, "seed": config.seed, "device": str(prep.device)}
-    outcome = train(
-        model,
-        DEFENSES.create(defense_spec.name, **defense_spec.args),
-        prep.train_set,
-        val_set=prep.val_set,
-        config=TrainConfig(**{**settings, **config.train, "progress": progress}),
-        out_dir=store.train_dir(train_hash),
-    )
+    defense = DEFENSES.create(defense_spec.name, **defense_spec.args)
+    if not defense.trains:  # as-is: the given model is the row's checkpoint
+        outcome = (
+            prepare_as_is(model, store.train_dir(train_hash))
+            if _dist.is_main()
+            else TrainResult(model=model)
+        )
+    else:
+        outcome = train(
+            model,
+            defense,
+            prep.train_set,
+            val_set=prep.val_set,
+            config=TrainConfig(**{**settings, **config.train, "progress": progress}),
+            out_dir=store.train_dir(train_hash),
+        )
     record = {
         "model": model_spec.display,
         "defense": defense_spec.display,
