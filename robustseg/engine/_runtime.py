@@ -4,9 +4,6 @@
 on a folder of mixed sizes) by size, with
 :class:`~robustseg.datasets.size_batches.SizeBatchSampler`; :func:`collate` refuses a
 batch of mixed sizes with a message naming the items, where the stacking error would not.
-
-The device choice is :func:`robustseg.engine.distributed.resolve_device` (it depends on the
-process's rank), re-exported here for the modules that import it from this one.
 """
 
 from __future__ import annotations
@@ -21,7 +18,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
-from robustseg.engine.distributed import resolve_device, shard_batches
+from robustseg.engine.distributed import shard_batches
 from robustseg.errors import DataError
 
 __all__ = [
@@ -31,7 +28,6 @@ __all__ = [
     "count_batches",
     "eval_shard",
     "make_loader",
-    "resolve_device",
     "seed_everything",
     "worker_init_fn",
 ]

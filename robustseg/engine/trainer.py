@@ -30,7 +30,7 @@ from robustseg.engine._io import dumps
 from robustseg.engine._optimization import Optimization
 from robustseg.engine._progress import ProgressBar, format_terms
 from robustseg.engine._run_folder import BEST, LAST, resume, write_epoch, write_metrics
-from robustseg.engine._runtime import autocast, make_loader, seed_everything
+from robustseg.engine._runtime import autocast, count_batches, make_loader, seed_everything
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.distributed import resolve_device
 from robustseg.engine.evaluation import evaluate
@@ -176,7 +176,7 @@ class Trainer:
         self.train_len = len(train_set)  # type: ignore[arg-type]
         self.batch_size = self._batch_size()
         # Drop the ragged last batch (a batch of 1 breaks BatchNorm and contrastive distances).
-        batches = self.train_len // self.batch_size
+        batches = self._batches_per_epoch(train_set)
         self.steps_per_epoch = min(batches, self.config.steps_per_epoch or batches)
         total_steps = self.config.epochs * self.steps_per_epoch
         try:
@@ -243,6 +243,12 @@ class Trainer:
         if self.config.channels_last:
             model.to(memory_format=torch.channels_last)
         return model
+
+    def _batches_per_epoch(self, train_set: Dataset[Any]) -> int:
+        """Full batches per epoch: fewer than ``len // batch`` when sizes are batched apart."""
+        if _dist.is_distributed():
+            return self.train_len // self.batch_size
+        return count_batches(train_set, batch_size=self.batch_size, shuffle=True, drop_last=True)
 
     def _batch_size(self) -> int:
         """The global batch size: at most the training set, a multiple of the processes."""

@@ -303,6 +303,7 @@ def test_unwritable_output_is_a_clear_error(tmp_path: Path) -> None:
     assert str(out.parent) in str(info.value) or str(out) in str(info.value)
 
 
+@pytest.mark.slow
 def test_kill_9_then_resume_keeps_finished_work(tmp_path: Path) -> None:
     out = tmp_path / "killed"
     reference = run_bench(tiny_config(tmp_path / "reference"), progress=False)

@@ -91,6 +91,7 @@ def assert_each_unit_once(out: Path, workers: set[str]) -> None:
     assert {r["worker"] for r in records.values()} <= workers
 
 
+@pytest.mark.slow
 def test_two_worker_processes_compute_each_unit_once(
     tmp_path: Path, reference: BenchResults
 ) -> None:

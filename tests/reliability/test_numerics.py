@@ -88,6 +88,7 @@ def test_attacks_report_nan_and_constant_logits(name: str) -> None:
         )
 
 
+@pytest.mark.slow
 def test_cli_eval_of_a_diverged_checkpoint_reports_nan(tmp_path: Path) -> None:
     model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
     with torch.no_grad():

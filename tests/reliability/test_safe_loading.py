@@ -305,6 +305,7 @@ def test_missing_extra_and_reshaped_keys_are_named(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- plugins
+@pytest.mark.slow
 def test_robustseg_plugins_shows_what_would_run(tmp_path: Path) -> None:
     from plugin_fixture import install_broken_plugin
 
