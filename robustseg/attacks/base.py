@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
+from robustseg._precision import amp_context, check_amp
 from robustseg.attacks._forward import CheckedForward, attack_guard, no_valid_pixels
 from robustseg.attacks._signature import fixing_init, public_signature
 from robustseg.attacks.checks import check_attack_images, check_labels, check_sample_ids
@@ -72,6 +73,10 @@ class Attack(ABC):
             ``"free-to-obstacle"``, see :mod:`robustseg.attacks.targets`). A
             ``target_mask`` passed at call time overrides it.
         free_class: the free-space class index used by the named goals.
+        amp: mixed precision for the model's passes: ``"bf16"`` (CPU or CUDA),
+            ``"fp16"`` (CUDA only) or ``None`` (the model's own dtype). The iterate,
+            the steps and the projection stay in the images' dtype, so the result is
+            inside the eps ball exactly; described (and so cached) only when set.
 
     Raises:
         ConfigError: an invalid argument, naming it.
@@ -102,6 +107,7 @@ class Attack(ABC):
         targeted: bool = False,
         target: str | torch.Tensor | None = None,
         free_class: int = 1,
+        amp: str | None = None,
     ) -> None:
         self.norm = check_norm(norm, choices=self.norms)
         self.eps = check_eps(eps, norm=self.norm)
@@ -110,6 +116,7 @@ class Attack(ABC):
         self.target = check_target(target)
         self.targeted = check_bool("targeted", targeted) or self.target is not None
         self.free_class = check_int("free_class", free_class, minimum=0)
+        self.amp = check_amp(amp)
 
     # ------------------------------------------------------------------ to implement
     @abstractmethod
@@ -160,8 +167,8 @@ class Attack(ABC):
 
         Raises:
             ConfigError: bad images (float16 / bfloat16 included), labels, target or
-                sample ids; label values the model cannot predict (checked after the
-                first forward).
+                sample ids; ``amp="fp16"`` with images not on CUDA; label values the
+                model cannot predict (checked after the first forward).
             AttackError: the model outputs NaN or constant logits.
         """
         images, checks, ids = self._check_call(model, images, labels, target_mask, sample_ids)
@@ -173,11 +180,13 @@ class Attack(ABC):
             return images.clone()
         forward = CheckedForward(model, checks, ignore_index=self.ignore_index)
         rng = RandomSource(self.seed, ids, images.device)
+        precision = amp_context(self.amp, images.device)
         # Works under no_grad and inference_mode too (evaluation loops often use them).
         with attack_guard(model), torch.inference_mode(False), torch.enable_grad():
             if images.is_inference() or loss_labels.is_inference():
                 images, loss_labels = images.clone(), loss_labels.clone()
-            adv = self._perturb(forward, images, loss_labels, rng).detach()
+            with precision:
+                adv = self._perturb(forward, images, loss_labels, rng).detach()
         if bool(torch.isnan(adv).any()):
             raise AttackError(
                 "model output is NaN (the attack's gradient became NaN)",
@@ -238,13 +247,14 @@ class Attack(ABC):
     def describe(self) -> dict[str, Any]:
         """A JSON-serialisable description: the name and every parameter (cache hashes).
 
-        A mask ``target`` is described by its shape and SHA-1.
+        A mask ``target`` is described by its shape and SHA-1; ``amp`` only when set
+        (full-precision descriptions, and so their cache keys, are unchanged).
         """
         target: Any = self.target
         if isinstance(target, torch.Tensor):
             digest = hashlib.sha1(target.detach().cpu().long().numpy().tobytes()).hexdigest()
             target = {"mask_shape": list(target.shape), "sha1": digest}
-        return {
+        description = {
             "name": self.name,
             "eps": self.eps,
             "norm": self.norm,
@@ -255,6 +265,9 @@ class Attack(ABC):
             "ignore_index": self.ignore_index,
             "seed": self.seed,
         }
+        if self.amp is not None:
+            description["amp"] = self.amp
+        return description
 
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self.describe().items() if k != "name")
