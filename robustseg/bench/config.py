@@ -210,6 +210,14 @@ def _parse_val_fraction(name: str, value: Any) -> float:
     return float(value)
 
 
+def _parse_max_memory(name: str, value: Any) -> int | str | None:
+    """``max_memory`` as given (bytes or text like ``"4GiB"``), checked to be a size."""
+    from robustseg.engine._microbatch import parse_memory
+
+    parse_memory(value, name)
+    return value
+
+
 def _parse_table(name: str, value: Any) -> dict[str, Any]:
     if not isinstance(value, Mapping):
         raise ConfigError(f"Expected `{name}` to be a table, but got {value!r}")
@@ -271,6 +279,9 @@ class BenchConfig:
         train: further ``robustseg.engine.TrainConfig`` fields (batch_size, lr, ...),
             checked as such.
         eval_batch_size: batch size of evaluation.
+        max_memory: device memory budget of evaluation (bytes or text like ``"4GiB"``):
+            each batch runs as micro-batches that fit it. It does not change any score, so
+            it is no part of the config hash or of any cache key.
         device: ``auto``, ``cpu``, ``cuda``, ``cuda:1``...
         seed: seeds data, initialisation, training and attacks.
 
@@ -300,6 +311,7 @@ class BenchConfig:
     epochs: _Count = 5
     train: Annotated[Mapping[str, Any], field_check(_parse_train)] = field(default_factory=dict)
     eval_batch_size: _Count = 32
+    max_memory: Annotated[int | str | None, field_check(_parse_max_memory)] = None
     device: _Name = "auto"
     seed: _Limit = 0
 

@@ -43,6 +43,7 @@ from robustseg.errors import ConfigError
 from robustseg.registry import ATTACKS, DEFENSES, MODELS
 
 __all__ = [
+    "UNHASHED_KEYS",
     "CacheKeys",
     "attack_identity",
     "config_hash",
@@ -172,10 +173,15 @@ def _train_settings(config: BenchConfig, *, device: str) -> dict[str, Any]:
     return {k: v for k, v in dump.items() if k not in ("device", "progress")}
 
 
+#: Config keys that do not change any result: where results are written, and the memory
+#: budget of evaluation (micro-batching scores each image alone, at any batch size).
+UNHASHED_KEYS = ("out", "max_memory")
+
+
 def config_hash(config: BenchConfig) -> str:
-    """The hash of a bench config: every key but ``out`` (where results are written is no
-    part of what they are), with the library versions."""
-    typed = {k: v for k, v in config.to_dict().items() if k != "out"}
+    """The hash of a bench config: every key but :data:`UNHASHED_KEYS` (where results are
+    written and the memory budget are no part of what they are), with the library versions."""
+    typed = {k: v for k, v in config.to_dict().items() if k not in UNHASHED_KEYS}
     try:
         return stable_hash({"config": typed, "versions": versions_key()})
     except TypeError as exc:

@@ -139,6 +139,7 @@ def eval_cell(
         batch_size=prep.config.eval_batch_size,
         device=prep.device,
         progress=progress,
+        max_memory=prep.config.max_memory,
     )
     matrices = evaluation.per_image_confusion.cpu().numpy().astype(np.int64)
     info: dict[str, Any] = {

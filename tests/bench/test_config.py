@@ -210,6 +210,7 @@ def test_to_dict_of_the_default_run_is_unchanged() -> None:
         "epochs": 5,
         "train": {},
         "eval_batch_size": 32,
+        "max_memory": None,
         "device": "auto",
         "seed": 0,
     }
