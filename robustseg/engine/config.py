@@ -30,7 +30,7 @@ SCHEDULES = ("poly", "cosine", "constant")
 
 # Fields that do not change what is learned: left out of the config hash, so a run can be
 # resumed on another device, with more workers or another logging interval.
-_NOT_HASHED = ("device", "num_workers", "log_every", "progress")
+_NOT_HASHED = ("device", "compile", "num_workers", "log_every", "progress")
 
 _Count = Annotated[int, field_check(check_int, minimum=1)]
 _Index = Annotated[int, field_check(check_int, minimum=0)]
@@ -90,7 +90,13 @@ class TrainConfig:
         device: ``"auto"`` (CUDA when available, else CPU), ``"cpu"``, ``"cuda"``,
             ``"cuda:1"``, ...
         amp: mixed precision (float16 with a gradient scaler on CUDA, bfloat16 on CPU).
+            The training attack of a defense runs inside the same autocast, so it
+            inherits the precision; its iterate and projection stay float32.
         channels_last: use the channels-last memory format (faster convolutions on GPUs).
+        compile: compile the model with :func:`torch.compile` (in place, so checkpoints
+            keep their keys) for training and validation. A speed option: not part of
+            :meth:`hashed`. The first steps are slow while it compiles (on CPU it needs
+            a C compiler).
         seed: seeds python, numpy and torch (per epoch: ``seed`` and the epoch number) and
             the data order, so a run is reproducible and a resumed run equals an
             uninterrupted one.
@@ -127,6 +133,7 @@ class TrainConfig:
     device: Annotated[str, field_check(check_str)] = "auto"
     amp: _Flag = False
     channels_last: _Flag = False
+    compile: _Flag = False
     seed: _Index = 0
     num_workers: _Index = 0
     log_every: _Count = 10
@@ -138,7 +145,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def hashed(self) -> dict[str, Any]:
-        """The fields that determine the result (all but device, workers, logging, progress)."""
+        """The fields that determine the result (all but device, compile, workers, logging)."""
         return {k: v for k, v in self.to_dict().items() if k not in _NOT_HASHED}
 
     def replace(self, **changes: Any) -> TrainConfig:

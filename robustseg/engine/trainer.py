@@ -235,13 +235,16 @@ class Trainer:
 
     # ------------------------------------------------------------------ setting up
     def _place(self, model: nn.Module) -> nn.Module:
-        """The model on the device (SyncBatchNorm in a CUDA group, channels-last if asked)."""
+        """The model on the device (SyncBatchNorm in a CUDA group, channels-last and
+        ``torch.compile`` if asked)."""
         if self.distributed and self.device.type == "cuda":
             # Exact batch statistics over the global batch (SyncBatchNorm needs CUDA tensors).
             model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
         model.to(self.device)
         if self.config.channels_last:
             model.to(memory_format=torch.channels_last)
+        if self.config.compile:
+            model.compile()  # in place: state_dict keys (and checkpoints) unchanged
         return model
 
     def _batches_per_epoch(self, train_set: Dataset[Any]) -> int:
