@@ -164,11 +164,15 @@ def pretrain(args: argparse.Namespace) -> tuple[Any, Path] | None:
     directory = save_directory(model, out / "pretrained")
     print(
         f"pretrain: {result.epochs_completed} epochs in {time.perf_counter() - start:.0f} s, "
-        f"best epoch {result.best_epoch} (val mIoU {result.best_metric}); saved "
+        f"best epoch {result.best_epoch} (val mIoU {_score(result.best_metric)}); saved "
         f"'{directory}' (save_pretrained + preprocessor_config.json)"
     )
     print(f'pretrain: use it as {{ name = "segformer", args = {{ pretrained = "{directory}" }} }}')
     return model, directory
+
+
+def _score(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
