@@ -16,7 +16,12 @@ from rich.console import Console
 from rich.table import Table
 
 from robustseg.cli import _options as opt
-from robustseg.cli.eval import SlidingWindowOption, inference_settings, windowed
+from robustseg.cli.eval import (
+    MaxMemoryOption,
+    SlidingWindowOption,
+    inference_settings,
+    windowed,
+)
 from robustseg.errors import ConfigError
 
 __all__ = ["attack_command", "register"]
@@ -101,6 +106,7 @@ def attack_command(
     device: opt.DeviceOption = "auto",
     no_progress: opt.NoProgressOption = False,
     sliding_window: SlidingWindowOption = None,
+    max_memory: MaxMemoryOption = None,
 ) -> None:
     """Attack a model on a dataset split; write adversarial images, perturbations, panels
     and a metrics summary."""
@@ -111,7 +117,7 @@ def attack_command(
     opt.check_count(batch_size, "--batch-size")
     check_attack_name(attack)  # before loading anything
     attack_args = opt.parse_attack_args(attack_arg)
-    _, window = inference_settings(None, sliding_window)
+    budget, window = inference_settings(max_memory, sliding_window)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     net, model_info, data = _model_and_data(
         checkpoint, (model, model_arg, seed), split=split, dataset=dataset, overrides=overrides
@@ -128,6 +134,7 @@ def attack_command(
         batch_size=batch_size,
         device=device,
         progress=not no_progress,
+        max_memory=budget,
     )
     summary = run.write(out, about={"model": model_info, "dataset": data.describe()})
     _print_table(Console(), *run.scores(), title=f"{attack} on {len(run.per_image)} images")

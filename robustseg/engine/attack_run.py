@@ -172,6 +172,7 @@ def run_attack(
     batch_size: int = 4,
     device: str | torch.device = "auto",
     progress: bool = False,
+    max_memory: int | str | None = None,
 ) -> AttackRun:
     """Evaluate the first ``num_images`` items of ``dataset`` clean and under ``attack``.
 
@@ -181,12 +182,15 @@ def run_attack(
         batch_size: images per batch.
         device: ``"auto"``, ``"cpu"``, ``"cuda"``, ...
         progress: show progress bars (only on a terminal).
+        max_memory: device memory budget, bytes or text (``"4GiB"``): each batch runs as
+            micro-batches that fit it, clean and attacked (scores unchanged); ``None``: none.
 
     Returns:
         The :class:`AttackRun`.
 
     Raises:
-        ConfigError: a bad count, an empty dataset, or images of different sizes.
+        ConfigError: a bad count or memory size, an empty dataset, or images of different
+            sizes.
     """
     check_positive_int(num_images, "num_images")
     dev = resolve_device(device)
@@ -197,6 +201,7 @@ def run_attack(
         "limit": num_images,
         "keep_predictions": True,
         "distributed": False,
+        "max_memory": max_memory,
     }
     label = f"{getattr(attack, 'name', 'attack')} eps={getattr(attack, 'eps', 0):g}"
     clean = evaluate(model, dataset, description="clean", **settings)

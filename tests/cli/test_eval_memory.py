@@ -82,3 +82,40 @@ def test_bad_values_are_one_error_line(
     assert run(args) == 1
     err = capsys.readouterr().err
     assert err.startswith("Error: ") and message in err, err
+
+
+def _attack(checkpoint: Path, out: Path, *extra: str) -> dict:
+    args = [
+        "attack", "--checkpoint", str(checkpoint), "--image-size", "32", "--out", str(out),
+        "--num-images", "3", "--batch-size", "3", "--steps", "1", "--eps", "0.02",
+        "--no-progress", *extra,
+    ]  # fmt: skip
+    assert run(args) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_attack_with_a_budget_scores_the_same(checkpoint: Path, tmp_path: Path) -> None:
+    whole = _attack(checkpoint, tmp_path / "whole")
+    split = _attack(checkpoint, tmp_path / "split", "--max-memory", "1KiB")
+    assert whole["clean"] == split["clean"] and whole["adversarial"] == split["adversarial"]
+
+
+def test_run_attack_runs_micro_batches_under_the_budget() -> None:
+    from robustseg import ATTACKS, DATASETS
+    from robustseg.engine.attack_run import run_attack
+
+    data = DATASETS.create("synthetic-indoor", split="test", image_size=32, num_items=3)
+    model = build_model("segformer", variant="tiny", num_classes=data.num_classes, seed=0)
+    runs = {}
+    for budget in (None, "1KiB"):
+        batches: list[int] = []
+        hook = model.register_forward_pre_hook(
+            lambda _m, args, seen=batches: seen.append(int(args[0].shape[0]))
+        )
+        attack = ATTACKS.create("fgsm", eps=0.02, seed=0)
+        runs[budget] = run_attack(
+            model, data, attack, num_images=3, batch_size=3, max_memory=budget
+        )
+        hook.remove()
+        assert max(batches) == (3 if budget is None else 1)
+    assert runs[None].scores() == runs["1KiB"].scores()
