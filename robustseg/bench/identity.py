@@ -132,7 +132,30 @@ def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
         # A local file or directory stands for its content, wherever it is.
         if isinstance(value, (str, os.PathLike)) and (digest := path_digest(value)) is not None:
             args[key] = {"local_content": digest}
-    return {"name": spec.name, "args": args, "source": source_digest(_files_of(entry))}
+    identity = {"name": spec.name, "args": args, "source": source_digest(_files_of(entry))}
+    factory = _factory_source(entry, args)
+    if factory is not None:
+        identity["factory_source"] = factory
+    return identity
+
+
+def _factory_source(entry: Any, args: Mapping[str, Any]) -> str | None:
+    """For the ``factory`` model entry, the digest of the user's module that builds the
+    model (editing it changes the model), else ``None``.
+
+    Raises:
+        ConfigError: a ``factory`` that cannot be imported.
+    """
+    from robustseg.models.factory import from_factory, import_factory
+
+    if entry is not from_factory or not isinstance(args.get("factory"), str):
+        return None
+    function = import_factory(args["factory"])
+    try:
+        files = [Path(inspect.getfile(function)).resolve()]
+    except TypeError:  # a builtin: no source file to digest
+        return None
+    return source_digest(files + defining_files(function))
 
 
 def defense_identity(spec: ComponentSpec) -> dict[str, Any]:

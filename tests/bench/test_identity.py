@@ -184,6 +184,38 @@ def test_editing_a_plugin_file_invalidates_exactly_its_entries(tmp_path: Path) -
         assert changed(before, after) == all_of("scratch-at", prep)
 
 
+FACTORY = """
+from torch import nn
+
+WIDTH = 4
+
+
+def build(num_classes):
+    return nn.Sequential(nn.Conv2d(3, WIDTH, 3, padding=1), nn.Conv2d(WIDTH, num_classes, 1))
+"""
+
+
+def test_editing_a_factory_module_invalidates_exactly_its_entries(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    file = tmp_path / "scratch_factory.py"
+    monkeypatch.syspath_prepend(str(tmp_path))
+    factory = ComponentSpec("factory", {"factory": "scratch_factory:build"})
+    config = keys_config(tmp_path / "out", models=(factory,), defenses=(ComponentSpec("none"),))
+    seen = []
+    try:
+        for text in (FACTORY, FACTORY.replace("WIDTH = 4", "WIDTH = 8")):
+            file.write_text(text)
+            os.utime(file, ns=(file.stat().st_atime_ns, file.stat().st_mtime_ns + 1_000_000))
+            prep = prepare(config)
+            seen.append(grid_keys(prep))
+        seen.append(grid_keys(prepare(config)))  # unedited: the same keys
+    finally:
+        sys.modules.pop("scratch_factory", None)
+    assert changed(seen[0], seen[1]) == all_of("none", prep)
+    assert seen[1] == seen[2]
+
+
 SCRIPT = """
 import json, sys
 from pathlib import Path
