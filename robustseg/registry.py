@@ -81,6 +81,33 @@ BUILTIN_SOURCE = "robustseg"
 SPEC_ATTRIBUTE = "_robustseg_spec"
 
 
+def _names_local_path(args: Any, *, skip: tuple[str, ...] = ()) -> bool:
+    """Whether a top-level argument (bar ``skip``) is an existing local file or directory."""
+    if not isinstance(args, dict):
+        return False
+    return any(
+        isinstance(v, (str, os.PathLike)) and str(v) and os.path.exists(v)
+        for k, v in args.items()
+        if k not in skip
+    )
+
+
+def _keeps_inner_spec(created: Any, parsed: dict[str, Any]) -> bool:
+    """Whether :meth:`Registry.create` keeps the spec ``created`` already carries.
+
+    An entry that reads a local file (the ``checkpoint`` entry's ``path``) and returns a
+    model carrying its own spec (rebuilt from what the checkpoint records) keeps that spec
+    when it names no local file: saved again, the model then loads without the original
+    file. ``pretrained`` does not count, since checkpoints record the architecture instead.
+    """
+    inner = getattr(created, SPEC_ATTRIBUTE, None)
+    if not isinstance(inner, dict) or not isinstance(inner.get("name"), str):
+        return False
+    return _names_local_path(parsed) and not _names_local_path(
+        inner.get("args"), skip=("pretrained",)
+    )
+
+
 def plugins_disabled() -> bool:
     """Whether plugin autoload is turned off by ``ROBUSTSEG_NO_PLUGINS``."""
     return os.environ.get(NO_PLUGINS_ENV, "").strip().lower() not in ("", "0", "false", "no")
@@ -445,7 +472,7 @@ class Registry(Generic[T]):
         factory = self.get(name)
         parsed = check_arguments(factory, kwargs, what=f"{self.singular} '{name}'")
         created = factory(**parsed)
-        if self._record_spec:
+        if self._record_spec and not _keeps_inner_spec(created, parsed):
             try:
                 setattr(created, SPEC_ATTRIBUTE, {"name": name, "args": dict(parsed)})
             except (AttributeError, TypeError):  # objects without a __dict__ (e.g. slots)

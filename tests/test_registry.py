@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 from plugin_fixture import install_broken_plugin
 
 from robustseg import ATTACKS, DATASETS, DEFENSES, DISTANCES, MODELS
@@ -353,3 +354,30 @@ def test_models_record_the_spec_they_were_created_from() -> None:
     assert SPEC_ATTRIBUTE == "_robustseg_spec"
     data = DATASETS.create("synthetic-indoor", num_items=1, image_size=8)
     assert not hasattr(data, SPEC_ATTRIBUTE)
+
+
+def test_a_model_from_a_checkpoint_entry_saves_without_needing_that_file(tmp_path: Path) -> None:
+    from robustseg.engine import build_model, load_model, save_model
+
+    original = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    first = save_model(original, tmp_path / "first.safetensors")
+    loaded = MODELS.create("checkpoint", path=str(first))
+    # The spec the checkpoint records, not "checkpoint(path=first)".
+    assert loaded._robustseg_spec["name"] == "segformer"
+    second = save_model(loaded, tmp_path / "second.safetensors")
+    first.unlink()
+    first.with_suffix(".json").unlink(missing_ok=True)
+    again, _ = load_model(second)
+    for (key, a), b in zip(original.state_dict().items(), again.state_dict().values(), strict=True):
+        assert torch.equal(a, b), key
+
+
+def test_an_entry_that_builds_on_another_records_its_own_spec() -> None:
+    with MODELS.scope():
+
+        @MODELS.register("narrowed", description="segformer tiny, head for 2 classes")
+        def narrowed(num_classes: int = 2) -> object:
+            return MODELS.create("segformer", variant="tiny", num_classes=num_classes + 1)
+
+        made = MODELS.create("narrowed", num_classes=2)
+        assert made._robustseg_spec == {"name": "narrowed", "args": {"num_classes": 2}}
