@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,8 @@ import torch
 from torch import nn
 
 from robustseg import DATASETS, DEFENSES
-from robustseg.engine import TrainConfig, build_model, load_model, train
+from robustseg.engine import TrainConfig, train
+from robustseg.engine._io import read_safetensors
 from robustseg.errors import ConfigError
 from robustseg.models import wrap_module
 from robustseg.models._tinynet import TinyConvNet
@@ -70,10 +72,30 @@ def test_compile_is_a_strict_flag_outside_the_result_hash() -> None:
         TrainConfig(compile="maybe")
 
 
+def test_compile_reaches_the_trainer_and_checkpoints_keep_their_keys(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Dynamo disabled: torch.compile wraps the model but runs it eagerly, so the wiring
+    # is checked in seconds; the real compilation is the opt-in test below.
+    monkeypatch.setattr(torch._dynamo.config, "disable", True)
+    _check_compiled_training(tmp_path)
+
+
 @pytest.mark.slow
+@pytest.mark.skipif(
+    os.environ.get("ROBUSTSEG_TEST_COMPILE") != "1",
+    reason="torch.compile with inductor takes minutes on a shared CPU; "
+    "set ROBUSTSEG_TEST_COMPILE=1 to run it",
+)
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="torch.compile on CPU needs gcc")
 def test_compiled_training_saves_plain_checkpoints(tmp_path: Path) -> None:
-    model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    _check_compiled_training(tmp_path)
+
+
+def _check_compiled_training(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = wrap_module(TinyConvNet(2), num_classes=2, layer_aliases=TinyConvNet.ALIASES)
+    plain_keys = set(model.state_dict())
     data = _data()
     result = train(
         model,
@@ -82,10 +104,14 @@ def test_compiled_training_saves_plain_checkpoints(tmp_path: Path) -> None:
         config=_config(compile=True, steps_per_epoch=1),
         out_dir=tmp_path,
     )
-    again, meta = load_model(tmp_path / "last.safetensors")
-    assert meta["train_config"]["compile"] is True
-    assert set(again.state_dict()) == set(result.model.state_dict())
+    assert result.model._compiled_call_impl is not None
+    tensors, meta = read_safetensors(tmp_path / "last.safetensors")
+    assert meta is not None and meta["train_config"]["compile"] is True
+    assert set(tensors) == plain_keys  # no "_orig_mod." prefixes
     x = torch.stack([data[i][0] for i in range(2)])
     result.model.eval()
     with torch.no_grad():
-        torch.testing.assert_close(result.model(x), again(x), rtol=1e-4, atol=1e-5)
+        compiled = result.model(x)
+    result.model.load_state_dict(tensors)
+    with torch.no_grad():
+        torch.testing.assert_close(compiled, result.model.forward(x), rtol=1e-4, atol=1e-5)
