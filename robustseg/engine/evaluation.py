@@ -34,7 +34,7 @@ from robustseg._modes import eval_mode
 from robustseg.engine import distributed as _dist
 from robustseg.engine._microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.engine._progress import ProgressBar
-from robustseg.engine._runtime import autocast, make_loader
+from robustseg.engine._runtime import autocast, eval_shard, make_loader
 from robustseg.engine.distributed import resolve_device
 from robustseg.errors import AttackError, ConfigError, NumericalError
 from robustseg.metrics import per_image_confusion, per_image_miou, scores_from_confusion
@@ -330,7 +330,6 @@ def _prepare(
     """The device (the model moved there) and the batches in order: all, or this rank's."""
     dev = resolve_device(device)
     model.to(dev)
-    length = len(dataset)  # type: ignore[arg-type]
     loader = make_loader(
         dataset,
         batch_size=batch_size,
@@ -339,9 +338,8 @@ def _prepare(
         num_workers=num_workers,
         drop_last=False,
         pin_memory=dev.type == "cuda",
-        batch_sampler=_dist.shard_batches(
-            length, batch_size, rank=_dist.rank(), world=_dist.world_size()
-        )
+        # Batches of one image size each, also for mixed sizes, contiguous per rank.
+        batch_sampler=eval_shard(dataset, batch_size, rank=_dist.rank(), world=_dist.world_size())
         if sharded
         else None,
     )
