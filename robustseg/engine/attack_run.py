@@ -189,8 +189,7 @@ def run_attack(
         The :class:`AttackRun`.
 
     Raises:
-        ConfigError: a bad count or memory size, an empty dataset, or images of different
-            sizes.
+        ConfigError: a bad count or memory size, an empty dataset, or mixed image sizes.
     """
     check_positive_int(num_images, "num_images")
     dev = resolve_device(device)
@@ -208,11 +207,7 @@ def run_attack(
     attacked = evaluate(
         model, dataset, attack=attack, description=label, keep_inputs=True, **settings
     )
-    if attacked.inputs is None or clean.predictions is None:
-        raise ConfigError(
-            "Expected images of one size to attack, but the dataset's images differ in size",
-            hint="resize them (dataset argument image_size)",
-        )
+    inputs = _attacked_inputs(clean, attacked)
     images, masks = _items(dataset, clean.n_images)
     return AttackRun(
         attack=attack.describe() if hasattr(attack, "describe") else {"name": label},
@@ -220,13 +215,24 @@ def run_attack(
         adversarial=attacked,
         images=images,
         masks=masks,
-        per_image=_per_image(clean, attacked, images, attacked.inputs),
+        per_image=_per_image(clean, attacked, images, inputs),
         title=label,
         seconds=clean.seconds + attacked.seconds,
         device=str(dev),
         num_classes=len(clean.class_names),
         ignore_index=int(getattr(dataset, "ignore_index", 255)),
     )
+
+
+def _attacked_inputs(clean: EvalResult, attacked: EvalResult) -> torch.Tensor:
+    """The attacked images the evaluations kept; ConfigError when they could not (sizes
+    differ)."""
+    if attacked.inputs is None or clean.predictions is None:
+        raise ConfigError(
+            "Expected images of one size to attack, but the dataset's images differ in size",
+            hint="resize them (dataset argument image_size)",
+        )
+    return attacked.inputs
 
 
 def _items(dataset: Any, count: int) -> tuple[torch.Tensor, torch.Tensor]:
