@@ -60,6 +60,20 @@ _Amp = Annotated[bool, typer.Option("--amp/--no-amp", help="Mixed precision.")]
 _ChannelsLast = Annotated[
     bool, typer.Option("--channels-last", help="Channels-last memory format.")
 ]
+_Optimizer = Annotated[
+    str, typer.Option(help="sgd (momentum, L2 weight decay) or adamw (decoupled weight decay).")
+]
+_Schedule = Annotated[
+    str, typer.Option(help="Learning rate over the steps: poly, cosine or constant.")
+]
+_Freeze = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--freeze",
+        help="Keep these layers fixed while fine-tuning: layer aliases or module paths, "
+        "repeated or comma-separated (e.g. encoder.stage1,encoder.stage2).",
+    ),
+]
 
 
 def train_command(
@@ -79,9 +93,12 @@ def train_command(
     attack_arg: _AttackArg = None,
     epochs: _Epochs = 50,
     batch_size: Annotated[int, typer.Option(help="Images per step.")] = 16,
-    lr: Annotated[float, typer.Option(help="SGD learning rate (poly schedule).")] = 0.01,
+    optimizer: _Optimizer = "sgd",
+    lr: Annotated[float, typer.Option(help="Initial learning rate.")] = 0.01,
     momentum: Annotated[float, typer.Option(help="SGD momentum.")] = 0.9,
-    weight_decay: Annotated[float, typer.Option(help="SGD weight decay.")] = 5e-4,
+    weight_decay: Annotated[float, typer.Option(help="Weight decay.")] = 5e-4,
+    schedule: _Schedule = "poly",
+    freeze: _Freeze = None,
     patience: _Patience = 10,
     steps_per_epoch: _StepsPerEpoch = None,
     seed: _Seed = 0,
@@ -92,15 +109,13 @@ def train_command(
     no_progress: opt.NoProgressOption = False,
 ) -> None:
     """Train a model with a defense; rerunning the same command resumes where it stopped."""
-    from robustseg.engine import TrainConfig, build_model
+    from robustseg.engine import TrainConfig
 
     data_kwargs = opt.dataset_overrides(dataset_arg, image_size, data_root)
     train_set, val_set = _datasets(
         dataset, data_kwargs, (train_split, val_split), val_fraction=val_fraction, seed=seed
     )
-    model_kwargs = opt.parse_assignments(model_arg, option="--model-arg")
-    model_kwargs.setdefault("num_classes", train_set.num_classes)
-    net = build_model(model, seed=seed, **model_kwargs)
+    net, model_kwargs = _model(model, model_arg, train_set.num_classes, seed=seed)
     objective = _objective(defense, defense_arg, attack, attack_arg)
     config = TrainConfig(
         epochs=epochs,
@@ -108,6 +123,7 @@ def train_command(
         lr=lr,
         momentum=momentum,
         weight_decay=weight_decay,
+        **_tuning(optimizer, schedule, freeze),
         patience=patience or None,
         steps_per_epoch=steps_per_epoch,
         seed=seed,
@@ -119,6 +135,25 @@ def train_command(
     )
     title = f"{model} {model_kwargs} / {defense} on {dataset}"
     _run(title, (net, objective, train_set, val_set), config, out, (dataset, data_kwargs))
+
+
+def _model(
+    name: str, model_arg: list[str] | None, num_classes: int, *, seed: int
+) -> tuple[Any, dict[str, Any]]:
+    """The model of ``--model`` / ``--model-arg`` (``num_classes`` the dataset's by default),
+    and its arguments."""
+    from robustseg.engine import build_model
+
+    kwargs = opt.parse_assignments(model_arg, option="--model-arg")
+    kwargs.setdefault("num_classes", num_classes)
+    return build_model(name, seed=seed, **kwargs), kwargs
+
+
+def _tuning(optimizer: str, schedule: str, freeze: list[str] | None) -> dict[str, Any]:
+    """The TrainConfig fields of ``--optimizer``, ``--schedule`` and ``--freeze`` (each
+    ``--freeze`` may list several names, comma-separated)."""
+    names = [n.strip() for value in freeze or () for n in value.split(",") if n.strip()]
+    return {"optimizer": optimizer, "schedule": schedule, "freeze": tuple(names)}
 
 
 def _datasets(

@@ -6,9 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from robustseg.cli.app import main
-from robustseg.engine import build_model, read_metadata, save_model
+from robustseg.engine import build_model, load_model, read_metadata, save_model
 from robustseg.engine.checkpoint_data import training_data_metadata
 
 TRAIN = [
@@ -140,3 +141,42 @@ def test_eval_image_size_target_and_max_images(
     assert attacked["target"] == "obstacle-to-free" and attacked["free_class"] == 1
     assert attacked["steps"] == 1 and attacked["eps"] == 0.02
     assert all(row["n_images"] == 2 for row in document["results"])
+
+
+def test_train_optimizer_schedule_and_freeze(tmp_path: Path) -> None:
+    out = tmp_path / "tuned"
+    base = [
+        "train", "--model-arg", "variant=tiny", "--epochs", "1", "--image-size", "32",
+        "--dataset-arg", "num_items=4", "--batch-size", "2", "--no-progress", "--seed", "0",
+        "--val-split", "none",
+    ]  # fmt: skip
+    tuning = ["--optimizer", "adamw", "--schedule", "constant", "--lr", "0.01"]
+    freeze = ["--freeze", "encoder.stage1,encoder.stage2", "--freeze", "encoder.stage3"]
+    assert run([*base, *tuning, *freeze, "--out", str(out)]) == 0
+    config = read_metadata(out / "last.safetensors")["train_config"]
+    assert config["optimizer"] == "adamw" and config["schedule"] == "constant"
+    assert config["freeze"] == ["encoder.stage1", "encoder.stage2", "encoder.stage3"]
+    # The frozen stages keep their initial weights; the head learns.
+    fresh = build_model("segformer", variant="tiny", num_classes=2, seed=0).state_dict()
+    trained = load_model(out / "last.safetensors")[0].state_dict()
+    stage1 = [k for k in fresh if k.startswith("net.segformer.stages.0.")]
+    assert stage1 and all(torch.equal(fresh[k], trained[k]) for k in stage1)
+    assert any(not torch.equal(fresh[k], trained[k]) for k in fresh if "head" in k)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--optimizer", "adamm"], "adamw"),
+        (["--schedule", "cosin"], "cosine"),
+        (["--freeze", "encoder.stage9"], "encoder.stage9"),
+    ],
+)
+def test_train_bad_tuning_is_one_error_line(
+    extra: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bad"
+    assert run([*TRAIN, "--out", str(out), *extra]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("Error: ") and message in err, err
+    assert not (out / "last.safetensors").exists()
