@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+from bench_helpers import tiny_config
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.grid import prepare
@@ -13,21 +14,17 @@ from robustseg.engine import build_model, load_model
 
 
 def _config(out: Path, **changes: object) -> BenchConfig:
-    base = BenchConfig(
-        out=out,
-        image_size=32,
-        max_train_items=8,
-        max_test_items=4,
-        epochs=1,
-        models=(ComponentSpec("segformer", {"variant": "tiny"}),),
-        defenses=(ComponentSpec("as-is"), ComponentSpec("none")),
-        attacks=(ComponentSpec("pgd", {"steps": 2}),),
-        eps=(0.0, 0.02),
-        dataset_args={"num_items": 8},
-        train={"batch_size": 4, "lr": 0.05},
-        eval_batch_size=4,
-    )
-    return replace(base, **changes)  # type: ignore[arg-type]
+    return tiny_config(
+        out,
+        **{
+            "max_test_items": 4,
+            "defenses": (ComponentSpec("as-is"), ComponentSpec("none")),
+            "attacks": (ComponentSpec("pgd", {"steps": 2}),),
+            "eps": (0.0, 0.02),
+            "eval_batch_size": 4,
+            **changes,
+        },
+    )  # type: ignore[arg-type]
 
 
 def test_as_is_row_is_the_given_model_and_is_cached(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bench_helpers import tiny_config
 from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
@@ -19,21 +20,19 @@ from robustseg.errors import ConfigError
 
 
 def small_config(out: Path, **changes: object) -> BenchConfig:
-    base = BenchConfig(
-        out=out,
-        image_size=32,
-        max_train_items=4,
-        max_test_items=4,
-        epochs=1,
-        models=(ComponentSpec("segformer", {"variant": "tiny"}),),
-        defenses=(ComponentSpec("none"),),
-        attacks=(ComponentSpec("fgsm"),),
-        eps=(0.0, 0.05),
-        dataset_args={"num_items": 4},
-        train={"batch_size": 4, "lr": 0.05},
-        eval_batch_size=4,
-    )
-    return replace(base, **changes)  # type: ignore[arg-type]
+    return tiny_config(
+        out,
+        **{
+            "max_train_items": 4,
+            "max_test_items": 4,
+            "defenses": (ComponentSpec("none"),),
+            "attacks": (ComponentSpec("fgsm"),),
+            "eps": (0.0, 0.05),
+            "dataset_args": {"num_items": 4},
+            "eval_batch_size": 4,
+            **changes,
+        },
+    )  # type: ignore[arg-type]
 
 
 def test_max_memory_is_checked_and_kept_as_given() -> None:

@@ -15,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from bench_helpers import tiny_config
 
 import robustseg
 from robustseg._atomic import atomic_write_json, json_ready
@@ -27,19 +28,20 @@ from robustseg.registry import DEFENSES
 
 
 def keys_config(out: Path, **changes: object) -> BenchConfig:
-    base = BenchConfig(
-        out=out,
-        image_size=32,
-        max_train_items=4,
-        max_test_items=4,
-        epochs=1,
-        models=(ComponentSpec("segformer", {"variant": "tiny"}),),
-        defenses=(ComponentSpec("none"), ComponentSpec("at"), ComponentSpec("hidden-at")),
-        attacks=(ComponentSpec("pgd", {"steps": 2}), ComponentSpec("fgsm")),
-        eps=(0.0, 0.02),
-        dataset_args={"num_items": 4},
-    )
-    return replace(base, **changes)  # type: ignore[arg-type]
+    return tiny_config(
+        out,
+        **{
+            "max_train_items": 4,
+            "max_test_items": 4,
+            "defenses": (ComponentSpec("none"), ComponentSpec("at"), ComponentSpec("hidden-at")),
+            "attacks": (ComponentSpec("pgd", {"steps": 2}), ComponentSpec("fgsm")),
+            "eps": (0.0, 0.02),
+            "dataset_args": {"num_items": 4},
+            "train": {},
+            "eval_batch_size": BenchConfig().eval_batch_size,
+            **changes,
+        },
+    )  # type: ignore[arg-type]
 
 
 def grid_keys(prep: PreparedGrid) -> dict[str, dict[str, str]]:

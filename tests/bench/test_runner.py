@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from bench_helpers import tiny_config
 from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
@@ -24,27 +25,6 @@ from robustseg.bench.results import WORST_CASE, BenchResults
 from robustseg.cli import main
 from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.metrics import per_image_confusion
-
-
-def tiny_config(out: Path, **changes: object) -> BenchConfig:
-    base = BenchConfig(
-        out=out,
-        image_size=32,
-        max_train_items=8,
-        max_test_items=6,
-        epochs=1,
-        models=(ComponentSpec("segformer", {"variant": "tiny"}),),
-        defenses=(
-            ComponentSpec("none"),
-            ComponentSpec("at", {"attack": {"name": "fgsm", "eps": 0.01}}),
-        ),
-        attacks=(ComponentSpec("pgd", {"steps": 2}), ComponentSpec("fgsm")),
-        eps=(0.0, 0.02, 0.1),
-        dataset_args={"num_items": 8},
-        train={"batch_size": 4, "lr": 0.05},
-        eval_batch_size=6,
-    )
-    return replace(base, **changes)  # type: ignore[arg-type]
 
 
 def snapshot(out: Path) -> dict[str, int]:
@@ -309,7 +289,7 @@ def test_kill_9_then_resume_keeps_finished_work(tmp_path: Path) -> None:
     reference = run_bench(tiny_config(tmp_path / "reference"), progress=False)
     script = (
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-        "from test_runner import tiny_config\n"
+        "from bench_helpers import tiny_config\n"
         "from robustseg.bench import run_bench\n"
         "from pathlib import Path\n"
         f"run_bench(tiny_config(Path({str(out)!r})), progress=False)\n"
