@@ -67,6 +67,7 @@ __all__ = [
     "Registry",
     "RegistryEntry",
     "check_arguments",
+    "keeps_created_spec",
     "plugins_disabled",
 ]
 
@@ -79,33 +80,19 @@ DISABLE_PLUGINS_ENV = "ROBUSTSEG_DISABLE_PLUGINS"
 BUILTIN_SOURCE = "robustseg"
 #: The attribute :meth:`Registry.create` sets on a created model: ``{"name", "args"}``.
 SPEC_ATTRIBUTE = "_robustseg_spec"
+_KEEPS_SPEC = "_robustseg_keeps_spec"
 
 
-def _names_local_path(args: Any, *, skip: tuple[str, ...] = ()) -> bool:
-    """Whether a top-level argument (bar ``skip``) is an existing local file or directory."""
-    if not isinstance(args, dict):
-        return False
-    return any(
-        isinstance(v, (str, os.PathLike)) and str(v) and os.path.exists(v)
-        for k, v in args.items()
-        if k not in skip
-    )
+def keeps_created_spec(factory: T) -> T:
+    """Mark a model factory whose result already carries the spec that rebuilds it.
 
-
-def _keeps_inner_spec(created: Any, parsed: dict[str, Any]) -> bool:
-    """Whether :meth:`Registry.create` keeps the spec ``created`` already carries.
-
-    An entry that reads a local file (the ``checkpoint`` entry's ``path``) and returns a
-    model carrying its own spec (rebuilt from what the checkpoint records) keeps that spec
-    when it names no local file: saved again, the model then loads without the original
-    file. ``pretrained`` does not count, since checkpoints record the architecture instead.
+    :meth:`Registry.create` records ``{"name", "args"}`` on what a factory returns. A factory
+    that rebuilds a model from what a file records (the ``checkpoint`` entry) returns a model
+    whose own spec rebuilds it without that file; marked with this decorator, that spec is
+    kept, so the model saved again loads without the original file.
     """
-    inner = getattr(created, SPEC_ATTRIBUTE, None)
-    if not isinstance(inner, dict) or not isinstance(inner.get("name"), str):
-        return False
-    return _names_local_path(parsed) and not _names_local_path(
-        inner.get("args"), skip=("pretrained",)
-    )
+    setattr(factory, _KEEPS_SPEC, True)
+    return factory
 
 
 def plugins_disabled() -> bool:
@@ -472,7 +459,8 @@ class Registry(Generic[T]):
         factory = self.get(name)
         parsed = check_arguments(factory, kwargs, what=f"{self.singular} '{name}'")
         created = factory(**parsed)
-        if self._record_spec and not _keeps_inner_spec(created, parsed):
+        keeps = getattr(factory, _KEEPS_SPEC, False) and hasattr(created, SPEC_ATTRIBUTE)
+        if self._record_spec and not keeps:
             try:
                 setattr(created, SPEC_ATTRIBUTE, {"name": name, "args": dict(parsed)})
             except (AttributeError, TypeError):  # objects without a __dict__ (e.g. slots)

@@ -8,7 +8,7 @@ from typing import Any
 
 from robustseg.errors import CheckpointError, ConfigError
 from robustseg.models.base import SegModel
-from robustseg.registry import MODELS
+from robustseg.registry import MODELS, keeps_created_spec
 
 __all__ = ["checkpoint_file", "from_checkpoint", "tiny_files"]
 
@@ -48,6 +48,7 @@ def checkpoint_file(path: str | os.PathLike[str]) -> Path:
     "checkpoint",
     description="A robustseg checkpoint file or training run folder (best, else last).",
 )
+@keeps_created_spec
 def from_checkpoint(path: str, num_classes: int | None = None) -> SegModel:
     """The model of a robustseg checkpoint, rebuilt from what it records, in train mode.
 
