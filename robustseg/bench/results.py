@@ -1,9 +1,9 @@
 """The results of a bench run: one record per (model, defense, attack, eps) cell.
 
-``results.json`` is :meth:`BenchResults.to_dict` (schema ``robustseg.bench/1``)::
+``results.json`` is :meth:`BenchResults.to_dict` (schema ``robustseg.bench/2``)::
 
     {
-      "schema": "robustseg.bench/1",
+      "schema": "robustseg.bench/2",
       "config": {...},            # BenchConfig.to_dict()
       "config_hash": "...",
       "complete": true,           # false while cells are missing (partial run)
@@ -15,16 +15,23 @@
                      "checkpoint"}],
       "cells": [{"model", "defense", "attack", "eps", "kind", "miou", "per_class_iou",
                  "pixel_accuracy", "obstacle_as_free", "free_as_obstacle", "num_images",
-                 "seconds", "train_hash", "cell_hash", "seed"}],
-      "sanity": [{"level", "check", "message"}]
+                 "seconds", "train_hash", "cell_hash", "seed", "mean_class_accuracy",
+                 "mean_image_miou", "dataset_level_miou", "worst_of"}],
+      "sanity": [{"level", "check", "message"}],
+      "diagnostics": [{"model", "defense", "check", "eps", "value", "reference", "passed",
+                       "message"}]
     }
+
+A ``robustseg.bench/1`` file (written before ``mean_class_accuracy``, ``mean_image_miou``,
+``dataset_level_miou``, ``worst_of`` and ``diagnostics`` existed) still loads: its cells get
+NaN for the two scores, ``None`` for the other two, and the results no diagnostics.
 
 Files are standard JSON: an undefined score (NaN, e.g. the IoU of a class absent from both
 the labels and the predictions) is written as ``null`` and read back as NaN.
 
 ``kind`` is ``clean`` (eps 0: no attack; repeated under every attack so each attack's row is
 whole), ``attack``, or ``worst-case`` (attack ``"worst-case"``: per image, the prediction under
-whichever listed attack hurt that image most).
+whichever listed attack hurt that image most; its ``worst_of`` names those attacks).
 """
 
 from __future__ import annotations
@@ -38,10 +45,22 @@ from typing import Any
 
 from robustseg.errors import ConfigError
 
-__all__ = ["SCHEMA", "WORST_CASE", "BenchResults", "CellResult", "SanityFinding", "TrainingRecord"]
+__all__ = [
+    "DIAGNOSTIC_CHECKS",
+    "SCHEMA",
+    "WORST_CASE",
+    "BenchResults",
+    "CellResult",
+    "SanityFinding",
+    "TrainingRecord",
+]
 
-SCHEMA = "robustseg.bench/1"
+SCHEMA = "robustseg.bench/2"
+#: Every schema :meth:`BenchResults.from_dict` reads (older ones get defaults).
+_READABLE_SCHEMAS = ("robustseg.bench/1", SCHEMA)
 WORST_CASE = "worst-case"
+#: The gradient-masking checks a record of ``BenchResults.diagnostics`` can name.
+DIAGNOSTIC_CHECKS = ("more-iterations", "large-eps", "transfer", "gradient-free")
 
 
 class _Record:
@@ -54,7 +73,21 @@ class _Record:
 
 @dataclass
 class CellResult(_Record):
-    """The scores of one trained (model, defense) under one attack at one eps."""
+    """The scores of one trained (model, defense) under one attack at one eps.
+
+    Attributes:
+        miou: dataset-level mean IoU (one confusion matrix over the test set).
+        pixel_accuracy: correctly classified valid pixels / valid pixels (aAcc).
+        mean_class_accuracy: mean over the classes present in the labels of the class's
+            recall (mAcc); NaN in a file written before it existed.
+        mean_image_miou: mean over images of each image's own mIoU (NaN-aware); NaN in a
+            file written before it existed.
+        dataset_level_miou: for an attack with several runs (``sea``), the dataset-level
+            worst case: per image the run chosen greedily to lower the dataset mIoU most;
+            ``None`` for other attacks.
+        worst_of: for a ``worst-case`` row, the labels of the attacks it is the worst case
+            of; ``None`` for other rows.
+    """
 
     model: str
     defense: str
@@ -71,6 +104,10 @@ class CellResult(_Record):
     train_hash: str
     cell_hash: str
     seed: int
+    mean_class_accuracy: float = math.nan
+    mean_image_miou: float = math.nan
+    dataset_level_miou: float | None = None
+    worst_of: list[str] | None = None
 
     @property
     def key(self) -> str:
@@ -106,7 +143,20 @@ class SanityFinding(_Record):
 
 @dataclass
 class BenchResults:
-    """Everything a bench run produced; what ``run_bench`` returns and results.json holds."""
+    """Everything a bench run produced; what ``run_bench`` returns and results.json holds.
+
+    Attributes:
+        sanity: the findings of the sanity checks (a failed gradient-masking diagnostic is
+            also here, as ``SanityFinding("warning", "gradient-masking", message)``).
+        diagnostics: the gradient-masking diagnostics, one dict per check and (model,
+            defense): ``{"model": str, "defense": str, "check": "more-iterations" |
+            "large-eps" | "transfer" | "gradient-free", "eps": float, "value": float,
+            "reference": float, "passed": bool, "message": str}``, where ``value`` and
+            ``reference`` are the two mIoUs the check compares and ``message`` is one
+            sentence a user understands. The bench runner fills it (``--strong``); the
+            report shows a failed check as a warning. Empty in a file written before it
+            existed.
+    """
 
     config: dict[str, Any]
     config_hash: str
@@ -117,6 +167,7 @@ class BenchResults:
     machine: dict[str, Any] = field(default_factory=dict)
     seconds: dict[str, float] = field(default_factory=dict)
     sanity: list[SanityFinding] = field(default_factory=list)
+    diagnostics: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def complete(self) -> bool:
@@ -181,6 +232,7 @@ class BenchResults:
             "trainings": [t.to_dict() for t in self.trainings],
             "cells": [c.to_dict() for c in self.cells],
             "sanity": [s.to_dict() for s in self.sanity],
+            "diagnostics": [dict(d) for d in self.diagnostics],
         }
 
     @classmethod
@@ -190,8 +242,12 @@ class BenchResults:
         Raises:
             ConfigError: the document is not a robustseg bench result.
         """
-        if not isinstance(data, dict) or data.get("schema") != SCHEMA:
-            raise ConfigError(f"Expected a robustseg bench result (schema {SCHEMA})")
+        if not isinstance(data, dict) or data.get("schema") not in _READABLE_SCHEMAS:
+            found = data.get("schema") if isinstance(data, dict) else type(data).__name__
+            raise ConfigError(
+                f"Expected a robustseg bench result (schema {' or '.join(_READABLE_SCHEMAS)}), "
+                f"but got {found!r}"
+            )
         return cls(
             config=data["config"],
             config_hash=data["config_hash"],
@@ -202,6 +258,7 @@ class BenchResults:
             machine=data.get("machine", {}),
             seconds=data.get("seconds", {}),
             sanity=[SanityFinding(**s) for s in data.get("sanity", [])],
+            diagnostics=[dict(d) for d in data.get("diagnostics", [])],
         )
 
     @classmethod
@@ -237,7 +294,7 @@ def _cell_from_dict(data: dict[str, Any]) -> CellResult:
     always exist; ``obstacle_as_free`` / ``free_as_obstacle`` stay ``None`` (undefined or
     not applicable)."""
     cell = dict(data)
-    for name in ("miou", "pixel_accuracy"):
+    for name in ("miou", "pixel_accuracy", "mean_class_accuracy", "mean_image_miou"):
         cell[name] = _undefined_as_nan(cell.get(name))
     cell["per_class_iou"] = {k: _undefined_as_nan(v) for k, v in cell["per_class_iou"].items()}
     return CellResult(**cell)
