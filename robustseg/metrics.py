@@ -5,6 +5,11 @@ torchmetrics' ``MulticlassJaccardIndex(average="macro")``), not as a mean of per
 scores. Pixels whose label is ``ignore_index`` count nowhere. A class that appears neither in
 the labels nor in the predictions has no defined IoU and is left out of the mean.
 
+Beside it, as strong evaluations report them: the pixel accuracy (aAcc), the mean class
+accuracy (mAcc: the mean over the classes present in the labels of each class's recall) and
+the mean per-image mIoU (:func:`mean_image_miou`: each image's own mIoU, averaged over the
+images).
+
 Rows of a confusion matrix are true classes, columns predicted classes.
 
 Example:
@@ -32,8 +37,11 @@ from robustseg.errors import ConfigError
 __all__ = [
     "ConfusionMatrix",
     "SegmentationScores",
+    "accuracy_per_class",
     "confusion_matrix",
     "iou_per_class",
+    "mean_class_accuracy",
+    "mean_image_miou",
     "mean_iou",
     "per_image_confusion",
     "per_image_miou",
@@ -118,6 +126,52 @@ def per_image_miou(matrices: torch.Tensor) -> torch.Tensor:
     return mean_iou(matrices)
 
 
+def mean_image_miou(matrices: torch.Tensor) -> float:
+    """The mean over images of each image's own mIoU, from per-image matrices ``[N, C, C]``.
+
+    An image's mIoU averages the classes with a defined IoU in that image (in its labels or
+    its predictions); an image without any counted pixel has none and is left out.
+
+    Args:
+        matrices: per-image confusion matrices (:func:`per_image_confusion`).
+
+    Returns:
+        The mean, or NaN when no image has a defined mIoU (or there is no image).
+
+    Raises:
+        ConfigError: ``matrices`` is not of shape ``[N, C, C]``.
+
+    Example:
+        >>> import torch
+        >>> perfect = torch.tensor([[2, 0], [0, 0]])  # class 1 absent: left out
+        >>> half = torch.tensor([[1, 1], [0, 2]])  # IoU 0.5 and 2/3
+        >>> round(mean_image_miou(torch.stack([perfect, half])), 4)
+        0.7917
+    """
+    if matrices.ndim != 3 or matrices.shape[1] != matrices.shape[2]:
+        raise ConfigError(
+            "Expected argument `matrices` to be per-image confusion matrices [N, C, C], "
+            f"but got shape {list(matrices.shape)}"
+        )
+    scores = per_image_miou(matrices)
+    defined = scores[~scores.isnan()]
+    return float(defined.mean()) if defined.numel() else float("nan")
+
+
+def accuracy_per_class(matrix: torch.Tensor) -> torch.Tensor:
+    """The accuracy (recall) of each true class: diagonal / row sum, NaN where a class has no
+    labelled pixel (``[..., C, C]`` -> ``[..., C]``)."""
+    matrix = matrix.double()
+    total = matrix.sum(dim=-1)
+    return torch.where(total > 0, matrix.diagonal(dim1=-2, dim2=-1) / total.clamp_min(1), torch.nan)
+
+
+def mean_class_accuracy(matrix: torch.Tensor) -> torch.Tensor:
+    """mAcc: the mean of :func:`accuracy_per_class` over the classes present in the labels
+    (``[..., C, C]`` -> ``[...]``; NaN where no pixel is labelled)."""
+    return accuracy_per_class(matrix).nanmean(dim=-1)
+
+
 @dataclass
 class SegmentationScores:
     """The scores of one evaluation.
@@ -125,12 +179,14 @@ class SegmentationScores:
     Attributes:
         miou: dataset-level mean IoU.
         per_class_iou: IoU per class name (NaN where the class never occurs).
-        pixel_accuracy: correctly classified valid pixels / valid pixels.
+        pixel_accuracy: correctly classified valid pixels / valid pixels (aAcc).
         obstacle_as_free: for free-space data, the fraction of non-free pixels predicted as
             free (the failure that makes a robot drive into things); ``None`` otherwise.
         free_as_obstacle: the fraction of free pixels predicted as not free; ``None``
             otherwise.
         num_pixels: valid (non-ignored) pixels counted.
+        mean_class_accuracy: the mean over the classes present in the labels of the share
+            of their pixels predicted as that class (mAcc).
     """
 
     miou: float
@@ -139,6 +195,7 @@ class SegmentationScores:
     obstacle_as_free: float | None = None
     free_as_obstacle: float | None = None
     num_pixels: int = 0
+    mean_class_accuracy: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dict (NaN kept as float NaN)."""
@@ -170,6 +227,7 @@ def scores_from_confusion(
         per_class_iou={name: float(v) for name, v in zip(names, iou.tolist(), strict=True)},
         pixel_accuracy=correct / total if total else float("nan"),
         num_pixels=total,
+        mean_class_accuracy=float(mean_class_accuracy(matrix)),
     )
     if free_class is not None:
         others = [c for c in range(num_classes) if c != free_class]

@@ -9,7 +9,10 @@ import torch
 from robustseg.errors import ConfigError
 from robustseg.metrics import (
     ConfusionMatrix,
+    accuracy_per_class,
     confusion_matrix,
+    mean_class_accuracy,
+    mean_image_miou,
     per_image_confusion,
     per_image_miou,
     scores_from_confusion,
@@ -104,3 +107,52 @@ def test_bad_inputs() -> None:
         confusion_matrix(torch.zeros(1, 2, 2, dtype=torch.long), torch.full((1, 2, 2), 7), 2)
     with pytest.raises(ConfigError, match="logits"):
         confusion_matrix(torch.zeros(1, 5, 2, 2), torch.zeros(1, 2, 2, dtype=torch.long), 2)
+
+
+def test_mean_class_accuracy_on_a_hand_made_matrix() -> None:
+    # Class 0: 3 of 4 right; class 1: 1 of 2; class 2: never labelled, but predicted once.
+    matrix = torch.tensor([[3, 1, 0], [0, 1, 1], [0, 0, 0]])
+    acc = accuracy_per_class(matrix)
+    assert acc[:2].tolist() == pytest.approx([0.75, 0.5]) and acc[2].isnan()
+    assert float(mean_class_accuracy(matrix)) == pytest.approx(0.625)
+    scores = scores_from_confusion(matrix)
+    assert scores.mean_class_accuracy == pytest.approx(0.625)
+    assert scores.pixel_accuracy == pytest.approx(4 / 6)  # aAcc weighs pixels, mAcc classes
+    assert np.isnan(scores_from_confusion(torch.zeros(2, 2, dtype=torch.long)).mean_class_accuracy)
+
+
+def test_mean_class_accuracy_matches_a_numpy_reference() -> None:
+    rng = np.random.default_rng(4)
+    target = rng.integers(0, 4, size=(2, 9, 9))
+    target[target == 3] = 255  # class 3 is never labelled: left out of the mean
+    pred = rng.integers(0, 4, size=target.shape)
+    valid = target != 255
+    recalls = [float((pred[valid & (target == c)] == c).mean()) for c in range(3)]
+    matrix = confusion_matrix(torch.from_numpy(pred), torch.from_numpy(target), 4)
+    assert scores_from_confusion(matrix).mean_class_accuracy == pytest.approx(np.mean(recalls))
+
+
+def test_mean_image_miou_leaves_out_absent_classes_and_empty_images() -> None:
+    # Image 0: only class 0, all right (class 1 absent from labels and predictions): mIoU 1.
+    # Image 1: IoU 1/2 (class 0) and 2/3 (class 1). Image 2: every pixel ignored: no mIoU.
+    matrices = torch.tensor([[[2, 0], [0, 0]], [[1, 1], [0, 2]], [[0, 0], [0, 0]]])
+    assert mean_image_miou(matrices) == pytest.approx((1 + (0.5 + 2 / 3) / 2) / 2)
+    # Not the dataset-level mIoU of the summed matrix ([[3, 1], [0, 2]]: 3/4 and 2/3).
+    assert scores_from_confusion(matrices.sum(0)).miou == pytest.approx((0.75 + 2 / 3) / 2)
+    assert np.isnan(mean_image_miou(matrices[2:]))
+    assert np.isnan(mean_image_miou(torch.zeros(0, 2, 2, dtype=torch.long)))
+    with pytest.raises(ConfigError, match=r"`matrices`.*\[2, 2\]"):
+        mean_image_miou(matrices[0])
+
+
+def test_mean_image_miou_from_predictions_matches_per_image_loop() -> None:
+    gen = torch.Generator().manual_seed(5)
+    target = torch.randint(0, 3, (5, 6, 6), generator=gen)
+    target[0] = 255
+    pred = torch.randint(0, 3, (5, 6, 6), generator=gen)
+    per_image = per_image_confusion(pred, target, 3)
+    expected = [
+        numpy_reference(p.numpy(), t.numpy(), 3, 255)[1]
+        for p, t in zip(pred[1:], target[1:], strict=True)
+    ]
+    assert mean_image_miou(per_image) == pytest.approx(float(np.mean(expected)))
