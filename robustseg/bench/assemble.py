@@ -1,4 +1,10 @@
-"""Bench results assembled from the cache: every cell of the grid that is there, in order."""
+"""Bench results assembled from the cache: every cell of the grid that is there, in order.
+
+Every score of a cell comes from its cached per-image confusion matrices ``[N, C, C]``:
+the dataset-level mIoU, per-class IoU, aAcc and mAcc from their sum, the mean per-image mIoU
+from the matrices themselves. A cell record carrying ``"dataset_level": {"miou", "runs",
+"chosen"}`` (an attack of several runs, such as ``sea``) gives ``dataset_level_miou``.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +23,7 @@ from robustseg.bench.sanity import run_sanity_checks
 from robustseg.bench.store import BenchStore
 from robustseg.bench.units import Cell
 from robustseg.datasets.base import SegDataset
-from robustseg.metrics import per_image_miou, scores_from_confusion
+from robustseg.metrics import mean_image_miou, per_image_miou, scores_from_confusion
 
 __all__ = ["assemble"]
 
@@ -79,17 +85,26 @@ def assemble(
     return results
 
 
-def _scores(matrix: np.ndarray, test_set: SegDataset) -> dict[str, Any]:
-    scores = scores_from_confusion(
-        torch.from_numpy(matrix), test_set.class_names, test_set.free_class
-    )
+def _scores(matrices: np.ndarray, test_set: SegDataset) -> dict[str, Any]:
+    """The scores of a cell from its per-image confusion matrices ``[N, C, C]``."""
+    per_image = torch.from_numpy(matrices)
+    scores = scores_from_confusion(per_image.sum(dim=0), test_set.class_names, test_set.free_class)
     return {
         "miou": scores.miou,
         "per_class_iou": scores.per_class_iou,
         "pixel_accuracy": scores.pixel_accuracy,
         "obstacle_as_free": scores.obstacle_as_free,
         "free_as_obstacle": scores.free_as_obstacle,
+        "mean_class_accuracy": scores.mean_class_accuracy,
+        "mean_image_miou": mean_image_miou(per_image),
     }
+
+
+def _dataset_level_miou(record: dict[str, Any]) -> float | None:
+    """The dataset-level worst case a cell of several runs recorded (``None`` otherwise)."""
+    level = record.get("dataset_level")
+    miou = level.get("miou") if isinstance(level, dict) else None
+    return None if miou is None else float(miou)
 
 
 def _cell_results(
@@ -102,7 +117,7 @@ def _cell_results(
     """One record per attack row (the clean cell is the eps-0 column of every row)."""
     record, matrices = cached
     model, defense, train_hash, cell_hash = labels
-    scores = _scores(matrices.sum(axis=0), prep.test_split)
+    scores = _scores(matrices, prep.test_split)
     return [
         CellResult(
             model=model.display,
@@ -115,6 +130,7 @@ def _cell_results(
             train_hash=train_hash,
             cell_hash=cell_hash,
             seed=prep.config.seed,
+            dataset_level_miou=_dataset_level_miou(record),
             **scores,
         )
         for name in attacks
@@ -128,10 +144,14 @@ def _worst_case(
     defense: ComponentSpec,
     train_hash: str,
 ) -> list[CellResult]:
-    """Per image, the prediction under whichever attack hurt it most (lowest per-image mIoU)."""
+    """Per image, the prediction under whichever attack hurt it most (lowest per-image mIoU).
+
+    Every cell of the row, the clean one included, names the attacks it is the worst case of.
+    """
     config = prep.config
     if len(config.attacks) < 2:
         return []
+    worst_of = [a.display for a in config.attacks]
     out = []
     for eps in config.eps:
         keys = [("clean", 0.0)] if eps == 0 else [(a.display, eps) for a in config.attacks]
@@ -153,7 +173,8 @@ def _worst_case(
                 train_hash=train_hash,
                 cell_hash=stable_hash([train_hash, WORST_CASE, eps]),
                 seed=config.seed,
-                **_scores(chosen.sum(axis=0), prep.test_split),
+                worst_of=list(worst_of),
+                **_scores(chosen, prep.test_split),
             )
         )
     return out
