@@ -1,4 +1,10 @@
-"""``robustseg show DIR [DIR2]``: print a finished or partial bench result again."""
+"""``robustseg show DIR [DIR2]``: print a finished or partial bench result again.
+
+One directory: its matrices (the ``worst-case`` one as the robust mIoU, naming the attacks it
+is the worst case of), aAcc / mAcc / mean per-image mIoU beside mIoU, the sanity checks and
+the gradient-masking diagnostics, as ``robustseg bench`` prints them. Two: the mIoU matrices
+side by side with their difference, and the failed checks of each.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from robustseg.bench.results import BenchResults, eps_label, format_value
@@ -22,6 +29,8 @@ def show(
 ) -> None:
     """Print the matrices of a bench result; with two directories, the difference."""
     from robustseg.report import print_matrices
+    from robustseg.report.diagnostics import warning_messages
+    from robustseg.report.headline import matrix_title
 
     results = BenchResults.load(directory)
     if other is None:
@@ -32,7 +41,8 @@ def show(
     for model in results.models:
         for attack in results.attacks:
             rows, eps_list, left_values = results.matrix(model, attack)
-            table = Table(title=f"{model} / {attack}: mIoU  {directory} | {other} (diff)")
+            title = f"{matrix_title(results, model, attack)}  {directory} | {other} (diff)"
+            table = Table(title=escape(title))
             table.add_column("defense", style="bold")
             for eps in eps_list:
                 table.add_column(eps_label(eps), justify="right")
@@ -43,8 +53,11 @@ def show(
                     theirs = None if match is None else match.miou
                     diff = "" if value is None or theirs is None else f" ({theirs - value:+.3f})"
                     cells.append(f"{format_value(value)} | {format_value(theirs)}{diff}")
-                table.add_row(defense, *cells)
+                table.add_row(escape(defense), *cells)
             console.print(table)
+    for where, res in ((directory, results), (other, right)):
+        for message in warning_messages(res):
+            console.print(f"[bold red]warning ({escape(str(where))}): {escape(message)}[/bold red]")
 
 
 def register(app: typer.Typer) -> None:

@@ -9,6 +9,8 @@ from robustseg.bench.results import BenchResults
 
 __all__ = ["MarkedRow", "best_per_column", "marked_matrix"]
 
+_DATASET_LEVEL = "dataset_level_miou"
+
 #: ``(defense, [(value, best in its column), ...])``: one row of a matrix, best marked.
 MarkedRow = tuple[str, list[tuple[float | None, bool]]]
 
@@ -63,8 +65,16 @@ def marked_matrix(
 
     Returns:
         One :data:`MarkedRow` per defense, in config order; ``None`` values are missing cells.
+        For ``dataset_level_miou`` the clean (eps 0) column holds the clean mIoU (no attack:
+        no run to choose from).
     """
-    rows, _, values = results.matrix(model, attack, metric)
+    rows, eps_list, values = results.matrix(model, attack, metric)
+    if metric == _DATASET_LEVEL:
+        clean = results.matrix(model, attack)[2]
+        values = [
+            [c if e == 0 else v for v, c, e in zip(row, crow, eps_list, strict=True)]
+            for row, crow in zip(values, clean, strict=True)
+        ]
     marks = best_per_column(values, lower_is_better=lower_is_better)
     return [
         (defense, list(zip(row, flags, strict=True)))

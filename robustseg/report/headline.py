@@ -7,7 +7,14 @@ import math
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.results import WORST_CASE, BenchResults
 
-__all__ = ["baseline_defense", "headline", "robust_attack"]
+__all__ = [
+    "baseline_defense",
+    "headline",
+    "matrix_title",
+    "robust_attack",
+    "robust_label",
+    "worst_of",
+]
 
 #: The defense name of the undefended model, the baseline of the headline.
 BASELINE = "none"
@@ -19,6 +26,30 @@ def robust_attack(results: BenchResults) -> str | None:
     if WORST_CASE in attacks:
         return WORST_CASE
     return attacks[0] if attacks else None
+
+
+def worst_of(results: BenchResults, model: str) -> list[str]:
+    """The attacks the ``worst-case`` row of ``model`` is the worst case of.
+
+    As its cells record them (``worst_of``); for results written before they did, the
+    listed attacks.
+    """
+    for cell in results.cells:
+        if cell.model == model and cell.attack == WORST_CASE and cell.worst_of:
+            return list(cell.worst_of)
+    return [a for a in results.attacks if a != WORST_CASE]
+
+
+def robust_label(results: BenchResults, model: str) -> str:
+    """``"robust mIoU = worst case of pgd, segpgd, cospgd, sea"``: what the robust row means."""
+    return "robust mIoU = worst case of " + ", ".join(worst_of(results, model))
+
+
+def matrix_title(results: BenchResults, model: str, attack: str) -> str:
+    """The title of an mIoU matrix: ``"segformer / pgd: mIoU"``; the ``worst-case`` row is
+    labelled as the robust mIoU, with the attacks it is the worst case of."""
+    what = robust_label(results, model) if attack == WORST_CASE else "mIoU"
+    return f"{model} / {attack}: {what}"
 
 
 def baseline_defense(results: BenchResults) -> str | None:
@@ -36,11 +67,10 @@ def _miou(results: BenchResults, model: str, defense: str, attack: str, eps: flo
     return cell.miou
 
 
-def _under(results: BenchResults, attack: str) -> str:
+def _under(results: BenchResults, model: str, attack: str) -> str:
     if attack != WORST_CASE:
         return attack
-    names = [a for a in results.attacks if a != WORST_CASE]
-    return "the worst case of " + ", ".join(names)
+    return "the worst case of " + ", ".join(worst_of(results, model))
 
 
 def _clean(results: BenchResults, model: str, defense: str | None) -> float | None:
@@ -85,11 +115,12 @@ def headline(results: BenchResults, model: str) -> str:
     scores = {
         d: s for d in results.defenses if (s := _miou(results, model, d, attack, eps)) is not None
     }
+    under = _under(results, model, attack)
     if not scores:
-        return f"On {model}, no cell under {_under(results, attack)} at eps {eps:g} is finished."
+        return f"On {model}, no cell under {under} at eps {eps:g} is finished."
     best = max(scores, key=lambda d: scores[d])  # the first defense of the config on ties
     base = baseline_defense(results)
-    where = f"at eps {eps:g} under {_under(results, attack)}"
+    where = f"at eps {eps:g} under {under}"
     if best == base:
         return (
             f"On {model}, the undefended {base} is the most robust: {scores[best]:.3f} mIoU "

@@ -1,10 +1,13 @@
 """``report.html``: one self-contained page of a bench run, rendered from a jinja2 template.
 
 The page (``templates/report.html.j2`` with ``templates/report.css`` inlined) puts the
-results first: the headline (the most robust defense per model, the robust matrix and the
-mIoU-against-eps curves), every attack's matrix and the heatmap, the safety rates, the
-gallery of worst-hit test images, the sanity checks and the training curves; the
-configuration, versions, machine and timings come last. Charts are matplotlib SVG inlined in
+results first: the headline (the most robust defense per model, a warning box for a failed
+gradient-masking diagnostic, the robust matrix labelled with the attacks it is the worst case
+of, the dataset-level worst case of an attack that recorded one, and the mIoU-against-eps
+curves), every attack's matrix and the heatmap, aAcc / mAcc / mean per-image mIoU, the
+safety rates, the gallery of worst-hit test images, the sanity checks and diagnostics (a
+warning box when one failed) and the training curves; the configuration, versions, machine
+and timings come last. Charts are matplotlib SVG inlined in
 the page, images are ``data:`` URIs: the file names no URL, needs no network and no
 JavaScript, and can be moved, mailed or printed. Every value is autoescaped.
 """
@@ -23,8 +26,15 @@ from robustseg._version import __version__
 from robustseg.bench.results import WORST_CASE, BenchResults
 from robustseg.report import plots
 from robustseg.report._tables import key_values, matrix_table
+from robustseg.report.diagnostics import (
+    DIAGNOSTIC_COLUMNS,
+    diagnostic_rows,
+    failed_diagnostics,
+    warning_messages,
+)
 from robustseg.report.gallery import COLUMNS, build_gallery
-from robustseg.report.headline import headline, robust_attack
+from robustseg.report.headline import headline, robust_attack, robust_label
+from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, dataset_level_attacks, has_score
 from robustseg.report.training import build_training
 from robustseg.validation import check_int
 
@@ -91,22 +101,68 @@ def _missing(results: BenchResults) -> dict[str, Any]:
     return {"total": len(keys), "cells": cells, "trainings": trainings}
 
 
+def _dataset_level(results: BenchResults, model: str, colours: bool) -> list[Any]:
+    """SEA's dataset-level worst case of each attack of ``model`` that recorded one."""
+    return [
+        matrix_table(
+            results,
+            model,
+            attack,
+            f"{model} / {attack}: {DATASET_LEVEL[1]} (per image, the run chosen greedily to "
+            "lower the dataset mIoU most; the per-image worst case is its mIoU matrix); rows: "
+            "defense, columns: eps",
+            metric=DATASET_LEVEL[0],
+            colours=colours,
+        )
+        for attack in dataset_level_attacks(results, model)
+    ]
+
+
 def _headline(results: BenchResults, colours: bool) -> dict[str, Any]:
     attack = robust_attack(results)
     sentences = [headline(results, m) for m in results.models]
+    warnings = failed_diagnostics(results)
     if attack is None:
-        return {"sentences": sentences, "tables": []}
+        return {"sentences": sentences, "warnings": warnings, "tables": []}
     tables = []
     for model in results.models:
         what = (
-            f"robust mIoU (per image, the worst case over {_attack_names(results)})"
+            f"{robust_label(results, model)} (per image)"
             if attack == WORST_CASE
             else f"mIoU under {attack}"
         )
         caption = f"{model}: {what}; rows: defense, columns: eps (pixel space)"
         kind = "robust" if attack == WORST_CASE else "miou"
         tables.append(matrix_table(results, model, attack, caption, kind=kind, colours=colours))
-    return {"sentences": sentences, "tables": tables}
+        tables += _dataset_level(results, model, colours)
+    return {"sentences": sentences, "warnings": warnings, "tables": tables}
+
+
+def _scores(results: BenchResults, colours: bool) -> list[Any]:
+    """aAcc, mAcc and the mean per-image mIoU matrices, where the cells have them."""
+    return [
+        matrix_table(
+            results,
+            model,
+            attack,
+            f"{model} / {attack}: {title}; rows: defense, columns: eps",
+            metric=metric,
+            colours=colours,
+        )
+        for model in results.models
+        for attack in results.attacks
+        for metric, title in EXTRA_SCORES
+        if has_score(results, metric, model, attack)
+    ]
+
+
+def _checks(results: BenchResults) -> dict[str, Any]:
+    """The sanity findings, the warnings box and the diagnostics table of the page."""
+    return {
+        "warnings": warning_messages(results),
+        "diagnostic_columns": [*DIAGNOSTIC_COLUMNS, "message"],
+        "diagnostics": diagnostic_rows(results),
+    }
 
 
 def _matrices(results: BenchResults, colours: bool) -> list[Any]:
@@ -262,6 +318,8 @@ def render_html(
         "charts": charts,
         "headline": _headline(results, drawing),
         "matrices": _matrices(results, drawing),
+        "scores": _scores(results, drawing),
+        "checks": _checks(results),
         "safety": _safety(results, drawing),
         "gallery": build_gallery(Path(out), results, size=size),
         "gallery_columns": COLUMNS,

@@ -7,12 +7,23 @@ import io
 
 from robustseg.bench.results import BenchResults, eps_label, format_value
 from robustseg.report.best import marked_matrix
-from robustseg.report.headline import headline
+from robustseg.report.diagnostics import (
+    DIAGNOSTIC_COLUMNS,
+    diagnostic_rows,
+    failed_diagnostics,
+)
+from robustseg.report.headline import headline, matrix_title
+from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, has_score
 
 __all__ = ["matrix_csv", "matrix_markdown"]
 
-#: The matrices of ``matrix.md``: ``(metric, title, lower is better)``.
-_METRICS = (("miou", "mIoU", False), ("obstacle_as_free", "obstacle predicted free", True))
+#: The matrices of ``matrix.md`` after mIoU: ``(metric, title, lower is better)``; each only
+#: where a cell of the model has it.
+_METRICS = (
+    (DATASET_LEVEL[0], DATASET_LEVEL[1] + " (greedy over the attack's runs)", False),
+    *[(name, title, False) for name, title in EXTRA_SCORES],
+    ("obstacle_as_free", "obstacle predicted free", True),
+)
 
 
 def matrix_csv(results: BenchResults) -> str:
@@ -38,12 +49,15 @@ def matrix_csv(results: BenchResults) -> str:
 
 
 def _table(results: BenchResults, model: str, attack: str) -> list[str]:
-    lines: list[str] = []
+    """The mIoU matrix of (model, attack), then each further score's matrix that applies."""
+    tables = [("miou", matrix_title(results, model, attack), False)]
     for metric, title, lower in _METRICS:
+        if has_score(results, metric, model, attack):
+            tables.append((metric, f"{model} / {attack}: {title}", lower))
+    lines: list[str] = []
+    for metric, title, lower in tables:
         rows = marked_matrix(results, model, attack, metric, lower_is_better=lower)
-        if metric != "miou" and all(v is None for _, cells in rows for v, _ in cells):
-            continue  # no free-space class: no safety rates
-        lines += ["", f"## {model} / {attack}: {title}", ""]
+        lines += ["", f"## {title}", ""]
         lines.append("| " + " | ".join(["defense", *map(eps_label, results.eps)]) + " |")
         lines.append("|" + "|".join(["---"] + ["---:"] * len(results.eps)) + "|")
         for defense, cells in rows:
@@ -52,12 +66,33 @@ def _table(results: BenchResults, model: str, attack: str) -> list[str]:
     return lines
 
 
+def _checks(results: BenchResults) -> list[str]:
+    """The sanity checks (a warning in bold) and the gradient-masking diagnostics table."""
+    lines = ["", "## Sanity checks", ""]
+    lines += [
+        f"- **warning: {f.message}**" if f.level == "warning" else f"- {f.level}: {f.message}"
+        for f in results.sanity
+    ]
+    if results.diagnostics:
+        lines += ["", "## Gradient-masking diagnostics", ""]
+        lines.append("| " + " | ".join([*DIAGNOSTIC_COLUMNS, "message"]) + " |")
+        lines.append("|" + "|".join(["---"] * 3 + ["---:"] * 3 + ["---", "---"]) + "|")
+        for cells, passed, message in diagnostic_rows(results):
+            result = cells[-1] if passed else f"**{cells[-1]}**"
+            lines.append("| " + " | ".join([*cells[:-1], result, message]) + " |")
+    return lines
+
+
 def matrix_markdown(results: BenchResults) -> str:
     """The matrices as Markdown: defenses as rows, eps as columns, the best of a column bold.
 
-    The headline (the most robust defense per model) comes first, then per model and attack
-    the mIoU table and, for data with a free-space class, the obstacle-predicted-free rates;
-    the sanity checks last.
+    The headline (the most robust defense per model, and a bold warning per failed
+    gradient-masking diagnostic) comes first, then per model and attack the mIoU table (the
+    ``worst-case`` one titled as the robust mIoU, naming the attacks it is the worst case
+    of), the dataset-level worst case where the attack recorded one (``sea``), aAcc, mAcc,
+    the mean per-image mIoU and, for data with a free-space class, the
+    obstacle-predicted-free rates; the sanity checks (warnings in bold) and the diagnostics
+    table last.
 
     Args:
         results: the bench results.
@@ -75,10 +110,9 @@ def matrix_markdown(results: BenchResults) -> str:
     if not results.complete:
         lines.append(f"\n**Partial run**: {len(results.missing)} cells missing.")
     lines += ["", *[headline(results, model) for model in results.models]]
+    lines += [f"\n**Warning: {sentence}**" for sentence in failed_diagnostics(results)]
     for model in results.models:
         for attack in results.attacks:
             lines += _table(results, model, attack)
-    lines += ["", "## Sanity checks", ""]
-    lines += [f"- {f.level}: {f.message}" for f in results.sanity]
-    lines.append("")
+    lines += [*_checks(results), ""]
     return "\n".join(lines)

@@ -3,18 +3,85 @@
 from __future__ import annotations
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
+from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.results import BenchResults, eps_label, format_value
 from robustseg.report.best import marked_matrix
+from robustseg.report.diagnostics import (
+    DIAGNOSTIC_COLUMNS,
+    diagnostic_rows,
+    failed_diagnostics,
+)
+from robustseg.report.headline import matrix_title
+from robustseg.report.scores import DATASET_LEVEL, dataset_level_attacks, score_columns, score_rows
 
 __all__ = ["print_matrices"]
 
-_LEVEL_STYLES = {"warning": "yellow", "ok": "green"}
+_LEVEL_STYLES = {"warning": "bold yellow", "ok": "green"}
+
+
+def _matrix(results: BenchResults, model: str, attack: str, metric: str) -> Table:
+    table = Table()
+    table.add_column("defense", style="bold")
+    for eps in results.eps:
+        table.add_column(eps_label(eps), justify="right")
+    for defense, cells in marked_matrix(results, model, attack, metric):
+        texts = [
+            f"[green]{format_value(v)}[/green]" if best else format_value(v) for v, best in cells
+        ]
+        table.add_row(escape(defense), *texts)
+    return table
+
+
+def _scores_table(results: BenchResults, model: str, eps: float) -> Table:
+    """mIoU beside aAcc, mAcc and the mean per-image mIoU (and SEA's dataset-level worst
+    case) at ``eps``, with the clean scores."""
+    columns = score_columns(results, model)
+    table = Table()
+    table.add_column("row", style="bold")
+    table.add_column("defense", style="bold")
+    for _, title in columns:
+        table.add_column(title, justify="right")
+    for row, defense, values in score_rows(results, model, eps):
+        table.add_row(escape(row), escape(defense), *[format_value(v) for v in values])
+    return table
+
+
+def _title(console: Console, title: str) -> None:
+    """A table's title on its own line (a title inside a narrow table would wrap)."""
+    console.print(f"[italic]{escape(title)}[/italic]")
+
+
+def _print_checks(results: BenchResults, console: Console) -> None:
+    """The sanity findings, the diagnostics table and a red line per failed diagnostic."""
+    for finding in results.sanity:
+        style = _LEVEL_STYLES.get(finding.level, "")
+        message = escape(finding.message)
+        console.print(f"[{style}]{finding.level}[/{style}]: {message}" if style else message)
+    if not results.diagnostics:
+        return
+    table = Table()
+    for name in DIAGNOSTIC_COLUMNS:
+        table.add_column(name, justify="right" if "mIoU" in name or name == "eps" else "left")
+    for cells, passed, _ in diagnostic_rows(results):
+        result = "[green]passed[/green]" if passed else "[bold red]FAILED[/bold red]"
+        table.add_row(*map(escape, cells[:-1]), result)
+    _title(console, "Gradient-masking diagnostics")
+    console.print(table)
+    for sentence in failed_diagnostics(results):
+        console.print(f"[bold red]warning: {escape(sentence)}[/bold red]")
 
 
 def print_matrices(results: BenchResults, console: Console | None = None) -> None:
-    """Print each mIoU matrix (the best of a column in green) and the sanity checks.
+    """Print each mIoU matrix (the best of a column in green), the scores beside mIoU, the
+    sanity checks and the gradient-masking diagnostics.
+
+    The ``worst-case`` matrix is titled as the robust mIoU with the attacks it is the worst
+    case of; an attack that recorded a dataset-level worst case (``sea``) gets that matrix
+    right after its own. Per model, one table gives aAcc, mAcc and the mean per-image mIoU
+    beside mIoU at the main eps (the eps closest to 0.01). A failed diagnostic is a red line.
 
     Args:
         results: the bench results.
@@ -22,22 +89,18 @@ def print_matrices(results: BenchResults, console: Console | None = None) -> Non
     """
     console = console or Console()
     for model in results.models:
+        levels = dataset_level_attacks(results, model)
         for attack in results.attacks:
-            table = Table(title=f"{model} / {attack}: mIoU", title_justify="left")
-            table.add_column("defense", style="bold")
-            for eps in results.eps:
-                table.add_column(eps_label(eps), justify="right")
-            for defense, cells in marked_matrix(results, model, attack):
-                texts = [
-                    f"[green]{format_value(v)}[/green]" if best else format_value(v)
-                    for v, best in cells
-                ]
-                table.add_row(defense, *texts)
-            console.print(table)
+            _title(console, matrix_title(results, model, attack))
+            console.print(_matrix(results, model, attack, "miou"))
+            if attack in levels:
+                _title(console, f"{model} / {attack}: {DATASET_LEVEL[1]} (greedy over its runs)")
+                console.print(_matrix(results, model, attack, DATASET_LEVEL[0]))
+        eps = main_eps(results.eps)
+        if eps is not None and results.cells:
+            names = ", ".join(title for _, title in score_columns(results, model))
+            _title(console, f"{model}, clean and at eps {eps:g}: {names}")
+            console.print(_scores_table(results, model, eps))
     if not results.complete:
         console.print(f"[yellow]Partial result: {len(results.missing)} cells missing.[/yellow]")
-    for finding in results.sanity:
-        style = _LEVEL_STYLES.get(finding.level, "")
-        console.print(
-            f"[{style}]{finding.level}[/{style}]: {finding.message}" if style else finding.message
-        )
+    _print_checks(results, console)

@@ -29,7 +29,9 @@ def make_results(
     """Results whose cells are ``scores[(model, defense, attack, eps)] = miou``.
 
     The clean (eps 0) score of a (model, defense) is keyed under any attack and repeated
-    under every attack row (``worst-case`` included), as the bench does.
+    under every attack row (``worst-case`` included), as the bench does. The other scores
+    follow from mIoU (:func:`scores_of`); a ``worst-case`` cell names the listed attacks in
+    ``worst_of``.
     """
     config = {
         "dataset": "synthetic-indoor",
@@ -52,6 +54,9 @@ def make_results(
         rows = results.attacks if e == 0 else [attack]
         for row in rows:
             results.cells.append(_cell(model, defense, row, e, miou))
+    for cell in results.cells:
+        if cell.attack == WORST_CASE:
+            cell.worst_of = [a for a in results.attacks if a != WORST_CASE]
     if trained:
         results.trainings = [
             TrainingRecord(
@@ -61,6 +66,31 @@ def make_results(
             for d in results.defenses
         ]
     return results
+
+
+def scores_of(miou: float) -> dict[str, float]:
+    """The scores beside mIoU of a factory cell: aAcc = mIoU, mAcc and the mean per-image
+    mIoU a little below (distinct numbers, so a test sees which one a table shows)."""
+    return {
+        "pixel_accuracy": miou,
+        "mean_class_accuracy": round(miou - 0.011, 6),
+        "mean_image_miou": round(miou - 0.022, 6),
+    }
+
+
+def make_diagnostic(passed: bool = False, **changes: Any) -> dict[str, Any]:
+    """A record of ``BenchResults.diagnostics`` (a failed more-iterations check by default)."""
+    record: dict[str, Any] = {
+        "model": "segformer",
+        "defense": "at",
+        "check": "more-iterations",
+        "eps": 0.01,
+        "value": 0.741,
+        "reference": 0.789,
+        "passed": passed,
+        "message": "twice the iterations lower mIoU by 0.048: the attack had not converged",
+    }
+    return {**record, **changes}
 
 
 def _cell(model: str, defense: str, attack: str, eps: float, miou: float) -> CellResult:
@@ -73,7 +103,6 @@ def _cell(model: str, defense: str, attack: str, eps: float, miou: float) -> Cel
         kind=kind,
         miou=miou,
         per_class_iou={name: miou for name in CLASS_NAMES},
-        pixel_accuracy=miou,
         obstacle_as_free=round(1 - miou, 6),
         free_as_obstacle=round((1 - miou) / 2, 6),
         num_images=4,
@@ -81,6 +110,7 @@ def _cell(model: str, defense: str, attack: str, eps: float, miou: float) -> Cel
         train_hash=f"t-{model}-{defense}",
         cell_hash=f"c-{model}-{defense}-{attack}-{eps:g}",
         seed=7,
+        **scores_of(miou),
     )
 
 

@@ -90,6 +90,7 @@ def test_results_come_first_and_the_run_last(report: dict[str, Any]) -> None:
     assert section_ids(page) == [
         "headline",
         "matrices",
+        "scores",
         "safety",
         "gallery",
         "sanity",
