@@ -1,8 +1,8 @@
 """Adversarial attacks in pixel space [0, 1]; registry ``ATTACKS``.
 
-Built-in entries: ``fgsm``, ``pgd``, ``bim``, ``segpgd``, ``cospgd`` and the torchattacks
-adapter's ``ta:<ClassName>`` (for example ``ta:PGD``; torchattacks is imported only when
-such an entry is created). Every attack is an :class:`Attack`::
+Built-in entries: ``fgsm``, ``pgd``, ``bim``, ``segpgd``, ``cospgd``, ``apgd``, ``sea`` and
+the torchattacks adapter's ``ta:<ClassName>`` (for example ``ta:PGD``; torchattacks is
+imported only when such an entry is created). Every attack is an :class:`Attack`::
 
     >>> import torch
     >>> from robustseg import ATTACKS
@@ -11,28 +11,33 @@ such an entry is created). Every attack is an :class:`Attack`::
     ('pgd', 'linf')
 
 Losses are a registry of their own, :data:`~robustseg.attacks.losses.LOSSES`
-(``ce``, ``segpgd``, ``cospgd``); targeted goals are in :mod:`robustseg.attacks.targets`.
+(``ce``, ``segpgd``, ``cospgd``, ``masked-ce``, ``balanced-masked-ce``, ``js``); targeted
+goals are in :mod:`robustseg.attacks.targets`.
 The building blocks of attack and defense plugins are public and stable: the step loop
 (:mod:`robustseg.attacks.steps`), the input checks (:mod:`robustseg.attacks.checks`),
 the random source (:mod:`robustseg.seeding`) and the argument checks
 (:mod:`robustseg.validation`).
 """
 
+from robustseg.attacks.apgd import APGD
 from robustseg.attacks.base import Attack
 from robustseg.attacks.bim import BIM
 from robustseg.attacks.cospgd import CosPGD
 from robustseg.attacks.fgsm import FGSM
 from robustseg.attacks.losses import LOSSES
 from robustseg.attacks.pgd import PGD
+from robustseg.attacks.sea import SEA, dataset_level_worst, per_image_worst
 from robustseg.attacks.segpgd import SegPGD
 from robustseg.attacks.targets import TARGET_GOALS, make_target
 from robustseg.attacks.torchattacks_adapter import SUPPORTED, UNSUPPORTED, TorchAttack
 
 __all__ = [
+    "APGD",
     "BIM",
     "FGSM",
     "LOSSES",
     "PGD",
+    "SEA",
     "SUPPORTED",
     "TARGET_GOALS",
     "UNSUPPORTED",
@@ -40,5 +45,7 @@ __all__ = [
     "CosPGD",
     "SegPGD",
     "TorchAttack",
+    "dataset_level_worst",
     "make_target",
+    "per_image_worst",
 ]

@@ -33,9 +33,13 @@ from robustseg.seeding import RandomSource
 
 __all__ = [
     "L2_DIVISION_EPS",
+    "declares",
+    "direction_",
     "iterate",
     "loss_arguments",
     "loss_gradient",
+    "per_image_loss",
+    "per_image_loss_gradient",
     "per_image_score",
     "project_",
     "random_start",
@@ -74,12 +78,17 @@ def random_start(images: torch.Tensor, eps: float, norm: str, rng: RandomSource)
     return delta.add_(images).clamp_(0.0, 1.0)
 
 
-def wants_clean_logits(loss_fn: Callable[..., Any]) -> bool:
-    """Whether the attack loss ``loss_fn`` names a ``clean_logits`` parameter."""
+def declares(loss_fn: Callable[..., Any], name: str) -> bool:
+    """Whether the attack loss ``loss_fn`` names a parameter ``name`` (``**unused`` aside)."""
     try:
-        return "clean_logits" in inspect.signature(loss_fn).parameters
+        return name in inspect.signature(loss_fn).parameters
     except (TypeError, ValueError):
         return False
+
+
+def wants_clean_logits(loss_fn: Callable[..., Any]) -> bool:
+    """Whether the attack loss ``loss_fn`` names a ``clean_logits`` parameter."""
+    return declares(loss_fn, "clean_logits")
 
 
 def loss_arguments(
@@ -238,6 +247,88 @@ def iterate(
         del grad
     adv.requires_grad_(False)
     return adv
+
+
+def per_image_loss(
+    loss_fn: Callable[..., torch.Tensor],
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    **loss_args: Any,
+) -> torch.Tensor:
+    """The loss of each image: ``[B]``, the mean over its valid pixels for built-in losses.
+
+    A loss that declares ``reduction`` is called once with ``reduction="none"`` and its
+    per-pixel map is averaged over each image's valid pixels (an image without any gets
+    0). Any other loss is called once per image slice of ``logits`` (and of
+    ``clean_logits``). Either way from the given logits: no forward here.
+
+    Args:
+        loss_fn: an attack loss (see :mod:`robustseg.attacks.losses`).
+        logits: ``[B, C, H, W]``.
+        labels: ``[B, H, W]`` labels (or the target mask when targeted).
+        **loss_args: ``step``, ``steps``, ``ignore_index``, ``targeted`` and the rest of
+            :func:`loss_arguments`.
+
+    Returns:
+        ``[B]`` values, differentiable where ``logits`` is.
+    """
+    if declares(loss_fn, "reduction"):
+        per_pixel = loss_fn(logits, labels, reduction="none", **loss_args)
+        counts = (labels != loss_args["ignore_index"]).sum(dim=(1, 2)).clamp_(min=1)
+        return per_pixel.flatten(1).sum(dim=1) / counts
+    clean = loss_args.pop("clean_logits", None)
+    values = []
+    for i in range(logits.shape[0]):
+        extra = {} if clean is None else {"clean_logits": clean[i : i + 1]}
+        values.append(loss_fn(logits[i : i + 1], labels[i : i + 1], **loss_args, **extra))
+    return torch.stack(values).flatten()
+
+
+def per_image_loss_gradient(
+    forward: Forward,
+    loss_fn: Callable[..., torch.Tensor],
+    x: torch.Tensor,
+    labels: torch.Tensor,
+    *,
+    backward: bool = True,
+    **loss_args: Any,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Per-image losses at ``x``, their gradient and the logits: one forward, one backward.
+
+    The gradient is that of the sum of the per-image losses (:func:`per_image_loss`), so
+    each image's gradient is its own loss's, whatever its batch-mates; taken with respect
+    to ``x`` only, as in :func:`loss_gradient`.
+
+    Args:
+        forward: ``forward(x) -> logits``.
+        loss_fn: an attack loss.
+        x: the point to evaluate at.
+        labels: ``[B, H, W]`` labels (or the target mask when targeted).
+        backward: ``False`` to skip the backward (the gradient is then ``None``).
+        **loss_args: as for :func:`per_image_loss`.
+
+    Returns:
+        ``(values [B] detached, gradient like x or None, logits detached)``.
+    """
+    with torch.enable_grad() if backward else torch.no_grad():
+        x.requires_grad_(backward)
+        logits = forward(x)
+        values = per_image_loss(loss_fn, logits, labels, **loss_args)
+        grad = torch.autograd.grad(values.sum(), x)[0] if backward else None
+    x.requires_grad_(False)
+    return values.detach(), grad, logits.detach()
+
+
+def direction_(grad: torch.Tensor, norm: str) -> torch.Tensor:
+    """``grad`` turned, in place, into the steepest-ascent direction of unit step.
+
+    L-inf: its sign; L2: ``grad / ||grad||_2`` per image (a zero gradient stays zero).
+    """
+    if norm == "linf":
+        return grad.sign_()
+    batch = grad.shape[0]
+    grad_norms = grad.view(batch, -1).norm(p=2, dim=1) + L2_DIVISION_EPS
+    return grad.div_(grad_norms.view(batch, 1, 1, 1))
 
 
 def per_image_score(
