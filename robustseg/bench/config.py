@@ -59,10 +59,12 @@ from robustseg.validation import (
     close_names,
     config_errors,
     field_check,
+    parse_bool,
 )
 
 __all__ = [
     "DEFAULT_EPS",
+    "LATER_KEYS",
     "BenchConfig",
     "ComponentSpec",
     "load_config",
@@ -72,6 +74,10 @@ __all__ = [
 ]
 
 DEFAULT_EPS = (0.0, 0.005, 0.01, 0.02, 0.05)
+#: Keys added after results directories existed, with their defaults: left out of
+#: :meth:`BenchConfig.to_dict` at their defaults, so older directories keep their config
+#: hash (and bench.json / results.json their config).
+LATER_KEYS: dict[str, Any] = {"strong": False, "strong_steps": None, "diagnostics": None}
 
 
 @dataclass(frozen=True)
@@ -284,6 +290,15 @@ class BenchConfig:
             it is no part of the config hash or of any cache key.
         device: ``auto``, ``cpu``, ``cuda``, ``cuda:1``...
         seed: seeds data, initialisation, training and attacks.
+        strong: the strong evaluation: every training is also attacked with ``sea`` (and,
+            with adv-lib installed and at least 3 classes, the supported ``advlib:*``
+            entries), so the ``worst-case`` row covers them (see
+            :mod:`robustseg.bench.strong`).
+        strong_steps: the iterations of each of SEA's runs under ``strong`` (``None``:
+            sea's own default).
+        diagnostics: run the gradient-masking diagnostics
+            (:mod:`robustseg.bench.diagnostics`); ``None`` (default) runs them with
+            ``strong``.
 
     Raises:
         ConfigError: an unknown key or a bad value, naming the key.
@@ -314,14 +329,28 @@ class BenchConfig:
     max_memory: Annotated[int | str | None, field_check(_parse_max_memory)] = None
     device: _Name = "auto"
     seed: _Limit = 0
+    strong: Annotated[bool, field_check(parse_bool)] = False
+    strong_steps: Annotated[int | None, field_check(check_int, optional=True, minimum=1)] = None
+    diagnostics: Annotated[bool | None, field_check(parse_bool, optional=True)] = None
+
+    @property
+    def runs_diagnostics(self) -> bool:
+        """Whether the gradient-masking diagnostics run: ``diagnostics``, else ``strong``."""
+        return self.strong if self.diagnostics is None else self.diagnostics
 
     def with_overrides(self, **overrides: Any) -> BenchConfig:
         """A copy with some keys replaced (values parsed as in a TOML file)."""
         return from_mapping(overrides, base=self)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable form that :func:`from_mapping` reads back (every field)."""
-        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        """A JSON-serialisable form that :func:`from_mapping` reads back: every field, but
+        the :data:`LATER_KEYS` at their defaults (so the form, and the config hash, of a
+        config that does not set them is what it was before they existed)."""
+        return {
+            f.name: _plain(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if not (f.name in LATER_KEYS and getattr(self, f.name) == LATER_KEYS[f.name])
+        }
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys) of :meth:`to_dict`."""

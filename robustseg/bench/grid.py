@@ -11,6 +11,7 @@ from robustseg.bench._data import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.identity import CacheKeys, config_hash
+from robustseg.bench.strong import with_strong
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import distributed as _dist
 from robustseg.registry import MODELS, check_arguments
@@ -29,7 +30,7 @@ class PreparedGrid:
     or reads a test image.
 
     Attributes:
-        config: the bench config.
+        config: the bench config, with the attacks ``strong`` adds.
         train_set: the training split.
         val_set: the validation split, or ``None``.
         test_split: the test split as built (not loaded).
@@ -78,7 +79,9 @@ def prepare(config: BenchConfig) -> PreparedGrid:
     """Check names and arguments, build the splits and the cache keys of a bench config.
 
     Every component is created (every attack at every eps) before any work starts, so bad
-    arguments (``steps=0``, ``lam=-1``, ...) fail now, not hours later.
+    arguments (``steps=0``, ``lam=-1``, ...) fail now, not hours later. With ``strong``
+    the grid's config is the given one with the strong attacks appended
+    (:func:`~robustseg.bench.strong.with_strong`); ``config_hash`` stays the given one's.
 
     Raises:
         ConfigError: unknown names or bad arguments.
@@ -100,8 +103,10 @@ def prepare(config: BenchConfig) -> PreparedGrid:
             config.val_split,
         )
     test_split = build_split(config, config.test_split, train=False)
+    given_hash = config_hash(config)  # of the config as given: bench.json's
+    config = with_strong(config, test_split.num_classes)  # strong: sea (+ adv-lib) attacks
     keys = CacheKeys(config, train_set, val_set, test_split)
-    prep = PreparedGrid(config, train_set, val_set, test_split, keys, config_hash(config), device)
+    prep = PreparedGrid(config, train_set, val_set, test_split, keys, given_hash, device)
     for model_spec, defense_spec in prep.blocks():  # creates (checks) every component
         train_hash = keys.train_hash(model_spec, defense_spec)
         for attack_spec, eps in prep.cell_plan():

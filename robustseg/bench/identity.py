@@ -267,14 +267,24 @@ class CacheKeys:
             )
         return self._train[memo]
 
+    def attack_identity(self, attack: ComponentSpec, eps: float) -> dict[str, Any]:
+        """The resolved identity of ``attack`` at ``eps`` (:func:`attack_identity`), memoised."""
+        memo = (_spec_key(attack), float(eps))
+        if memo not in self._attacks:
+            self._attacks[memo] = attack_identity(attack, eps, self.config.seed)
+        return self._attacks[memo]
+
     def cell_hash(self, train_hash: str, attack: ComponentSpec | None, eps: float) -> str:
         """The key of one cell: a training scored clean (``attack=None``) or attacked."""
-        identity = None
-        if attack is not None:
-            memo = (_spec_key(attack), float(eps))
-            if memo not in self._attacks:
-                self._attacks[memo] = attack_identity(attack, eps, self.config.seed)
-            identity = self._attacks[memo]
+        identity = None if attack is None else self.attack_identity(attack, eps)
+        return self.evaluation_hash(train_hash, identity, eps)
+
+    def evaluation_hash(
+        self, train_hash: str, identity: dict[str, Any] | None, eps: float, **extra: Any
+    ) -> str:
+        """The key of an evaluation of a training on the test split under the attack whose
+        resolved identity is ``identity`` (``None``: clean); ``extra`` entries (plain
+        values) tell apart evaluations that are no cell of the grid (a diagnostic's)."""
         return stable_hash(
             {
                 "train_hash": train_hash,
@@ -284,6 +294,7 @@ class CacheKeys:
                 "seed": self.config.seed,
                 "versions": self.versions,
                 "pipeline": self.pipeline,
+                **extra,
             }
         )
 

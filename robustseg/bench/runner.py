@@ -21,6 +21,7 @@ from rich.console import Console
 
 from robustseg._atomic import atomic_write_json
 from robustseg._provenance import source_digest, stable_hash
+from robustseg.bench import diagnostics
 from robustseg.bench.assemble import assemble
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.grid import PreparedGrid, prepare
@@ -60,6 +61,10 @@ def run_bench(
         merge: only assemble the reports from the cache (after ``--shard`` runs): nothing
             is trained or evaluated; what is not cached is listed in ``results.missing``.
 
+    With ``strong`` (or ``diagnostics``) the gradient-masking diagnostics
+    (:mod:`robustseg.bench.diagnostics`) run after the grid, in this process (workers and
+    shards compute the grid only; ``merge`` reports the diagnostics already cached).
+
     Returns:
         The :class:`~robustseg.bench.results.BenchResults`, also written to results.json.
 
@@ -74,9 +79,15 @@ def run_bench(
     console = console or Console(quiet=not progress)
     store = BenchStore(config.out)
     _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=overwrite))
-    summary = WalkSummary() if merge else _compute(prep, store, progress, console, started)
+    probes = diagnostics.plan(prep)  # checked before any work
+    summary = WalkSummary() if merge else _compute(prep, store, progress, console, started, probes)
+    if probes and not merge:
+        summary.diagnostics, spent = diagnostics.run_diagnostics(
+            prep, store, probes, console=console
+        )
+        summary.seconds["eval"] += spent
     results = _dist.run_on_main(
-        lambda: assemble(prep, store, seconds=summary.seconds, started=started)
+        lambda: _assemble(prep, store, probes, seconds=summary.seconds, started=started)
     )
     if main:
         _publish(results, store, summary)
@@ -88,7 +99,12 @@ def run_bench(
 
 
 def _compute(
-    prep: PreparedGrid, store: BenchStore, progress: bool, console: Console, started: float
+    prep: PreparedGrid,
+    store: BenchStore,
+    progress: bool,
+    console: Console,
+    started: float,
+    probes: list[diagnostics.Probe],
 ) -> WalkSummary:
     """Train and evaluate what is not cached (one process: a board that never contends)."""
     scheduler = Scheduler(prep, store, SoleBoard(), progress=progress, console=console)
@@ -98,12 +114,25 @@ def _compute(
         summary = scheduler.summary
         done = len(summary.trained) + len(summary.cells) + len(summary.galleries)
         if done > written[0]:
-            partial = assemble(prep, store, seconds=summary.seconds, started=started)
+            partial = _assemble(prep, store, probes, seconds=summary.seconds, started=started)
             atomic_write_json(store.root / "results.json", partial.to_dict())
             written[0] = done
 
     scheduler.on_block = snapshot
     return scheduler.run()
+
+
+def _assemble(
+    prep: PreparedGrid,
+    store: BenchStore,
+    probes: list[diagnostics.Probe],
+    *,
+    seconds: dict[str, float],
+    started: float,
+) -> BenchResults:
+    """The results of the cache, with the gradient-masking diagnostics cached so far."""
+    results = assemble(prep, store, seconds=seconds, started=started)
+    return diagnostics.attach_diagnostics(prep, store, results, probes) if probes else results
 
 
 def _reuse_line(prep: PreparedGrid, summary: WalkSummary, results: BenchResults) -> str:
@@ -129,7 +158,7 @@ def _publish(results: BenchResults, store: BenchStore, summary: WalkSummary) -> 
     """
     content = {k: v for k, v in results.to_dict().items() if k not in ("seconds", "machine")}
     key = stable_hash({"results": content, "report": _report_source_digest()})
-    computed = summary.trained or summary.cells or summary.galleries
+    computed = summary.trained or summary.cells or summary.galleries or summary.diagnostics
     if not computed and store.reports_current(key):
         return
     atomic_write_json(store.root / "results.json", results.to_dict())

@@ -75,12 +75,15 @@ class WalkSummary:
         trained: train hashes trained here.
         cells: cell hashes evaluated here.
         galleries: cell hashes whose gallery was added to an already cached cell.
+        diagnostics: keys of the gradient-masking diagnostics evaluated here (filled by
+            the runner after the walk).
         seconds: time spent training (``train``) and evaluating (``eval``).
     """
 
     trained: list[str] = field(default_factory=list)
     cells: list[str] = field(default_factory=list)
     galleries: list[str] = field(default_factory=list)
+    diagnostics: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=lambda: {"train": 0.0, "eval": 0.0})
 
 

@@ -15,6 +15,7 @@ import torch
 from rich.console import Console
 
 from robustseg._modes import eval_mode
+from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.bench.grid import PreparedGrid
@@ -23,7 +24,14 @@ from robustseg.engine import distributed as _dist
 from robustseg.metrics import per_image_confusion
 from robustseg.registry import ATTACKS, DEFENSES
 
-__all__ = ["Cell", "build_attack", "capture_gallery", "eval_cell", "train_one"]
+__all__ = [
+    "Cell",
+    "build_attack",
+    "capture_gallery",
+    "eval_cell",
+    "evaluate_attack",
+    "train_one",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -122,30 +130,17 @@ def eval_cell(
     """Evaluate one cell with the training's best checkpoint and cache it.
 
     The gallery cell (:meth:`PreparedGrid.is_gallery_cell`) also captures the report's
-    gallery (:func:`capture_gallery`), written just before the cell itself.
+    gallery (:func:`capture_gallery`), written just before the cell itself. The scores are
+    :func:`evaluate_attack`'s (for ``sea``: with its dataset-level worst case).
 
     Returns:
         ``(record, per-image matrices)``.
     """
-    from robustseg.engine import evaluate
-
     what = "clean" if attack_spec is None else f"{attack_spec.display} eps={eps:g}"
     console.print(f"  eval {record['model']} / {record['defense']}: {what}")
-    t0 = time.perf_counter()
-    evaluation = evaluate(
-        model,
-        prep.test_set,
-        attack=build_attack(prep, attack_spec, eps),
-        batch_size=prep.config.eval_batch_size,
-        device=prep.device,
-        progress=progress,
-        max_memory=prep.config.max_memory,
+    info, matrices = evaluate_attack(
+        prep, model, build_attack(prep, attack_spec, eps), progress=progress
     )
-    matrices = evaluation.per_image_confusion.cpu().numpy().astype(np.int64)
-    info: dict[str, Any] = {
-        "seconds": time.perf_counter() - t0,
-        "num_images": int(matrices.shape[0]),
-    }
     if worker is not None:
         info["worker"] = worker
     if _dist.is_main():
@@ -156,6 +151,45 @@ def eval_cell(
             prep.keys.cell_hash(record["train_hash"], attack_spec, eps), info, matrices
         )
     _dist.barrier()
+    return info, matrices
+
+
+def evaluate_attack(
+    prep: PreparedGrid, model: torch.nn.Module, attack: Any, *, progress: bool = False
+) -> Cell:
+    """Score ``model`` on the test split under ``attack`` (``None``: clean), as a cell.
+
+    An attack with several runs (``sea``) is run once: the matrices are its per-image worst
+    case, and the record's ``dataset_level`` holds its dataset-level worst case
+    (:mod:`robustseg.bench._dataset_level`).
+
+    Returns:
+        ``(record, per-image matrices)``: the record has ``seconds`` and ``num_images``.
+    """
+    from robustseg.engine import evaluate
+
+    t0 = time.perf_counter()
+    test_set = prep.test_set
+    if has_runs(attack):  # its runs once, for the per-image and dataset-level worst
+        attack = RunsAttack(attack, test_set.num_classes, test_set.ignore_index)
+    evaluation = evaluate(
+        model,
+        test_set,
+        attack=attack,
+        batch_size=prep.config.eval_batch_size,
+        device=prep.device,
+        progress=progress,
+        max_memory=prep.config.max_memory,
+    )
+    matrices = evaluation.per_image_confusion.cpu().numpy().astype(np.int64)
+    info: dict[str, Any] = {
+        "seconds": time.perf_counter() - t0,
+        "num_images": int(matrices.shape[0]),
+    }
+    if isinstance(attack, RunsAttack):
+        info["dataset_level"] = dataset_level(
+            attack.per_run(), attack.names, test_set.class_names, test_set.free_class
+        )
     return info, matrices
 
 

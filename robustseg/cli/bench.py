@@ -21,6 +21,7 @@ from robustseg.cli._options import (
     parse_eps,
     parse_image_size,
 )
+from robustseg.cli.eval import MaxMemoryOption
 from robustseg.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -61,6 +62,27 @@ ShardOption = Annotated[
         "(one per machine / SLURM array task), then run --merge.",
     ),
 ]
+StrongOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--strong",
+        help="Also attack every training with sea (and, with adv-lib installed and >= 3 "
+        "classes, the advlib:* entries), so the worst-case row is the robust mIoU; runs the "
+        "gradient-masking diagnostics too.",
+        show_default=False,
+    ),
+]
+StrongStepsOption = Annotated[
+    int | None, typer.Option(help="Iterations of each of SEA's runs under --strong.")
+]
+DiagnosticsOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--diagnostics/--no-diagnostics",
+        help="Run the gradient-masking diagnostics (default: with --strong).",
+        show_default=False,
+    ),
+]
 MergeOption = Annotated[
     bool,
     typer.Option("--merge", help="Only assemble the reports from the cache (after --shard runs)."),
@@ -80,6 +102,10 @@ def bench(
     image_size: ImageSizeOption = None,
     device: DeviceOption = None,
     seed: SeedOption = None,
+    strong: StrongOption = None,
+    strong_steps: StrongStepsOption = None,
+    diagnostics: DiagnosticsOption = None,
+    max_memory: MaxMemoryOption = None,
     quick: QuickOption = False,
     overwrite: OverwriteOption = False,
     no_progress: NoProgressOption = False,
@@ -100,6 +126,10 @@ def bench(
         "image_size": parse_image_size(image_size),
         "device": device,
         "seed": seed,
+        "strong": strong,
+        "strong_steps": strong_steps,
+        "diagnostics": diagnostics,
+        "max_memory": max_memory,
     }
     given = {key: value for key, value in flags.items() if value is not None}
     settings = bench_settings(config, given, quick=quick)

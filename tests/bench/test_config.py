@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from robustseg.bench.config import (
+    LATER_KEYS,
     BenchConfig,
     ComponentSpec,
     from_mapping,
@@ -214,7 +215,14 @@ def test_to_dict_of_the_default_run_is_unchanged() -> None:
         "device": "auto",
         "seed": 0,
     }
-    assert list(BenchConfig().to_dict()) == [f.name for f in dataclasses.fields(BenchConfig)]
+    # Every field, but the keys added later while they are at their defaults (so the hash
+    # of a config that does not set them, and its results.json config, stay as they were).
+    names = [f.name for f in dataclasses.fields(BenchConfig)]
+    assert list(BenchConfig().to_dict()) == [n for n in names if n not in LATER_KEYS]
+    assert set(LATER_KEYS) == {"strong", "strong_steps", "diagnostics"}
+    strong = BenchConfig(strong=True, strong_steps=30, diagnostics=False)
+    assert list(strong.to_dict()) == names
+    assert from_mapping(json.loads(strong.to_json())) == strong
 
 
 def test_round_trip_through_json_and_pickle() -> None:

@@ -21,7 +21,7 @@ from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.gallery_data import GALLERY_SIZE, gallery_path, load_gallery, select_worst
-from robustseg.bench.results import WORST_CASE, BenchResults
+from robustseg.bench.results import SCHEMA, WORST_CASE, BenchResults
 from robustseg.cli import main
 from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.metrics import per_image_confusion
@@ -57,7 +57,7 @@ def test_complete_grid_and_reports(finished: tuple[BenchConfig, BenchResults]) -
     ):
         assert (config.out / name).stat().st_size > 0, name
     doc = json.loads((config.out / "results.json").read_text())
-    assert doc["schema"] == "robustseg.bench/1"
+    assert doc["schema"] == SCHEMA
     cell = doc["cells"][0]
     for key in (
         "model",

@@ -1,0 +1,366 @@
+"""Gradient-masking diagnostics: four checks that a defense's robust mIoU is not an artefact.
+
+They run with ``strong`` (or ``diagnostics = true``) on every defended training (every
+defense but ``none``) at the grid's main eps (the eps closest to 0.01, where the report's
+headline is), with the *reference attack*: the strongest iterative attack of the grid
+(``sea``, else ``apgd``, ``pgd``, ``segpgd``, ``cospgd``, ``bim``; else the first listed):
+
+``more-iterations``
+    The reference attack at twice its iterations is not stronger than at its own
+    iterations: passed when ``mIoU(2x) >= mIoU(1x) - 0.005``. More iterations that still
+    lower the mIoU mean the 1x number was not converged (the attack's strength at 2x is
+    above its strength at 1x by more than 0.005 mIoU).
+``large-eps``
+    The reference attack at eps 0.25 drives the mIoU to the floor: passed when
+    ``mIoU(eps 0.25) <= floor``, the floor being the mIoU of the best constant prediction
+    on the test split (every pixel one class), and at least 0.1.
+``transfer``
+    Adversarial images crafted with the reference attack on the grid's ``none`` training
+    of the same model, at the same eps, and applied to the defended model are not
+    stronger than the white-box attacks: passed when ``mIoU(transfer) >= robust mIoU -
+    0.01`` (the robust mIoU is the ``worst-case`` row, or the one attack's row).
+``gradient-free``
+    A gradient-free attack (``random-search`` when registered, else the worst of 8 uniform
+    random points of the eps ball per image) is not stronger than the white-box attacks:
+    passed when ``mIoU(gradient-free) >= robust mIoU - 0.01``.
+
+Each diagnostic evaluation is cached like a cell (under its own key: the attack's identity,
+the eps, and for ``transfer`` the source training), but is no row of the matrices. Its
+record goes to ``BenchResults.diagnostics``; a failed check also adds a
+``SanityFinding("warning", "gradient-masking", message)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from robustseg._modes import eval_mode
+from robustseg._provenance import source_digest
+from robustseg.bench import _noise
+from robustseg.bench._noise import UniformNoise
+from robustseg.bench.config import ComponentSpec
+from robustseg.bench.gallery_data import main_eps
+from robustseg.bench.grid import PreparedGrid
+from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
+from robustseg.bench.store import BenchStore
+from robustseg.bench.units import build_attack, evaluate_attack, load_trained
+from robustseg.engine import distributed as _dist
+from robustseg.metrics import scores_from_confusion
+from robustseg.registry import ATTACKS
+
+__all__ = [
+    "GRADIENT_FREE",
+    "ITERATION_TOLERANCE",
+    "LARGE_EPS",
+    "STRENGTH_TOLERANCE",
+    "Probe",
+    "attach_diagnostics",
+    "constant_floor",
+    "plan",
+    "reference_attack",
+    "run_diagnostics",
+]
+
+#: ``more-iterations``: mIoU points that twice the iterations may still take off.
+ITERATION_TOLERANCE = 0.005
+#: ``transfer`` / ``gradient-free``: mIoU points they may fall below the robust mIoU.
+STRENGTH_TOLERANCE = 0.01
+#: ``large-eps``: the eps that must drive the mIoU to the floor.
+LARGE_EPS = 0.25
+#: ``large-eps``: the lowest floor (the best constant prediction's mIoU may be lower).
+MIN_FLOOR = 0.1
+#: The gradient-free attack used when registered (else :class:`UniformNoise`).
+GRADIENT_FREE = "random-search"
+#: Iterative attacks, strongest first: the first one the grid has is the reference.
+_STRENGTH = ("sea", "apgd", "pgd", "segpgd", "cospgd", "bim")
+#: The arguments that count an attack's iterations (first match in ``describe()``).
+_ITERATION_KEYS = ("steps", "iterations", "n_iter", "max_iter")
+_NOISE_SPEC = ComponentSpec("uniform-noise", {"draws": 8})
+_NONE = "none"
+
+
+@dataclass(frozen=True)
+class Probe:
+    """One diagnostic evaluation of a defended training.
+
+    Attributes:
+        check: ``more-iterations``, ``large-eps``, ``transfer`` or ``gradient-free``.
+        model, defense: the training.
+        attack: the attack evaluated (for ``transfer``: run on the source training).
+        eps: its eps.
+        key: the cache key of the evaluation.
+        source: ``transfer`` only: the ``none`` defense the images are crafted on.
+    """
+
+    check: str
+    model: ComponentSpec
+    defense: ComponentSpec
+    attack: ComponentSpec
+    eps: float
+    key: str
+    source: ComponentSpec | None = None
+
+
+def reference_attack(attacks: Sequence[ComponentSpec]) -> ComponentSpec | None:
+    """The strongest iterative attack of ``attacks`` (see the module docs), else the first."""
+    for name in _STRENGTH:
+        for spec in attacks:
+            if spec.name == name:
+                return spec
+    return attacks[0] if attacks else None
+
+
+def doubled(spec: ComponentSpec, eps: float, seed: int) -> ComponentSpec | None:
+    """``spec`` at twice its iterations (labelled ``<label> x2``), or ``None`` when its
+    ``describe()`` counts none."""
+    described = ATTACKS.create(spec.name, **{"seed": seed, **spec.args, "eps": eps}).describe()
+    for key in _ITERATION_KEYS:
+        value = described.get(key)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return ComponentSpec(spec.name, {**spec.args, key: 2 * value}, f"{spec.display} x2")
+    return None
+
+
+def _gradient_free() -> ComponentSpec:
+    return ComponentSpec(GRADIENT_FREE) if GRADIENT_FREE in ATTACKS.list() else _NOISE_SPEC
+
+
+def _noise_key(prep: PreparedGrid, train_hash: str, eps: float) -> str:
+    attack = UniformNoise(seed=prep.config.seed, eps=eps, **_NOISE_SPEC.args)
+    identity = {
+        "name": _NOISE_SPEC.name,
+        "describe": attack.describe(),
+        "source": source_digest([Path(_noise.__file__)]),
+    }
+    return prep.keys.evaluation_hash(train_hash, identity, eps)
+
+
+def plan(prep: PreparedGrid) -> list[Probe]:
+    """Every diagnostic evaluation of the grid (empty when diagnostics are off).
+
+    Raises:
+        ConfigError: an attack that cannot be created at twice its iterations or at eps
+            0.25 (found before any work starts).
+    """
+    config = prep.config
+    eps = main_eps(config.eps)
+    reference = reference_attack(config.attacks)
+    if not config.runs_diagnostics or eps is None or reference is None:
+        return []
+    twice = doubled(reference, eps, config.seed)
+    none = next((d for d in config.defenses if d.name == _NONE), None)
+    probes: list[Probe] = []
+    for model, defense in prep.blocks():
+        if defense.name == _NONE:
+            continue
+        train = prep.keys.train_hash(model, defense)
+        cell = prep.keys.cell_hash
+        found: list[tuple[str, ComponentSpec, float, str, ComponentSpec | None]] = [
+            ("large-eps", reference, LARGE_EPS, cell(train, reference, LARGE_EPS), None)
+        ]
+        if twice is not None:
+            found.insert(0, ("more-iterations", twice, eps, cell(train, twice, eps), None))
+        if none is not None:
+            source = prep.keys.train_hash(model, none)
+            identity = prep.keys.attack_identity(reference, eps)
+            key = prep.keys.evaluation_hash(train, identity, eps, transfer_from=source)
+            found.append(("transfer", reference, eps, key, none))
+        free = _gradient_free()
+        free_key = _noise_key(prep, train, eps) if free is _NOISE_SPEC else cell(train, free, eps)
+        found.append(("gradient-free", free, eps, free_key, None))
+        probes += [Probe(c, model, defense, a, e, k, s) for c, a, e, k, s in found]
+    return probes
+
+
+class TransferAttack:
+    """Crafts the adversarial images on a source model, whatever model it is called with.
+
+    Args:
+        attack: the attack run on ``source``.
+        source: the model the images are crafted on (run in eval mode).
+    """
+
+    name = "transfer"
+
+    def __init__(self, attack: Any, source: nn.Module) -> None:
+        self.attack, self.source = attack, source
+
+    def describe(self) -> dict[str, Any]:
+        """``{"transfer_of": <the attack's describe()>}``."""
+        return {"transfer_of": self.attack.describe()}
+
+    def __call__(
+        self, model: nn.Module, images: Tensor, labels: Tensor, *, sample_ids: Any = None
+    ) -> Tensor:
+        """The attack's images on the source model (``model`` is only scored on them)."""
+        with eval_mode(self.source):
+            return self.attack(self.source, images, labels, sample_ids=sample_ids)
+
+
+def _probe_attack(prep: PreparedGrid, probe: Probe, source: nn.Module | None) -> Any:
+    if probe.attack == _NOISE_SPEC:
+        return UniformNoise(seed=prep.config.seed, eps=probe.eps, **probe.attack.args)
+    attack = build_attack(prep, probe.attack, probe.eps)
+    return attack if source is None else TransferAttack(attack, source)
+
+
+def run_diagnostics(
+    prep: PreparedGrid, store: BenchStore, probes: Sequence[Probe], *, console: Any = None
+) -> tuple[list[str], float]:
+    """Evaluate the probes that are not cached (their trainings must be finished).
+
+    Under torch.distributed every rank calls this (evaluations are sharded); rank 0 reads
+    the cache and writes.
+
+    Returns:
+        ``(keys evaluated, seconds spent)``.
+    """
+    done: list[str] = []
+    seconds = 0.0
+    models: dict[str, nn.Module] = {}
+
+    def trained(model: ComponentSpec, defense: ComponentSpec) -> nn.Module | None:
+        train_hash = prep.keys.train_hash(model, defense)
+        if train_hash not in models:
+            record = _dist.run_on_main(lambda: store.training_record(train_hash))
+            if record is None:
+                return None
+            models[train_hash] = load_trained(prep, store, record)
+        return models[train_hash]
+
+    for probe in probes:
+        if _dist.run_on_main(lambda p=probe: store.has_cell(p.key)):  # type: ignore[misc]
+            continue
+        target = trained(probe.model, probe.defense)
+        source = trained(probe.model, probe.source) if probe.source is not None else None
+        if target is None or (probe.source is not None and source is None):
+            continue  # a training not finished (a --merge): reported as not run
+        if console is not None:
+            console.print(
+                f"  diagnostic {probe.model.display} / {probe.defense.display}: {probe.check} "
+                f"({probe.attack.display} eps={probe.eps:g})"
+            )
+        info, matrices = evaluate_attack(prep, target, _probe_attack(prep, probe, source))
+        info["diagnostic"] = probe.check
+        if _dist.is_main():
+            store.write_cell(probe.key, info, matrices)
+        _dist.barrier()
+        done.append(probe.key)
+        seconds += float(info["seconds"])
+    return done, seconds
+
+
+def constant_floor(matrices: np.ndarray, class_names: Sequence[str]) -> float:
+    """The ``large-eps`` floor: the mIoU of the best constant prediction (every pixel one
+    class) given the test labels of per-image matrices ``[N, C, C]``, at least 0.1."""
+    counts = torch.from_numpy(matrices.sum(axis=0)).sum(dim=1)  # pixels per true class
+    best = 0.0
+    for c in range(counts.numel()):
+        constant = torch.zeros(counts.numel(), counts.numel(), dtype=torch.int64)
+        constant[:, c] = counts
+        best = max(best, float(scores_from_confusion(constant, class_names).miou))
+    return max(best, MIN_FLOOR)
+
+
+def _robust(results: BenchResults, model: str, defense: str, eps: float) -> float | None:
+    attack = WORST_CASE if WORST_CASE in results.attacks else results.attacks[0]
+    cell = results.cell(model, defense, attack, eps)
+    return None if cell is None else cell.miou
+
+
+def _reference(
+    prep: PreparedGrid, store: BenchStore, results: BenchResults, probe: Probe
+) -> float | None:
+    model, defense = probe.model.display, probe.defense.display
+    if probe.check == "more-iterations":
+        reference = reference_attack(prep.config.attacks)
+        cell = results.cell(model, defense, reference.display, probe.eps) if reference else None
+        return None if cell is None else cell.miou
+    if probe.check == "large-eps":
+        train = prep.keys.train_hash(probe.model, probe.defense)
+        clean = store.cell(prep.keys.cell_hash(train, None, 0.0))
+        return None if clean is None else constant_floor(clean[1], prep.test_split.class_names)
+    return _robust(results, model, defense, probe.eps)
+
+
+def _verdict(probe: Probe, value: float, reference: float) -> tuple[bool, str]:
+    """Whether the check passed, and one sentence about it."""
+    where = f"{probe.model.display}/{probe.defense.display} at eps {probe.eps:g}"
+    if probe.check == "more-iterations":
+        passed = value >= reference - ITERATION_TOLERANCE
+        what = (
+            f"{where}: twice the iterations ({probe.attack.display}) leave mIoU {value:.3f} "
+            f"against {reference:.3f}"
+        )
+        tail = "not converged: the robust mIoU is too high, run more iterations"
+    elif probe.check == "large-eps":
+        passed = value <= reference
+        what = f"{where}: {probe.attack.display} leaves mIoU {value:.3f} (floor {reference:.3f})"
+        tail = "a large eps should break any model: gradient masking likely"
+    else:
+        passed = value >= reference - STRENGTH_TOLERANCE
+        kind = "transfer from none" if probe.check == "transfer" else "gradient-free"
+        what = (
+            f"{where}: {probe.attack.display} ({kind}) leaves mIoU {value:.3f} against the "
+            f"white-box robust mIoU {reference:.3f}"
+        )
+        tail = "it is stronger than the white-box attacks: gradient masking likely"
+    return passed, f"{what}; {'passed' if passed else tail}"
+
+
+def diagnostic_records(
+    prep: PreparedGrid, store: BenchStore, results: BenchResults, probes: Sequence[Probe]
+) -> list[dict[str, Any]]:
+    """The records of the cached probes (``BenchResults.diagnostics``), in plan order."""
+    records = []
+    for probe in probes:
+        cached = store.cell(probe.key)
+        reference = _reference(prep, store, results, probe)
+        if cached is None or reference is None:
+            continue
+        value = float(
+            scores_from_confusion(
+                torch.from_numpy(cached[1].sum(axis=0)), prep.test_split.class_names
+            ).miou
+        )
+        passed, message = _verdict(probe, value, reference)
+        records.append(
+            {
+                "model": probe.model.display,
+                "defense": probe.defense.display,
+                "check": probe.check,
+                "eps": float(probe.eps),
+                "value": value,
+                "reference": float(reference),
+                "passed": passed,
+                "message": message,
+            }
+        )
+    return records
+
+
+def attach_diagnostics(
+    prep: PreparedGrid, store: BenchStore, results: BenchResults, probes: Sequence[Probe]
+) -> BenchResults:
+    """Fill ``results.diagnostics`` from the cache and add a warning per failed check.
+
+    A failed check replaces the sanity checks' "no sign of gradient masking" line.
+    """
+    records = diagnostic_records(prep, store, results, probes)
+    failed = [
+        SanityFinding("warning", "gradient-masking", record["message"])
+        for record in records
+        if not record["passed"]
+    ]
+    sanity = results.sanity
+    if failed:
+        sanity = [f for f in sanity if not (f.level == "ok" and f.check == "all")]
+    return dataclasses.replace(results, diagnostics=records, sanity=[*sanity, *failed])
