@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 
+from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.results import BenchResults, eps_label, format_value
 from robustseg.report.best import marked_matrix
 from robustseg.report.diagnostics import (
@@ -13,15 +14,20 @@ from robustseg.report.diagnostics import (
     failed_diagnostics,
 )
 from robustseg.report.headline import headline, matrix_title
-from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, has_score
+from robustseg.report.scores import (
+    DATASET_LEVEL,
+    has_score,
+    score_columns,
+    score_rows,
+    score_title,
+)
 
 __all__ = ["matrix_csv", "matrix_markdown"]
 
 #: The matrices of ``matrix.md`` after mIoU: ``(metric, title, lower is better)``; each only
-#: where a cell of the model has it.
+#: where a cell of the model and attack has it.
 _METRICS = (
     (DATASET_LEVEL[0], DATASET_LEVEL[1] + " (greedy over the attack's runs)", False),
-    *[(name, title, False) for name, title in EXTRA_SCORES],
     ("obstacle_as_free", "obstacle predicted free", True),
 )
 
@@ -66,6 +72,20 @@ def _table(results: BenchResults, model: str, attack: str) -> list[str]:
     return lines
 
 
+def _scores(results: BenchResults, model: str) -> list[str]:
+    """mIoU beside aAcc, mAcc and the mean per-image mIoU at the main eps, clean rows first."""
+    eps = main_eps(results.eps)
+    if eps is None or not results.cells:
+        return []
+    columns = [title for _, title in score_columns(results, model)]
+    lines = ["", f"## {score_title(results, model, eps)}", ""]
+    lines.append("| " + " | ".join(["row", "defense", *columns]) + " |")
+    lines.append("|" + "|".join(["---", "---"] + ["---:"] * len(columns)) + "|")
+    for row, defense, values in score_rows(results, model, eps):
+        lines.append("| " + " | ".join([row, defense, *map(format_value, values)]) + " |")
+    return lines
+
+
 def _checks(results: BenchResults) -> list[str]:
     """The sanity checks (a warning in bold) and the gradient-masking diagnostics table."""
     lines = ["", "## Sanity checks", ""]
@@ -89,10 +109,10 @@ def matrix_markdown(results: BenchResults) -> str:
     The headline (the most robust defense per model, and a bold warning per failed
     gradient-masking diagnostic) comes first, then per model and attack the mIoU table (the
     ``worst-case`` one titled as the robust mIoU, naming the attacks it is the worst case
-    of), the dataset-level worst case where the attack recorded one (``sea``), aAcc, mAcc,
-    the mean per-image mIoU and, for data with a free-space class, the
-    obstacle-predicted-free rates; the sanity checks (warnings in bold) and the diagnostics
-    table last.
+    of), the dataset-level worst case where the attack recorded one (``sea``) and, for data
+    with a free-space class, the obstacle-predicted-free rates; per model a table of mIoU
+    beside aAcc, mAcc and the mean per-image mIoU, clean and at the main eps (the eps
+    closest to 0.01); the sanity checks (warnings in bold) and the diagnostics table last.
 
     Args:
         results: the bench results.
@@ -114,5 +134,6 @@ def matrix_markdown(results: BenchResults) -> str:
     for model in results.models:
         for attack in results.attacks:
             lines += _table(results, model, attack)
+        lines += _scores(results, model)
     lines += [*_checks(results), ""]
     return "\n".join(lines)

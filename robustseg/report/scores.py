@@ -21,6 +21,7 @@ __all__ = [
     "has_score",
     "score_columns",
     "score_rows",
+    "score_title",
 ]
 
 #: The scores beside mIoU: ``(CellResult field, title)``.
@@ -66,12 +67,19 @@ def dataset_level_attacks(results: BenchResults, model: str) -> list[str]:
 
 
 def score_columns(results: BenchResults, model: str) -> list[tuple[str, str]]:
-    """``(field, title)`` of the scores table of ``model``: mIoU, the extra scores, and the
-    dataset-level worst case where an attack recorded one."""
-    columns = [("miou", "mIoU"), *EXTRA_SCORES]
+    """``(field, title)`` of the scores table of ``model``: mIoU, the extra scores that a cell
+    of the model has, and the dataset-level worst case where an attack recorded one."""
+    columns = [("miou", "mIoU")]
+    columns += [(name, title) for name, title in EXTRA_SCORES if has_score(results, name, model)]
     if dataset_level_attacks(results, model):
         columns.append((DATASET_LEVEL[0], DATASET_LEVEL_COLUMN))
     return columns
+
+
+def score_title(results: BenchResults, model: str, eps: float) -> str:
+    """The title of the scores table: ``"segformer, clean and at eps 0.01: mIoU, aAcc, ..."``."""
+    names = ", ".join(title for _, title in score_columns(results, model))
+    return f"{model}, clean and at eps {eps:g}: {names}"
 
 
 def _values(cell: CellResult | None, columns: list[tuple[str, str]]) -> list[float | None]:

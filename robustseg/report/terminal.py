@@ -15,7 +15,13 @@ from robustseg.report.diagnostics import (
     failed_diagnostics,
 )
 from robustseg.report.headline import matrix_title
-from robustseg.report.scores import DATASET_LEVEL, dataset_level_attacks, score_columns, score_rows
+from robustseg.report.scores import (
+    DATASET_LEVEL,
+    dataset_level_attacks,
+    score_columns,
+    score_rows,
+    score_title,
+)
 
 __all__ = ["print_matrices"]
 
@@ -98,8 +104,7 @@ def print_matrices(results: BenchResults, console: Console | None = None) -> Non
                 console.print(_matrix(results, model, attack, DATASET_LEVEL[0]))
         eps = main_eps(results.eps)
         if eps is not None and results.cells:
-            names = ", ".join(title for _, title in score_columns(results, model))
-            _title(console, f"{model}, clean and at eps {eps:g}: {names}")
+            _title(console, score_title(results, model, eps))
             console.print(_scores_table(results, model, eps))
     if not results.complete:
         console.print(f"[yellow]Partial result: {len(results.missing)} cells missing.[/yellow]")

@@ -64,12 +64,27 @@ def test_markdown_shows_the_scores_beside_miou_and_labels_the_robust_row() -> No
         "| none | **0.810** | 0.430 |",
         "| at | 0.780 | **0.650** |",
     ]
+    rows = _lines_of(
+        text,
+        f"{M}, clean and at eps 0.01: mIoU, aAcc, mAcc, mean per-image mIoU, dataset-level mIoU",
+    )
+    assert (
+        rows[0]
+        == "| row | defense | mIoU | aAcc | mAcc | mean per-image mIoU | dataset-level mIoU |"
+    )
+    assert rows[1:3] == [
+        "| clean | none | 0.810 | 0.810 | 0.799 | 0.788 | - |",
+        "| clean | at | 0.780 | 0.780 | 0.769 | 0.758 | - |",
+    ]
+    expected = []
     for attack in (*ATTACKS, WORST_CASE):
-        attacked, clean = scores_of(ATTACKED[("at", attack)]), scores_of(0.78)
-        for title, metric in zip(("aAcc", "mAcc", "mean per-image mIoU"), clean, strict=True):
-            rows = _lines_of(text, f"{M} / {attack}: {title}")
-            want = f"| at | {clean[metric]:.3f} | **{attacked[metric]:.3f}** |"
-            assert rows[2] == want, (attack, title, rows)
+        for defense in ("none", "at"):
+            miou = ATTACKED[(defense, attack)]
+            level = DATASET_LEVEL.get(defense) if attack == "sea" else None
+            values = [miou, *scores_of(miou).values(), level]
+            texts = ["-" if v is None else f"{v:.3f}" for v in values]
+            expected.append(f"| {attack} | {defense} | " + " | ".join(texts) + " |")
+    assert rows[3:] == expected
     # SEA's dataset-level worst case: next to its own rows, the clean column is clean mIoU.
     assert _lines_of(
         text, f"{M} / sea: dataset-level worst case mIoU (greedy over the attack's runs)"
@@ -193,7 +208,8 @@ def test_a_schema_1_result_renders_what_it_has(tmp_path: Path) -> None:
     results = BenchResults.load(v1)
     text = matrix_markdown(results)
     assert f"## {M} / worst-case: robust mIoU = worst case of pgd, fgsm" in text
-    assert "aAcc" in text and "mAcc" not in text and "per-image" not in text
+    assert f"## {M}, clean and at eps 0.02: mIoU, aAcc\n" in text
+    assert "mAcc" not in text and "per-image" not in text
     write_report(results, tmp_path, gallery_size=0)
     page = parse((tmp_path / "report.html").read_text(encoding="utf-8"))
     assert page.tables_of("pixel_accuracy") and not page.tables_of("mean_class_accuracy")
