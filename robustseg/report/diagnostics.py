@@ -13,7 +13,13 @@ from typing import Any
 
 from robustseg.bench.results import BenchResults
 
-__all__ = ["DIAGNOSTIC_COLUMNS", "diagnostic_rows", "failed_diagnostics", "warning_messages"]
+__all__ = [
+    "DIAGNOSTIC_COLUMNS",
+    "diagnostic_rows",
+    "failed_diagnostics",
+    "failed_messages",
+    "warning_messages",
+]
 
 #: The header of the diagnostics table.
 DIAGNOSTIC_COLUMNS = ("model", "defense", "check", "eps", "mIoU", "reference mIoU", "result")
@@ -24,17 +30,26 @@ def _failed(results: BenchResults) -> list[dict[str, Any]]:
 
 
 def _sentence(diagnostic: dict[str, Any]) -> str:
-    return (
-        f"{diagnostic.get('model')}/{diagnostic.get('defense')} failed the "
-        f"{diagnostic.get('check')} check at eps {_number(diagnostic.get('eps'), 'g')}: "
-        f"{diagnostic.get('message', '')}"
-    )
+    """The warning of a failed check; its message is kept whole, named by the check (and by
+    the model, defense and eps unless the message already starts with them)."""
+    model, defense = diagnostic.get("model"), diagnostic.get("defense")
+    check, message = diagnostic.get("check"), str(diagnostic.get("message", ""))
+    if message.startswith(f"{model}/{defense}"):
+        return f"{check} check failed: {message}"
+    eps = _number(diagnostic.get("eps"), "g")
+    return f"{model}/{defense} failed the {check} check at eps {eps}: {message}"
 
 
 def failed_diagnostics(results: BenchResults) -> list[str]:
-    """One sentence per failed diagnostic: ``"segformer/at failed the transfer check at eps
-    0.01: ..."`` (its message)."""
+    """One warning per failed diagnostic: ``"segformer/at failed the transfer check at eps
+    0.01: <its message>"``."""
     return [_sentence(d) for d in _failed(results)]
+
+
+def failed_messages(results: BenchResults) -> set[str]:
+    """The messages of the failed diagnostics (to leave out the sanity warnings that repeat
+    them where the diagnostics are shown)."""
+    return {str(d.get("message", "")) for d in _failed(results)}
 
 
 def warning_messages(results: BenchResults) -> list[str]:

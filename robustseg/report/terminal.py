@@ -13,6 +13,7 @@ from robustseg.report.diagnostics import (
     DIAGNOSTIC_COLUMNS,
     diagnostic_rows,
     failed_diagnostics,
+    failed_messages,
 )
 from robustseg.report.headline import matrix_title
 from robustseg.report.scores import (
@@ -61,8 +62,12 @@ def _title(console: Console, title: str) -> None:
 
 
 def _print_checks(results: BenchResults, console: Console) -> None:
-    """The sanity findings, the diagnostics table and a red line per failed diagnostic."""
+    """The sanity findings, the diagnostics table and a red line per failed diagnostic (the
+    sanity warning that repeats a failed diagnostic is that red line)."""
+    repeated = failed_messages(results)
     for finding in results.sanity:
+        if finding.level == "warning" and finding.message in repeated:
+            continue
         style = _LEVEL_STYLES.get(finding.level, "")
         message = escape(finding.message)
         console.print(f"[{style}]{finding.level}[/{style}]: {message}" if style else message)

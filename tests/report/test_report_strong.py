@@ -145,7 +145,7 @@ def test_terminal_prints_the_scores_table_the_robust_label_and_a_red_warning() -
     assert warning.startswith("\x1b[1;31mwarning: ")  # bold red
     assert f"warning: {M}/at failed the more-iterations check at eps 0.01: {failed}" in plain
     assert "FAILED" in plain and "passed" in plain
-    assert f"warning: {failed}" in plain  # the sanity line as well
+    assert plain.count(failed) == 1  # the sanity warning repeating it is that red line
 
 
 def test_terminal_without_new_scores_or_diagnostics() -> None:
@@ -232,3 +232,15 @@ def test_show_prints_the_scores_and_the_failed_check(
     out = " ".join(capsys.readouterr().out.split())  # rich wraps long lines
     assert ROBUST in out and "(diff)" in out
     assert out.count(make_diagnostic()["message"]) == 2  # once per directory
+
+
+def test_a_message_that_names_its_model_is_not_prefixed_again() -> None:
+    from robustseg.report.diagnostics import failed_diagnostics, warning_messages
+
+    results = strong_results(diagnostics=False)
+    message = f"{M}/at at eps 0.01: sea x2 leaves mIoU 0.60 against 0.65; not converged"
+    results.diagnostics = [make_diagnostic(message=message), make_diagnostic(True)]
+    assert failed_diagnostics(results) == [f"more-iterations check failed: {message}"]
+    assert warning_messages(results) == [f"more-iterations check failed: {message}"]
+    results.sanity.append(SanityFinding("warning", "gradient-masking", message))
+    assert warning_messages(results) == [message]  # the sanity warning already says it
