@@ -46,7 +46,7 @@ import dataclasses
 import importlib
 import inspect
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, Optional
 
 import torch
 from torch import Tensor
@@ -151,13 +151,16 @@ def _advlib_name(key: str) -> str:
     return "_".join(_GREEK.get(part, part) for part in key.split("_"))
 
 
-def _check_value(key: str, value: Any, default: Any) -> Any:
-    """``value`` checked against the type of adv-lib's default for ``key``."""
-    if isinstance(default, bool):
+def _check_value(key: str, value: Any, parameter: inspect.Parameter) -> Any:
+    """``value`` checked against adv-lib's annotation (or default) of the parameter."""
+    kind = parameter.annotation
+    if kind is inspect.Parameter.empty:
+        kind = type(parameter.default)
+    if kind is bool:
         return check_bool(key, value)
-    if isinstance(default, int):
+    if kind is int:
         return check_int(key, value)
-    if isinstance(default, float) or default is None:
+    if kind is float or kind == Optional[float]:  # noqa: UP045 - adv-lib's annotation
         return check_float(key, value)
     return value
 
@@ -264,12 +267,10 @@ class AdvLibAttack(Attack):
         super().__init__(**common)
         self.compile = check_bool("compile", compile)
         self._function: Callable[..., Tensor] = getattr(import_advlib(), entry.function)
-        defaults = {
-            name: p.default for name, p in inspect.signature(self._function).parameters.items()
-        }
-        steps = defaults[entry.steps_argument] if steps is None else steps
+        parameters = dict(inspect.signature(self._function).parameters)
+        steps = parameters[entry.steps_argument].default if steps is None else steps
         self.steps = check_int("steps", steps, minimum=1)
-        self.kwargs = self._advlib_kwargs(kwargs, defaults)
+        self.kwargs = self._advlib_kwargs(kwargs, parameters)
 
     def _force_targeted(self, common: dict[str, Any]) -> None:
         """ASMA runs targeted: refuse ``targeted=False``, default the target."""
@@ -282,9 +283,11 @@ class AdvLibAttack(Attack):
         if common.get("target") is None:
             common["target"] = ASMA_DEFAULT_TARGET
 
-    def _advlib_kwargs(self, given: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    def _advlib_kwargs(
+        self, given: dict[str, Any], parameters: dict[str, inspect.Parameter]
+    ) -> dict[str, Any]:
         """The function's own keyword arguments, in adv-lib's spelling, checked."""
-        accepted = [n for n in defaults if n not in (*_OWN, self.entry.steps_argument)]
+        accepted = [n for n in parameters if n not in (*_OWN, self.entry.steps_argument)]
         out = {}
         for key, value in given.items():
             name = _advlib_name(key)
@@ -294,7 +297,7 @@ class AdvLibAttack(Attack):
                     hint=f"adv_lib {self.entry.function} accepts: steps, compile, "
                     f"{', '.join(accepted)}",
                 )
-            out[name] = _check_value(key, value, defaults[name])
+            out[name] = _check_value(key, value, parameters[name])
         return dict(sorted(out.items()))
 
     def _parameters(self) -> dict[str, Any]:
