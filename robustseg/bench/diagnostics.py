@@ -20,9 +20,8 @@ headline is), with the *reference attack*: the strongest iterative attack of the
     stronger than the white-box attacks: passed when ``mIoU(transfer) >= robust mIoU -
     0.01`` (the robust mIoU is the ``worst-case`` row, or the one attack's row).
 ``gradient-free``
-    A gradient-free attack (``random-search`` when registered, else the worst of 8 uniform
-    random points of the eps ball per image) is not stronger than the white-box attacks:
-    passed when ``mIoU(gradient-free) >= robust mIoU - 0.01``.
+    The gradient-free ``random-search`` (its defaults, the bench's seed) is not stronger
+    than the white-box attacks: passed when ``mIoU(random-search) >= robust mIoU - 0.01``.
 
 Each diagnostic evaluation is cached like a cell (under its own key: the attack's identity,
 the eps, and for ``transfer`` the source training), but is no row of the matrices. Its
@@ -35,17 +34,14 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+import robustseg.attacks.random_search  # noqa: F401  (registers random-search)
 from robustseg._modes import eval_mode
-from robustseg._provenance import source_digest
-from robustseg.bench import _noise
-from robustseg.bench._noise import UniformNoise
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
@@ -77,13 +73,13 @@ STRENGTH_TOLERANCE = 0.01
 LARGE_EPS = 0.25
 #: ``large-eps``: the lowest floor (the best constant prediction's mIoU may be lower).
 MIN_FLOOR = 0.1
-#: The gradient-free attack used when registered (else :class:`UniformNoise`).
+#: The gradient-free attack (:class:`~robustseg.attacks.random_search.RandomSearch`).
 GRADIENT_FREE = "random-search"
 #: Iterative attacks, strongest first: the first one the grid has is the reference.
 _STRENGTH = ("sea", "apgd", "pgd", "segpgd", "cospgd", "bim")
 #: The arguments that count an attack's iterations (first match in ``describe()``).
 _ITERATION_KEYS = ("steps", "iterations", "n_iter", "max_iter")
-_NOISE_SPEC = ComponentSpec("uniform-noise", {"draws": 8})
+_GRADIENT_FREE = ComponentSpec(GRADIENT_FREE)
 _NONE = "none"
 
 
@@ -129,20 +125,6 @@ def doubled(spec: ComponentSpec, eps: float, seed: int) -> ComponentSpec | None:
     return None
 
 
-def _gradient_free() -> ComponentSpec:
-    return ComponentSpec(GRADIENT_FREE) if GRADIENT_FREE in ATTACKS.list() else _NOISE_SPEC
-
-
-def _noise_key(prep: PreparedGrid, train_hash: str, eps: float) -> str:
-    attack = UniformNoise(seed=prep.config.seed, eps=eps, **_NOISE_SPEC.args)
-    identity = {
-        "name": _NOISE_SPEC.name,
-        "describe": attack.describe(),
-        "source": source_digest([Path(_noise.__file__)]),
-    }
-    return prep.keys.evaluation_hash(train_hash, identity, eps)
-
-
 def plan(prep: PreparedGrid) -> list[Probe]:
     """Every diagnostic evaluation of the grid (empty when diagnostics are off).
 
@@ -173,9 +155,7 @@ def plan(prep: PreparedGrid) -> list[Probe]:
             identity = prep.keys.attack_identity(reference, eps)
             key = prep.keys.evaluation_hash(train, identity, eps, transfer_from=source)
             found.append(("transfer", reference, eps, key, none))
-        free = _gradient_free()
-        free_key = _noise_key(prep, train, eps) if free is _NOISE_SPEC else cell(train, free, eps)
-        found.append(("gradient-free", free, eps, free_key, None))
+        found.append(("gradient-free", _GRADIENT_FREE, eps, cell(train, _GRADIENT_FREE, eps), None))
         probes += [Probe(c, model, defense, a, e, k, s) for c, a, e, k, s in found]
     return probes
 
@@ -206,8 +186,6 @@ class TransferAttack:
 
 
 def _probe_attack(prep: PreparedGrid, probe: Probe, source: nn.Module | None) -> Any:
-    if probe.attack == _NOISE_SPEC:
-        return UniformNoise(seed=prep.config.seed, eps=probe.eps, **probe.attack.args)
     attack = build_attack(prep, probe.attack, probe.eps)
     return attack if source is None else TransferAttack(attack, source)
 
