@@ -20,12 +20,27 @@ of each run (``VmHWM`` of ``/proc/self/status``, reset through ``/proc/self/clea
 ``/proc/self/statm`` after the run where that is not allowed). tracemalloc does not see
 torch's allocator.
 
+With ``--apgd``, APGD (issue 16) on the same model and batch: seconds per APGD iteration
+against a robustseg PGD step (interleaved repeats, medians; an APGD run of ``n`` iterations
+makes ``n + 1`` forwards and ``n`` backwards), its peak memory at 5 and 20 iterations, and
+per-image early stop on the undefended model: the labels are the model's own clean
+predictions (every pixel correct, as a model that fits its data), the loss ``masked-ce``, the
+eps ``--stop-eps`` (default 0.25, the large-eps check where images are fully fooled), and
+the same APGD run is timed with and without ``early_stop``. With ``--sea``, the wall time of
+one ``sea`` call at ``--sea-steps`` iterations per loss (default 300, SEA's budget) on a
+SegFormer-B0 batch of ``--sea-batch`` x 3 x ``--sea-size`` x ``--sea-size`` (default 8 at
+128 px); long on a CPU.
+
 Run::
 
     .venv/bin/python benchmarks/attacks.py                  # CPU, both models
     .venv/bin/python benchmarks/attacks.py --device cuda --batch 8 --size 224
+    .venv/bin/python benchmarks/attacks.py --apgd --models segformer-b0 --steps 20
+    .venv/bin/python benchmarks/attacks.py --sea --models segformer-b0 --device cuda
 
 Targets (issue 3): robustseg <= 1.05 x the floor, and not slower than torchattacks.
+Targets (issue 16): an APGD iteration <= 1.10 x a PGD step; early stop cuts the time on an
+undefended model; peak memory does not grow with the iterations.
 """
 
 from __future__ import annotations
@@ -202,6 +217,127 @@ def bench_model(
     return result
 
 
+def _interleaved_medians(
+    runners: dict[str, Callable[[int], torch.Tensor]],
+    steps: int,
+    repeats: int,
+    device: torch.device,
+) -> dict[str, float]:
+    """Median seconds per iteration of each runner, repeats interleaved and rotated."""
+    times: dict[str, list[float]] = {key: [] for key in runners}
+    order = list(runners.items())
+    for repeat in range(repeats):
+        shift = repeat % len(order)
+        for key, run in order[shift:] + order[:shift]:
+            _sync(device)
+            start = time.perf_counter()
+            run(steps)
+            _sync(device)
+            times[key].append((time.perf_counter() - start) / steps)
+    return {key: statistics.median(values) for key, values in times.items()}
+
+
+def _bench_batch(
+    name: str, kwargs: dict[str, Any], batch: int, size: int, device: torch.device
+) -> tuple[torch.nn.Module, torch.Tensor, torch.Tensor]:
+    torch.manual_seed(0)
+    model = MODELS.create(name, num_classes=2, **kwargs).to(device).eval()
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(batch, 3, size, size, generator=gen).to(device)
+    labels = torch.randint(0, 2, (batch, size, size), generator=gen).to(device)
+    labels[:, :8, :8] = 255
+    return model, images, labels
+
+
+def bench_apgd(
+    label: str,
+    name: str,
+    kwargs: dict[str, Any],
+    *,
+    batch: int,
+    size: int,
+    steps: int,
+    repeats: int,
+    eps: float,
+    stop_eps: float,
+    device: torch.device,
+) -> dict[str, Any]:
+    """APGD against PGD on one model and batch: time per iteration, memory, early stop."""
+    model, images, labels = _bench_batch(name, kwargs, batch, size, device)
+
+    def make(attack: str, **extra: Any) -> Callable[[int], torch.Tensor]:
+        def run(n: int) -> torch.Tensor:
+            return ATTACKS.create(attack, eps=eps, steps=n, seed=0, **extra)(model, images, labels)
+
+        return run
+
+    runners = {"pgd": make("pgd"), "apgd": make("apgd")}
+    for run in runners.values():
+        run(2)
+    medians = _interleaved_medians(runners, steps, repeats, device)
+    memory = _peak_memory(runners["apgd"], 20, device)
+    with torch.no_grad():
+        own = model(images).argmax(dim=1)  # labels the model gets all right
+    stop = {}
+    for early_stop in (False, True):
+        attack = ATTACKS.create(
+            "apgd", eps=stop_eps, steps=steps, seed=0, loss="masked-ce", early_stop=early_stop
+        )
+        _sync(device)
+        start = time.perf_counter()
+        adv = attack(model, images, own)
+        _sync(device)
+        stop[early_stop] = time.perf_counter() - start
+    with torch.no_grad():
+        fooled = (model(adv).argmax(dim=1) != own).flatten(1).float().mean(dim=1)
+    return {
+        "model": label,
+        "s_per_iteration": medians,
+        "apgd_over_pgd": medians["apgd"] / medians["pgd"],
+        "apgd_memory_mib_5_vs_20_steps": memory,
+        "early_stop_seconds": {"off": stop[False], "on": stop[True]},
+        "early_stop_speedup": stop[False] / stop[True],
+        "images_fully_fooled": int((fooled >= 1.0).sum()),
+        "early_stop_eps": stop_eps,
+        "batch": batch,
+    }
+
+
+def bench_sea(
+    *, steps: int, batch: int, size: int, eps: float, device: torch.device
+) -> dict[str, Any]:
+    """The wall time of one ``sea`` call on SegFormer-B0."""
+    model, images, labels = _bench_batch("segformer", {"variant": "b0"}, batch, size, device)
+    attack = ATTACKS.create("sea", eps=eps, steps=steps, seed=0)
+    _sync(device)
+    start = time.perf_counter()
+    attack(model, images, labels)
+    _sync(device)
+    seconds = time.perf_counter() - start
+    return {"steps_per_loss": steps, "batch": batch, "size": size, "seconds": seconds}
+
+
+def _print_apgd(result: dict[str, Any], device: torch.device) -> None:
+    s = result["s_per_iteration"]
+    kind = "peak CUDA MiB" if device.type == "cuda" else "peak RSS MiB"
+    mem5, mem20 = result["apgd_memory_mib_5_vs_20_steps"]
+    stop = result["early_stop_seconds"]
+    print(
+        f"\n{result['model']}: seconds per iteration (median): "
+        f"PGD {s['pgd']:.4f}, APGD {s['apgd']:.4f}"
+    )
+    print(
+        f"  apgd / pgd = {result['apgd_over_pgd']:.3f}   "
+        f"APGD {kind} after 5 / 20 steps: {mem5:.0f} / {mem20:.0f}"
+    )
+    print(
+        f"  early stop (masked-ce, eps {result['early_stop_eps']:g}, labels = own predictions): "
+        f"{stop['off']:.2f} s off, {stop['on']:.2f} s on "
+        f"(x{result['early_stop_speedup']:.2f}; {result['images_fully_fooled']} of "
+        f"{result['batch']} images fully fooled)"
+    )
+
+
 def main() -> None:
     """Parse arguments, run the benchmark, print a table (and JSON with ``--json``)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -214,6 +350,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--models", default=",".join(MODELS_TO_RUN))
     parser.add_argument("--json", action="store_true", help="also print the results as JSON")
+    parser.add_argument("--apgd", action="store_true", help="also time APGD against PGD")
+    parser.add_argument("--stop-eps", type=float, default=0.25, help="eps of the early-stop part")
+    parser.add_argument("--sea", action="store_true", help="also time one sea call (long)")
+    parser.add_argument("--sea-steps", type=int, default=300, help="sea iterations per loss")
+    parser.add_argument("--sea-batch", type=int, default=8)
+    parser.add_argument("--sea-size", type=int, default=128)
+    parser.add_argument("--skip-pgd", action="store_true", help="leave out the PGD comparison")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -225,8 +368,30 @@ def main() -> None:
         f"batch {args.batch}x3x{args.size}x{args.size}, {args.steps} steps, "
         f"{args.repeats} interleaved repeats, load average {' '.join(load)}"
     )
-    results = []
-    for label in args.models.split(","):
+    results: list[dict[str, Any]] = []
+    for label in args.models.split(",") if args.apgd else []:
+        name, kwargs = MODELS_TO_RUN[label]
+        common = {"batch": args.batch, "size": args.size, "steps": args.steps}
+        apgd = bench_apgd(
+            label, name, kwargs, **common,
+            repeats=args.repeats, eps=args.eps, stop_eps=args.stop_eps, device=device,
+        )  # fmt: skip
+        _print_apgd(apgd, device)
+        results.append(apgd)
+    if args.sea:
+        sea = bench_sea(
+            steps=args.sea_steps,
+            batch=args.sea_batch,
+            size=args.sea_size,
+            eps=args.eps,
+            device=device,
+        )
+        print(
+            f"\nsea on segformer-b0, batch {sea['batch']}x3x{sea['size']}x{sea['size']}, "
+            f"{sea['steps_per_loss']} iterations per loss: {sea['seconds']:.1f} s"
+        )
+        results.append({"sea": sea})
+    for label in [] if args.skip_pgd else args.models.split(","):
         name, kwargs = MODELS_TO_RUN[label]
         result = bench_model(
             label,
