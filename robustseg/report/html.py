@@ -109,8 +109,7 @@ def _dataset_level(results: BenchResults, model: str, colours: bool) -> list[Any
             model,
             attack,
             f"{model} / {attack}: {DATASET_LEVEL[1]} (per image, the run chosen greedily to "
-            "lower the dataset mIoU most; the per-image worst case is its mIoU matrix); rows: "
-            "defense, columns: eps",
+            "lower the dataset mIoU most); rows: defense, columns: eps",
             metric=DATASET_LEVEL[0],
             colours=colours,
         )
@@ -138,22 +137,26 @@ def _headline(results: BenchResults, colours: bool) -> dict[str, Any]:
     return {"sentences": sentences, "warnings": warnings, "tables": tables}
 
 
-def _scores(results: BenchResults, colours: bool) -> list[Any]:
-    """aAcc, mAcc and the mean per-image mIoU matrices, where the cells have them."""
-    return [
-        matrix_table(
-            results,
-            model,
-            attack,
-            f"{model} / {attack}: {title}; rows: defense, columns: eps",
-            metric=metric,
-            colours=colours,
-        )
+def _scores(results: BenchResults, colours: bool) -> list[list[Any]]:
+    """aAcc, mAcc and the mean per-image mIoU matrices, where the cells have them: one group
+    (shown side by side) per model and attack."""
+    groups = [
+        [
+            matrix_table(
+                results,
+                model,
+                attack,
+                f"{model} / {attack}: {title}; rows: defense, columns: eps",
+                metric=metric,
+                colours=colours,
+            )
+            for metric, title in EXTRA_SCORES
+            if has_score(results, metric, model, attack)
+        ]
         for model in results.models
         for attack in results.attacks
-        for metric, title in EXTRA_SCORES
-        if has_score(results, metric, model, attack)
     ]
+    return [group for group in groups if group]
 
 
 def _checks(results: BenchResults) -> dict[str, Any]:

@@ -33,7 +33,7 @@ CHROMIUM_FLAGS = (
     "--host-resolver-rules=MAP * ~NOTFOUND",  # nothing resolves: no network at all
 )
 #: The page's sections, results first.
-SECTIONS = ["headline", "matrices", "safety", "gallery", "sanity", "training", "run"]
+SECTIONS = ["headline", "matrices", "scores", "safety", "gallery", "sanity", "training", "run"]
 
 pytestmark = pytest.mark.slow  # a real bench run and a browser
 

@@ -71,8 +71,7 @@ def test_every_report_file_and_the_matrices_of_the_run(run: dict[str, Any]) -> N
     assert results.complete
     assert all((out / name).is_file() for name in REPORT_FILES)
     page = run["page"]
-    tables = [t for t in page.tables_of("matrix") if "free_as" not in t["attrs"]["class"]]
-    tables = [t for t in tables if "obstacle" not in t["attrs"]["class"]]
+    tables = page.tables_of("robust") + page.tables_of("miou")
     assert [t["attrs"]["data-attack"] for t in tables] == ["worst-case", "pgd", "fgsm"]
     assert "robust" in tables[0]["attrs"]["class"]
     for table in tables:
@@ -80,11 +79,15 @@ def test_every_report_file_and_the_matrices_of_the_run(run: dict[str, Any]) -> N
             for eps, td in zip(results.eps, cells, strict=True):
                 cell = results.cell(results.models[0], defense, table["attrs"]["data-attack"], eps)
                 assert td["text"].split()[0] == f"{cell.miou:.3f}"
-    for table in page.tables_of("obstacle_as_free"):
-        for defense, cells in matrix_rows(table):
-            for eps, td in zip(results.eps, cells, strict=True):
-                cell = results.cell(results.models[0], defense, table["attrs"]["data-attack"], eps)
-                assert td["text"].split()[0] == f"{cell.obstacle_as_free:.3f}"
+    metrics = ("obstacle_as_free", "pixel_accuracy", "mean_class_accuracy", "mean_image_miou")
+    for metric in metrics:
+        assert page.tables_of(metric), metric
+        for table in page.tables_of(metric):
+            for defense, cells in matrix_rows(table):
+                for eps, td in zip(results.eps, cells, strict=True):
+                    attack = table["attrs"]["data-attack"]
+                    cell = results.cell(results.models[0], defense, attack, eps)
+                    assert td["text"].split()[0] == f"{getattr(cell, metric):.3f}"
     kv = {
         r[0]["text"]: r[1]["text"] for t in page.tables_of("kv") for r in t["rows"] if len(r) == 2
     }
