@@ -99,7 +99,8 @@ def headline(results: BenchResults, model: str) -> str:
 
     The most robust defense has the highest mIoU on the robust row (``worst-case`` when
     several attacks ran, else the attack) at the gallery's main eps (the eps closest to 0.01);
-    its cost is the clean mIoU it gives up against the undefended ``none`` defense.
+    its cost is the clean mIoU it gives up against the undefended ``none`` defense. When that
+    defense failed a gradient-masking diagnostic, a warning saying so ends the sentence.
 
     Args:
         results: the bench results (finished or partial).
@@ -124,11 +125,28 @@ def headline(results: BenchResults, model: str) -> str:
     if best == base:
         return (
             f"On {model}, the undefended {base} is the most robust: {scores[best]:.3f} mIoU "
-            f"{where}; no defense of the grid beats it."
+            f"{where}; no defense of the grid beats it.{_doubt(results, model, best)}"
         )
     versus = f" ({base}: {scores[base]:.3f})" if base in scores else ""
     cost = _cost(results, model, best, base)
     return (
         f"On {model}, {best} is the most robust defense: it keeps {scores[best]:.3f} mIoU "
-        f"{where}{versus}, {cost}."
+        f"{where}{versus}, {cost}.{_doubt(results, model, best)}"
+    )
+
+
+def _doubt(results: BenchResults, model: str, defense: str) -> str:
+    """A warning appended to the headline when ``defense`` failed a gradient-masking check."""
+    checks = [
+        str(d.get("check"))
+        for d in results.diagnostics
+        if d.get("model") == model and d.get("defense") == defense and not d.get("passed", False)
+    ]
+    if not checks:
+        return ""
+    named = ", ".join(dict.fromkeys(checks))
+    plural = "s" if len(set(checks)) > 1 else ""
+    return (
+        f" Warning: {defense} failed the {named} gradient-masking check{plural}, so this "
+        "number may overstate its robustness."
     )

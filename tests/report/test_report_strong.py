@@ -244,3 +244,19 @@ def test_a_message_that_names_its_model_is_not_prefixed_again() -> None:
     assert warning_messages(results) == [f"more-iterations check failed: {message}"]
     results.sanity.append(SanityFinding("warning", "gradient-masking", message))
     assert warning_messages(results) == [message]  # the sanity warning already says it
+
+
+def test_the_headline_warns_when_the_most_robust_defense_failed_a_check() -> None:
+    from robustseg.report import headline
+
+    results = strong_results()
+    assert headline(results, M).endswith(
+        "(0.780 clean, none: 0.810). Warning: at failed the more-iterations gradient-masking "
+        "check, so this number may overstate its robustness."
+    )
+    results.diagnostics.append(make_diagnostic(check="transfer"))
+    assert "at failed the more-iterations, transfer gradient-masking checks," in headline(
+        results, M
+    )
+    results.diagnostics = [make_diagnostic(defense="none"), make_diagnostic(True)]
+    assert "Warning" not in headline(results, M)  # none failed, but at is the most robust
