@@ -2,7 +2,7 @@
 
 `adv-lib <https://github.com/jeromerony/adversarial-library>`_ (Rony, BSD) ships
 minimal-norm attacks for semantic segmentation in ``adv_lib.attacks.segmentation``:
-ALMA prox (Rony et al., "Proximal Splitting Adversarial Attacks for Semantic
+ALMA prox (Rony et al., "Proximal Splitting Adversarial Attack for Semantic
 Segmentation", CVPR 2023), ASMA (Ozbulak et al. 2019), DAG (Xie et al. 2017), PDGD and
 PDPGD (Matyasko & Chau 2021). A minimal-norm attack looks for the *smallest*
 perturbation that fools ``adv_threshold`` (99 %) of the pixels; robustseg measures
