@@ -69,6 +69,9 @@ INSTALL_HINT = (
 ASMA_DEFAULT_TARGET = "obstacle-to-free"
 
 
+_TWO = "a one-class model has nothing to misclassify"
+
+
 @dataclasses.dataclass(frozen=True)
 class AdvLibEntry:
     """What robustseg knows about one function of ``adv_lib.attacks.segmentation``.
@@ -76,52 +79,56 @@ class AdvLibEntry:
     Args:
         function: the function's name in ``adv_lib.attacks.segmentation``.
         norms: the norms the entry runs in (the first is its default).
+        description: one line for ``ATTACKS`` listings.
         min_classes: the fewest classes an untargeted run supports.
         min_classes_targeted: the fewest classes a targeted run supports.
         classes_reason: why fewer classes are refused.
         steps_argument: the function's name for robustseg's ``steps``.
         couples_batch: whether its steps depend on the other images of the batch.
         targeted_only: whether the attack only makes sense targeted.
-        description: one line for ``ATTACKS`` listings.
     """
 
     function: str
     norms: tuple[str, ...]
-    min_classes: int
-    min_classes_targeted: int
-    classes_reason: str
-    steps_argument: str
-    couples_batch: bool
-    targeted_only: bool
     description: str
+    min_classes: int = 2
+    min_classes_targeted: int = 2
+    classes_reason: str = _TWO
+    steps_argument: str = "num_steps"
+    couples_batch: bool = False
+    targeted_only: bool = False
 
 
-_TWO = "a one-class model has nothing to misclassify"
 #: The registered entries by name.
 ENTRIES: dict[str, AdvLibEntry] = {
     "advlib:alma_prox": AdvLibEntry(
-        "alma_prox", ("linf",), 3, 4,
-        "its DLR loss takes the top 3 logits (top 4 when targeted)",
-        "num_steps", True, False,
+        "alma_prox",
+        ("linf",),
         "ALMA prox (Rony et al. 2023), minimal L-inf norm",
+        min_classes=3,
+        min_classes_targeted=4,
+        classes_reason="its DLR loss takes the top 3 logits (top 4 when targeted)",
+        couples_batch=True,
     ),
     "advlib:asma": AdvLibEntry(
-        "asma", ("l2",), 2, 2, _TWO, "num_steps", True, True,
+        "asma",
+        ("l2",),
         "ASMA (Ozbulak et al. 2019), targeted, minimal L2 norm",
+        couples_batch=True,
+        targeted_only=True,
     ),
     "advlib:dag": AdvLibEntry(
-        "dag", ("linf", "l2"), 2, 2, _TWO, "max_iter", False, False,
-        "DAG (Xie et al. 2017), L-inf or L2 steps",
+        "dag", ("linf", "l2"), "DAG (Xie et al. 2017), L-inf or L2 steps", steps_argument="max_iter"
     ),
     "advlib:pdgd": AdvLibEntry(
-        "pdgd", ("l2",), 2, 2, _TWO, "num_steps", False, False,
-        "primal-dual gradient descent (Matyasko & Chau 2021), minimal L2 norm",
+        "pdgd", ("l2",), "primal-dual gradient descent (Matyasko & Chau 2021), minimal L2 norm"
     ),
     "advlib:pdpgd": AdvLibEntry(
-        "pdpgd", ("linf", "l2"), 2, 2, _TWO, "num_steps", False, False,
+        "pdpgd",
+        ("linf", "l2"),
         "primal-dual proximal gradient descent (Matyasko & Chau 2021), L-inf or L2",
     ),
-}  # fmt: skip
+}
 
 # Arguments the adapter sets itself; never passed through.
 _OWN = ("model", "inputs", "labels", "masks", "targeted", "callback", "norm", "p")

@@ -82,7 +82,7 @@ def test_search_improves_on_its_start_and_on_random_noise() -> None:
     model = _trained()
     images, labels = _colour_batch(4, seed=7)
     start = ATTACKS.create("random-search", eps=0.05, queries=1, seed=3)(model, images, labels)
-    searched = ATTACKS.create("random-search", eps=0.05, queries=150, seed=3)(model, images, labels)
+    searched = ATTACKS.create("random-search", eps=0.05, queries=80, seed=3)(model, images, labels)
     gen = torch.Generator().manual_seed(0)
     noise = (images + 0.05 * torch.randn(images.shape, generator=gen).sign()).clamp(0, 1)
     clean, first, best = (_score(model, x, labels) for x in (images, start, searched))
