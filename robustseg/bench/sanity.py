@@ -21,11 +21,22 @@ TOLERANCE = 0.01  # mIoU points treated as noise
 MASKING_GAP = 0.05  # a weaker attack beating a stronger one by more than this is flagged
 
 
+#: Default iterations of the attacks whose default is not 10 (sea: per loss).
+_DEFAULT_STEPS = {"apgd": 100, "sea": 300}
+_SEA_LOSSES = 3
+
+
 def _steps(spec: dict[str, Any]) -> int:
+    """The iterations an attack spends per image (``sea``: over all of its losses)."""
     if spec["name"] in ("fgsm", "ta:FGSM", "ta:FFGSM"):
         return 1
-    steps = spec.get("args", {}).get("steps")
-    return int(steps) if isinstance(steps, int) else 10
+    args = spec.get("args", {})
+    steps = args.get("steps")
+    steps = int(steps) if isinstance(steps, int) else _DEFAULT_STEPS.get(spec["name"], 10)
+    if spec["name"] == "sea":
+        losses = args.get("losses")
+        steps *= len(losses) if isinstance(losses, list) else _SEA_LOSSES
+    return steps
 
 
 def run_sanity_checks(results: BenchResults) -> list[SanityFinding]:

@@ -157,3 +157,12 @@ def test_strong_rerun_is_cached(strong_run: tuple[BenchConfig, BenchResults, int
     again = run_bench(config, progress=False)
     assert {p: p.stat().st_mtime_ns for p in (config.out / "cache" / "cells").glob("*")} == cells
     assert [c.miou for c in again.cells] == [c.miou for c in results.cells]
+
+
+def test_sanity_counts_the_iterations_of_sea_and_apgd() -> None:
+    from robustseg.bench.sanity import _steps
+
+    assert _steps({"name": "sea", "args": {}}) == 900  # 300 per loss, 3 losses
+    assert _steps({"name": "sea", "args": {"steps": 3, "losses": ["js"]}}) == 3
+    assert _steps({"name": "apgd", "args": {}}) == 100
+    assert _steps({"name": "pgd", "args": {}}) == 10 and _steps({"name": "fgsm"}) == 1
