@@ -26,13 +26,19 @@ from robustseg.attacks.steps import (
     wants_clean_logits,
 )
 from robustseg.errors import ConfigError
+from robustseg.metrics import per_image_confusion, per_image_miou
 from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource
-from robustseg.validation import check_bool, check_int
+from robustseg.validation import check_bool, check_int, unknown_choice
+
+#: How the best iterate of an image is chosen (see :func:`run_apgd`).
+BEST_CRITERIA = ("miou", "accuracy")
 
 __all__ = [
     "APGD",
+    "BEST_CRITERIA",
     "APGDRun",
+    "check_best",
     "check_class_weights",
     "checkpoints",
     "resolve_track_loss",
@@ -75,9 +81,10 @@ class APGDRun:
     """The result of :func:`run_apgd`, per image of the batch.
 
     Attributes:
-        adv: the best iterate: most pixels fooled (:func:`per_image_score`), ties broken
-            by the higher loss.
-        score: its fraction of valid pixels fooled (targeted: at their target).
+        adv: the best iterate (by ``best``: lowest per-image mIoU or most pixels fooled),
+            ties broken by the higher loss.
+        score: its score, higher is better: ``1 - mIoU`` or the fraction of valid pixels
+            fooled (targeted: at their target); 1 when every valid pixel is fooled.
         loss: its (tracked) loss.
         step_size: the step size at the end of the run.
         halvings: how many times the step size was halved.
@@ -103,6 +110,7 @@ class _Setup:
     eps: float
     norm: str
     steps: int
+    best: str = "miou"
 
 
 _OUTPUTS = {"best_x": "adv", "best_score": "score", "best_loss": "loss"}
@@ -127,9 +135,20 @@ def _evaluate(
         track_args = {k: v for k, v in args.items() if k != "class_weights"}
         with torch.no_grad():
             values = per_image_loss(setup.track_fn, logits, labels, **track_args, **own)
+    return values.float(), grad, _score(logits, labels, args, setup.best)
+
+
+def _score(logits: Tensor, labels: Tensor, args: dict[str, Any], best: str) -> Tensor:
+    """How well the attack did per image, higher is better, 1 when every pixel is fooled.
+
+    ``"miou"`` (untargeted): ``1 - `` the image's mIoU (0 for an image without labels);
+    ``"accuracy"``, and every targeted attack: the fraction of pixels fooled.
+    """
     ignore_index, targeted = args["ignore_index"], args["targeted"]
-    score = per_image_score(logits, labels, ignore_index=ignore_index, targeted=targeted)
-    return values.float(), grad, score
+    if best == "accuracy" or targeted:
+        return per_image_score(logits, labels, ignore_index=ignore_index, targeted=targeted)
+    confusion = per_image_confusion(logits.argmax(dim=1), labels, logits.shape[1], ignore_index)
+    return (1.0 - per_image_miou(confusion)).nan_to_num_(nan=0.0).float()
 
 
 def _initial_state(
@@ -235,6 +254,7 @@ def run_apgd(
     early_stop: bool = False,
     track_fn: LossFn | None = None,
     loss_options: dict[str, Any] | None = None,
+    best: str = "miou",
 ) -> APGDRun:
     """One APGD run (Croce & Hein 2020) from ``start``, per image.
 
@@ -259,11 +279,14 @@ def run_apgd(
         track_fn: the loss that steers the step size (``None``: ``loss_fn``), same logits.
         loss_options: further keyword arguments for losses that declare them
             (``class_weights``).
+        best: the result per image: the iterate with the lowest per-image mIoU
+            (``"miou"``) or the most pixels fooled (``"accuracy"``; targeted attacks
+            always count pixels at their target); ties go to the higher loss.
 
     Returns:
         An :class:`APGDRun`.
     """
-    setup = _Setup(forward, loss_fn, track_fn, {}, eps, norm, steps)
+    setup = _Setup(forward, loss_fn, track_fn, {}, eps, norm, steps, best)
     clean = _set_loss_arguments(setup, images, ignore_index, targeted, loss_options or {})
     out = _empty_run(images)
     state = _initial_state(setup, images, labels, start, clean)
@@ -318,6 +341,17 @@ def resolve_track_loss(track_loss: Any) -> tuple[LossFn | None, str | None]:
     return resolve_loss(track_loss)
 
 
+def check_best(best: Any) -> str:
+    """``best`` as one of :data:`BEST_CRITERIA`.
+
+    Raises:
+        UnknownNameError: another value, suggesting the closest.
+    """
+    if best not in BEST_CRITERIA:
+        raise unknown_choice("best-iterate criterion `best`", str(best), BEST_CRITERIA)
+    return str(best)
+
+
 def check_class_weights(class_weights: Any, loss_fns: Sequence[LossFn]) -> tuple[float, ...] | None:
     """``class_weights`` as a tuple of finite floats >= 0, or ``None``.
 
@@ -361,11 +395,12 @@ class APGD(Attack):
     than 75 % of the steps since the last checkpoint raised it, or no new best since an
     unchanged step) halves its step and goes back to its best point (:func:`run_apgd`).
     Everything is per image: the step sizes, the checkpoints' decisions and the result,
-    the iterate with most pixels fooled (fraction of valid pixels misclassified;
-    targeted: at their target), ties broken by the higher loss. With ``early_stop`` an
-    image leaves the batch once every valid pixel is fooled. With ``restarts > 1`` fresh
-    random starts run again (with ``early_stop``, only for the images not fully fooled)
-    and the better result per image is kept.
+    the iterate with the lowest per-image mIoU (``best="miou"``, as the bench's
+    worst case) or the most pixels fooled (``best="accuracy"``, as the SEA authors' code;
+    targeted attacks count pixels at their target), ties broken by the higher loss. With
+    ``early_stop`` an image leaves the batch once every valid pixel is fooled. With
+    ``restarts > 1`` fresh random starts run again (with ``early_stop``, only for the
+    images not fully fooled) and the better result per image is kept.
 
     Defaults: ``eps = 0.01`` (pixel space), ``steps = 100``, random start on, 1 restart,
     ``loss = "ce"``, no early stop.
@@ -382,6 +417,7 @@ class APGD(Attack):
         early_stop: let images leave once every valid pixel is fooled.
         class_weights: one weight per class for ``balanced-masked-ce`` (``None``: the
             inverse class frequencies of each image).
+        best: ``"miou"`` or ``"accuracy"``, how an image's result is chosen.
         **common: ``eps``, ``norm`` and the other arguments of
             :class:`~robustseg.attacks.Attack`.
 
@@ -407,9 +443,11 @@ class APGD(Attack):
         track_loss: str | LossFn | None = None,
         early_stop: bool = False,
         class_weights: Sequence[float] | None = None,
+        best: str = "miou",
         **common: Any,
     ) -> None:
         super().__init__(**common)
+        self.best = check_best(best)
         self.steps = check_int("steps", steps, minimum=1)
         self.restarts = check_int("restarts", restarts, minimum=1)
         self.random_start = check_bool("random_start", random_start)
@@ -427,6 +465,7 @@ class APGD(Attack):
             "track_loss": self.track_loss,
             "early_stop": self.early_stop,
             "class_weights": None if self.class_weights is None else list(self.class_weights),
+            "best": self.best,
         }
 
     def _run(self, forward: Forward, images: Tensor, labels: Tensor, start: Tensor) -> APGDRun:
@@ -436,6 +475,7 @@ class APGD(Attack):
             eps=self.eps, norm=self.norm, steps=self.steps,
             ignore_index=self.ignore_index, targeted=self.targeted,
             early_stop=self.early_stop, track_fn=self.track_fn, loss_options=options,
+            best=self.best,
         )  # fmt: skip
 
     def _start(self, images: Tensor, rng: RandomSource) -> Tensor:

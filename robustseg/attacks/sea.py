@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks._sea_selection import dataset_level_worst, per_image_worst
-from robustseg.attacks.apgd import check_class_weights, resolve_track_loss, run_apgd
+from robustseg.attacks.apgd import check_best, check_class_weights, resolve_track_loss, run_apgd
 from robustseg.attacks.base import Attack
 from robustseg.attacks.pgd import resolve_loss
 from robustseg.attacks.steps import Forward, per_image_score, project_, random_start
@@ -130,7 +130,8 @@ class SEA(Attack):
         random_start: start the first stage from a random point of its ball.
         early_stop: let an image leave a stage once every valid pixel is fooled.
         track_loss: the loss that steers APGD's step size (``None``: each run's own).
-        class_weights: as for :class:`~robustseg.attacks.apgd.APGD`.
+        class_weights, best: as for :class:`~robustseg.attacks.apgd.APGD` (``best``:
+            how each stage keeps an image's result, lowest per-image mIoU by default).
         **common: ``eps``, ``norm``, ``seed`` ... (:class:`~robustseg.attacks.Attack`).
 
     Raises:
@@ -156,9 +157,11 @@ class SEA(Attack):
         early_stop: bool = True,
         track_loss: str | Callable[..., Tensor] | None = "ce",
         class_weights: Sequence[float] | None = None,
+        best: str = "miou",
         **common: Any,
     ) -> None:
         super().__init__(**common)
+        self.best = check_best(best)
         self.steps = check_int("steps", steps, minimum=1)
         self.loss_fns = _check_losses(losses)
         self.schedule = check_schedule(schedule)
@@ -178,6 +181,7 @@ class SEA(Attack):
             "early_stop": self.early_stop,
             "track_loss": self.track_loss,
             "class_weights": None if self.class_weights is None else list(self.class_weights),
+            "best": self.best,
         }
 
     def runs(
@@ -234,6 +238,7 @@ class SEA(Attack):
                 eps=radius, norm=self.norm, steps=steps,
                 ignore_index=self.ignore_index, targeted=self.targeted,
                 early_stop=self.early_stop, track_fn=self.track_fn, loss_options=options,
+                best=self.best,
             ).adv  # fmt: skip
         return x
 

@@ -14,6 +14,7 @@ from robustseg.attacks.apgd import INITIAL_STEP, checkpoints, run_apgd
 from robustseg.attacks.losses import LOSSES
 from robustseg.attacks.steps import per_image_score
 from robustseg.errors import ConfigError
+from robustseg.metrics import per_image_confusion, per_image_miou
 
 
 class _RowCounter(torch.nn.Module):
@@ -202,3 +203,28 @@ def test_describe_names_every_parameter() -> None:
         "track_loss": "ce",
         "early_stop": False,
     }
+
+
+def test_best_miou_keeps_the_iterate_with_the_lowest_per_image_miou() -> None:
+    """The criterion only chooses among the same iterates: by mIoU, an image's result has
+    a per-image mIoU no higher than the one chosen by accuracy, and vice versa."""
+    model = make_tiny(seed=8)
+    images, labels = make_batch(4, seed=8)
+    args = {"eps": 0.03, "norm": "linf", "steps": 12}
+    by = {
+        best: run_apgd(model, LOSSES.get("ce"), images, labels, images.clone(), **args, best=best)
+        for best in ("miou", "accuracy")
+    }
+    with torch.no_grad():
+        miou = {
+            k: per_image_miou(per_image_confusion(model(r.adv), labels, 3)) for k, r in by.items()
+        }
+        fooled = {
+            k: per_image_score(model(r.adv), labels, ignore_index=255, targeted=False)
+            for k, r in by.items()
+        }
+    assert bool((miou["miou"] <= miou["accuracy"] + 1e-12).all())
+    assert bool((fooled["accuracy"] >= fooled["miou"]).all())
+    torch.testing.assert_close(by["miou"].score, (1 - miou["miou"]).float())
+    with pytest.raises(ConfigError, match=r"Unknown best-iterate criterion `best` 'mio'"):
+        ATTACKS.create("apgd", best="mio")
