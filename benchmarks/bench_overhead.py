@@ -7,10 +7,13 @@
    against a bare inference loop (forward + argmax + confusion matrix) over the same
    in-memory test set and batch size, interleaved, median of repeats.
 
-3. No-op rerun: wall time of ``robustseg bench --quick`` (a fresh process, as a user runs
+3. ``as-is`` grid overhead: wall time of a whole ``run_bench`` over models evaluated as they
+   are (defense ``as-is``: no training) against the sum of the evaluations inside it.
+
+4. No-op rerun: wall time of ``robustseg bench --quick`` (a fresh process, as a user runs
    it) on a finished output directory against the first run that filled it.
 
-Targets: ratios 1 and 2 <= 1.05; ratio 3 < 0.10.
+Targets: ratios 1, 2 and 3 <= 1.05; ratio 4 < 0.10.
 
     .venv/bin/python benchmarks/bench_overhead.py [--repeats 7] [--image-size 64] [--skip-noop]
 
@@ -55,6 +58,26 @@ def grid_overhead(image_size: int) -> tuple[float, float, float]:
         total = results.seconds["total"]
         work = results.seconds["train"] + results.seconds["eval"]
         return total, work, total / work
+
+
+def as_is_overhead(image_size: int) -> tuple[float, float, float]:
+    """(total s, evaluation s, ratio) of an ``as-is`` grid: two models, no training."""
+    with tempfile.TemporaryDirectory() as tmp:
+        config = BenchConfig(
+            out=Path(tmp) / "out",
+            image_size=image_size,
+            max_test_items=32,
+            models=(
+                ComponentSpec("segformer", {"variant": "b0"}),
+                ComponentSpec("deeplabv3"),
+            ),
+            defenses=(ComponentSpec("as-is"),),
+            attacks=(ComponentSpec("pgd", {"steps": 5}), ComponentSpec("fgsm")),
+            eps=(0.0, 0.01, 0.03),
+        )
+        results = run_bench(config, progress=False)
+        total = results.seconds["total"]
+        return total, results.seconds["eval"], total / results.seconds["eval"]
 
 
 def clean_cell(image_size: int, repeats: int, batch_size: int = 32) -> tuple[float, float, float]:
@@ -111,6 +134,8 @@ def main() -> None:
     print(f"clean cell: evaluate {e:.3f} s vs bare inference loop {b:.3f} s -> {r:.3f}x")
     total, work, ratio = grid_overhead(32)
     print(f"grid: total {total:.1f} s vs training + evaluation {work:.1f} s -> {ratio:.3f}x")
+    total, work, ratio = as_is_overhead(args.image_size)
+    print(f"as-is grid: total {total:.1f} s vs its evaluations {work:.1f} s -> {ratio:.3f}x")
     if not args.skip_noop:
         first, again, share = noop_rerun()
         print(f"no-op rerun: bench --quick {first:.1f} s, rerun {again:.1f} s -> {share:.3f}x")
