@@ -170,60 +170,14 @@ def _peak_memory(
     return results[0], results[1]
 
 
-def bench_model(
-    label: str,
-    name: str,
-    kwargs: dict[str, Any],
-    *,
-    batch: int,
-    size: int,
-    steps: int,
-    repeats: int,
-    eps: float,
-    device: torch.device,
-) -> dict[str, Any]:
-    """Time the three implementations on one model; returns medians, ratios, memory."""
-    torch.manual_seed(0)
-    model = MODELS.create(name, num_classes=2, **kwargs).to(device).eval()
-    gen = torch.Generator().manual_seed(0)
-    images = torch.rand(batch, 3, size, size, generator=gen).to(device)
-    labels = torch.randint(0, 2, (batch, size, size), generator=gen).to(device)
-    labels[:, :8, :8] = 255
-    runners = _runners(model, images, labels, steps, eps)
-    for run in runners.values():  # warm-up (allocator, oneDNN / cuDNN plans)
-        run(2)
-    _sync(device)
-    times: dict[str, list[float]] = {key: [] for key in runners}
-    order = list(runners.items())
-    for repeat in range(repeats):
-        shift = repeat % len(order)  # rotate, so no implementation always runs first
-        for key, run in order[shift:] + order[:shift]:
-            _sync(device)
-            start = time.perf_counter()
-            run(steps)
-            _sync(device)
-            times[key].append((time.perf_counter() - start) / steps)
-    medians = {key: statistics.median(values) for key, values in times.items()}
-    memory = {key: _peak_memory(run, 20, device) for key, run in runners.items()}
-    result: dict[str, Any] = {
-        "model": label,
-        "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
-        "s_per_step": medians,
-        "robustseg_over_floor": medians["robustseg"] / medians["floor"],
-        "memory_mib_5_vs_20_steps": memory,
-    }
-    if "torchattacks" in medians:
-        result["robustseg_over_torchattacks"] = medians["robustseg"] / medians["torchattacks"]
-    return result
-
-
 def _interleaved_medians(
     runners: dict[str, Callable[[int], torch.Tensor]],
     steps: int,
     repeats: int,
     device: torch.device,
 ) -> dict[str, float]:
-    """Median seconds per iteration of each runner, repeats interleaved and rotated."""
+    """Median seconds per iteration of each runner, repeats interleaved and rotated (so
+    no implementation always runs first)."""
     times: dict[str, list[float]] = {key: [] for key in runners}
     order = list(runners.items())
     for repeat in range(repeats):
@@ -247,6 +201,38 @@ def _bench_batch(
     labels = torch.randint(0, 2, (batch, size, size), generator=gen).to(device)
     labels[:, :8, :8] = 255
     return model, images, labels
+
+
+def bench_model(
+    label: str,
+    name: str,
+    kwargs: dict[str, Any],
+    *,
+    batch: int,
+    size: int,
+    steps: int,
+    repeats: int,
+    eps: float,
+    device: torch.device,
+) -> dict[str, Any]:
+    """Time the three implementations on one model; returns medians, ratios, memory."""
+    model, images, labels = _bench_batch(name, kwargs, batch, size, device)
+    runners = _runners(model, images, labels, steps, eps)
+    for run in runners.values():  # warm-up (allocator, oneDNN / cuDNN plans)
+        run(2)
+    _sync(device)
+    medians = _interleaved_medians(runners, steps, repeats, device)
+    memory = {key: _peak_memory(run, 20, device) for key, run in runners.items()}
+    result: dict[str, Any] = {
+        "model": label,
+        "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+        "s_per_step": medians,
+        "robustseg_over_floor": medians["robustseg"] / medians["floor"],
+        "memory_mib_5_vs_20_steps": memory,
+    }
+    if "torchattacks" in medians:
+        result["robustseg_over_torchattacks"] = medians["robustseg"] / medians["torchattacks"]
+    return result
 
 
 def bench_apgd(
