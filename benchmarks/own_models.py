@@ -16,7 +16,7 @@ robustseg at all to make the models and the data:
 3. ``robustseg bench`` on a config that names them (``transformers`` with
    ``class_map = ["*", ["floor", "road"]]``, ``deeplabv3`` with ``weights =``), with the
    defenses ``as-is``, ``at`` and ``hidden-at`` (fine-tuned from the given weights), at
-   ``image_size = "native"``, a validation split carved from the training split, PGD.
+   ``image_size = "native"``, a validation split carved from the training split, PGD-5 at eps 0.01.
 
 It prints the bench's matrices (``robustseg show``) and the wall time of each step.
 
@@ -70,8 +70,9 @@ def write_indoor_folder(root: Path, sizes: list[tuple[int, int]], images: int, s
                 Image.fromarray(label).save(root / "lab" / folder / "labels" / name)
 
 
-def _training_batches(root: Path, seed: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """The training images as (images [B,3,H,W] in [0,1], 0/1 masks [B,H,W]) per size."""
+def _training_batches(root: Path, batch: int = 8) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The training images as batches (images [B,3,H,W] in [0,1], 0/1 masks [B,H,W]) of
+    one size each."""
     by_size: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
     folder = root / "lab" / "positive"
     for path in sorted((folder / "images").glob("*.png")):
@@ -80,10 +81,11 @@ def _training_batches(root: Path, seed: int) -> list[tuple[torch.Tensor, torch.T
         by_size.setdefault(label.shape, []).append((rgb, label))
     return [
         (
-            torch.from_numpy(np.stack([r for r, _ in items])).permute(0, 3, 1, 2),
-            torch.from_numpy(np.stack([m for _, m in items])),
+            torch.from_numpy(np.stack([r for r, _ in items[i : i + batch]])).permute(0, 3, 1, 2),
+            torch.from_numpy(np.stack([m for _, m in items[i : i + batch]])),
         )
         for items in by_size.values()
+        for i in range(0, len(items), batch)
     ]
 
 
@@ -98,7 +100,7 @@ def _fit(net: torch.nn.Module, logits_of, batches, steps: int, lr: float) -> flo
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 def write_segformer_directory(folder: Path, batches, steps: int) -> float:  # type: ignore[no-untyped-def]
@@ -165,7 +167,7 @@ data_root = "{out / "data"}"
 image_size = "native"
 val_fraction = 0.25
 epochs = {args.epochs}
-eps = [0, 0.005, 0.01]
+eps = [0, 0.01]
 eval_batch_size = 8
 seed = 0
 
@@ -196,7 +198,7 @@ name = "hidden-at"
 
 [[attacks]]
 name = "pgd"
-args = {{ steps = 10 }}
+args = {{ steps = 5 }}
 """
 
 
@@ -204,8 +206,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="robustseg-runs/own-models")
     parser.add_argument("--sizes", default="120x160,144x192", help="native sizes HxW")
-    parser.add_argument("--images", type=int, default=24, help="images per split and size")
-    parser.add_argument("--steps", type=int, default=150, help="plain training steps per model")
+    parser.add_argument("--images", type=int, default=12, help="images per split and size")
+    parser.add_argument("--steps", type=int, default=60, help="plain training steps per model")
     parser.add_argument("--epochs", type=int, default=3, help="fine-tuning epochs (at, hidden-at)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -215,7 +217,7 @@ def main() -> None:
 
     t0 = time.perf_counter()
     write_indoor_folder(out / "data", sizes, args.images, args.seed)  # type: ignore[arg-type]
-    batches = _training_batches(out / "data", args.seed)
+    batches = _training_batches(out / "data")
     seconds["data"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     seg_loss = write_segformer_directory(out / "their-segformer", batches, args.steps)
