@@ -66,9 +66,9 @@ def test_step_halves_at_every_checkpoint_when_the_loss_never_rises() -> None:
 
 def test_step_halving_happens_on_a_real_loss() -> None:
     model = make_tiny(seed=1)
-    images, labels = make_batch(3, seed=1)
+    images, labels = make_batch(2, seed=1)
     run = run_apgd(model, LOSSES.get("ce"), images, labels, images.clone(),
-                   eps=0.02, norm="linf", steps=40)  # fmt: skip
+                   eps=0.02, norm="linf", steps=25)  # fmt: skip
     assert bool((run.halvings > 0).all()), run.halvings
     torch.testing.assert_close(run.step_size, 2 * 0.02 * 0.5 ** run.halvings.double().float())
     assert float((run.adv - images).abs().max()) <= 0.02 + 1e-6

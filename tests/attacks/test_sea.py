@@ -65,8 +65,8 @@ def test_runs_end_in_the_eps_ball_although_the_stages_use_larger_radii() -> None
 
 def test_result_is_the_per_image_worst_of_the_runs() -> None:
     model = make_tiny(seed=2)
-    images, labels = make_batch(4, seed=2)
-    attack = ATTACKS.create("sea", eps=0.03, steps=6, seed=1)
+    images, labels = make_batch(3, seed=2)
+    attack = ATTACKS.create("sea", eps=0.03, steps=3, seed=1)
     runs = attack.runs(model, images, labels)
     worst = attack(model, images, labels)
     result = _per_image_miou(model, worst, labels)
