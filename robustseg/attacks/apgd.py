@@ -269,19 +269,14 @@ def run_apgd(
         loss_fn: the attack loss (see :mod:`robustseg.attacks.losses`), ascended.
         images: the clean images ``[B, 3, H, W]``, detached.
         labels: ``[B, H, W]`` labels (or the target mask when ``targeted``).
-        start: the start, inside the ball.
-        eps: the radius.
-        norm: ``"linf"`` or ``"l2"``.
-        steps: the number of iterations (>= 1).
+        start: the start, inside the ball of radius ``eps`` of the norm ``"linf"`` / ``"l2"``.
+        eps, norm, steps: the radius, the norm and the number of iterations (>= 1).
         ignore_index: the label value the loss ignores.
         targeted: passed to the loss; the score counts pixels at their target.
         early_stop: an image leaves once all its valid pixels are fooled (or it has none).
         track_fn: the loss that steers the step size (``None``: ``loss_fn``), same logits.
-        loss_options: further keyword arguments for losses that declare them
-            (``class_weights``).
-        best: the result per image: the iterate with the lowest per-image mIoU
-            (``"miou"``) or the most pixels fooled (``"accuracy"``; targeted attacks
-            always count pixels at their target); ties go to the higher loss.
+        loss_options: keyword arguments for losses that declare them (``class_weights``).
+        best: ``"miou"`` or ``"accuracy"``, how the result is chosen (see :class:`APGDRun`).
 
     Returns:
         An :class:`APGDRun`.
