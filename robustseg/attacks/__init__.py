@@ -1,8 +1,10 @@
 """Adversarial attacks in pixel space [0, 1]; registry ``ATTACKS``.
 
-Built-in entries: ``fgsm``, ``pgd``, ``bim``, ``segpgd``, ``cospgd``, ``apgd``, ``sea`` and
-the torchattacks adapter's ``ta:<ClassName>`` (for example ``ta:PGD``; torchattacks is
-imported only when such an entry is created). Every attack is an :class:`Attack`::
+Built-in entries: ``fgsm``, ``pgd``, ``bim``, ``segpgd``, ``cospgd``, ``apgd``, ``sea``,
+the gradient-free ``random-search``, the torchattacks adapter's ``ta:<ClassName>`` (for
+example ``ta:PGD``) and the adv-lib adapter's minimal-norm ``advlib:<attack>`` (for
+example ``advlib:alma_prox``); torchattacks and adv-lib are imported only when such an
+entry is created. Every attack is an :class:`Attack`::
 
     >>> import torch
     >>> from robustseg import ATTACKS
@@ -19,6 +21,7 @@ the random source (:mod:`robustseg.seeding`) and the argument checks
 (:mod:`robustseg.validation`).
 """
 
+from robustseg.attacks import advlib_adapter as _advlib_adapter  # noqa: F401  (registers advlib:*)
 from robustseg.attacks.apgd import APGD
 from robustseg.attacks.base import Attack
 from robustseg.attacks.bim import BIM
@@ -26,6 +29,7 @@ from robustseg.attacks.cospgd import CosPGD
 from robustseg.attacks.fgsm import FGSM
 from robustseg.attacks.losses import LOSSES
 from robustseg.attacks.pgd import PGD
+from robustseg.attacks.random_search import RandomSearch
 from robustseg.attacks.sea import SEA, dataset_level_worst, per_image_worst
 from robustseg.attacks.segpgd import SegPGD
 from robustseg.attacks.targets import TARGET_GOALS, make_target
@@ -43,6 +47,7 @@ __all__ = [
     "UNSUPPORTED",
     "Attack",
     "CosPGD",
+    "RandomSearch",
     "SegPGD",
     "TorchAttack",
     "dataset_level_worst",

@@ -71,15 +71,30 @@ def require_torchattacks() -> ModuleType:
     return importlib.import_module("torchattacks")
 
 
+def require_advlib() -> ModuleType:
+    """adv-lib, for ``advlib:*`` entries: skipped where absent, a failure under CI (``CI``
+    set), where .ci/setup installs it."""
+    if importlib.util.find_spec("adv_lib") is None:
+        if os.environ.get("CI"):
+            raise RuntimeError("adv-lib is not installed, but CI is set (.ci/setup installs it)")
+        pytest.skip("adv-lib is not installed (pip install 'robustseg[advlib]')")
+    return importlib.import_module("adv_lib")
+
+
 def requires(name: str) -> None:
-    """torchattacks for ``ta:*`` entries (see :func:`require_torchattacks`)."""
+    """torchattacks for ``ta:*`` entries (see :func:`require_torchattacks`), adv-lib for
+    ``advlib:*`` ones."""
     if name.startswith("ta:"):
         require_torchattacks()
+    if name.startswith("advlib:"):
+        require_advlib()
 
 
 def create_attack(name: str, **kwargs: Any) -> Any:
     """``ATTACKS.create(name, **kwargs)`` with few steps where the attack takes ``steps``."""
     requires(name)
+    if name == "random-search":
+        kwargs = {"queries": 10, **kwargs}
     try:
         return ATTACKS.create(name, steps=3, **kwargs)
     except ConfigError as exc:

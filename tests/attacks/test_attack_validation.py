@@ -12,7 +12,7 @@ from torch import nn
 from robustseg import ATTACKS
 from robustseg.errors import AttackError, ConfigError, UnknownNameError
 
-NATIVE = ["fgsm", "pgd", "bim", "segpgd", "cospgd"]
+NATIVE = ["fgsm", "pgd", "bim", "segpgd", "cospgd", "apgd", "sea"]
 
 
 @pytest.mark.parametrize("name", NATIVE)
