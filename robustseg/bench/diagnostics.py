@@ -6,10 +6,11 @@ headline is), with the *reference attack*: the strongest iterative attack of the
 (``sea``, else ``apgd``, ``pgd``, ``segpgd``, ``cospgd``, ``bim``; else the first listed):
 
 ``more-iterations``
-    The reference attack at twice its iterations is not stronger than at its own
-    iterations: passed when ``mIoU(2x) >= mIoU(1x) - 0.005``. More iterations that still
-    lower the mIoU mean the 1x number was not converged (the attack's strength at 2x is
-    above its strength at 1x by more than 0.005 mIoU).
+    The reference attack at twice its iterations leaves the same mIoU as at its own
+    iterations: passed when ``|mIoU(2x) - mIoU(1x)| <= 0.005``. More iterations must never
+    help the model (``mIoU(2x) > mIoU(1x) + 0.005``: an erratic attack, a sign of gradient
+    masking), and when they still lower the mIoU (``mIoU(2x) < mIoU(1x) - 0.005``) the 1x
+    number was not converged and overstates robustness.
 ``large-eps``
     The reference attack at eps 0.25 drives the mIoU to the floor: passed when
     ``mIoU(eps 0.25) <= floor``, the floor being the mIoU of the best constant prediction
@@ -65,7 +66,7 @@ __all__ = [
     "run_diagnostics",
 ]
 
-#: ``more-iterations``: mIoU points that twice the iterations may still take off.
+#: ``more-iterations``: mIoU points twice the iterations may move the mIoU, either way.
 ITERATION_TOLERANCE = 0.005
 #: ``transfer`` / ``gradient-free``: mIoU points they may fall below the robust mIoU.
 STRENGTH_TOLERANCE = 0.01
@@ -273,12 +274,16 @@ def _verdict(probe: Probe, value: float, reference: float) -> tuple[bool, str]:
     """Whether the check passed, and one sentence about it."""
     where = f"{probe.model.display}/{probe.defense.display} at eps {probe.eps:g}"
     if probe.check == "more-iterations":
-        passed = value >= reference - ITERATION_TOLERANCE
+        passed = abs(value - reference) <= ITERATION_TOLERANCE
         what = (
             f"{where}: twice the iterations ({probe.attack.display}) leave mIoU {value:.3f} "
             f"against {reference:.3f}"
         )
-        tail = "not converged: the robust mIoU is too high, run more iterations"
+        tail = (
+            "more iterations help the model: the attack is erratic (gradient masking likely)"
+            if value > reference
+            else "not converged: the robust mIoU is too high, run more iterations"
+        )
     elif probe.check == "large-eps":
         passed = value <= reference
         what = f"{where}: {probe.attack.display} leaves mIoU {value:.3f} (floor {reference:.3f})"

@@ -191,3 +191,18 @@ def test_diagnostics_are_off_by_default_and_follow_strong(tmp_path: Path) -> Non
     assert not BenchConfig(strong=True, diagnostics=False).runs_diagnostics
     assert BenchConfig(diagnostics="yes").runs_diagnostics  # type: ignore[arg-type]
     assert plan(prepare(tiny_config(tmp_path / "o"))) == []
+
+
+def test_more_iterations_that_help_the_model_are_flagged_too() -> None:
+    """Twice the iterations must leave the same mIoU: higher means an erratic attack."""
+    from robustseg.bench.diagnostics import Probe, _verdict
+
+    spec = ComponentSpec("pgd", {"steps": 4})
+    probe = Probe(
+        "more-iterations", ComponentSpec("segformer"), ComponentSpec("at"), spec, 0.01, "k"
+    )
+    assert _verdict(probe, 0.502, 0.500)[0]
+    helped, message = _verdict(probe, 0.520, 0.500)
+    assert not helped and "help the model" in message
+    lowered, message = _verdict(probe, 0.480, 0.500)
+    assert not lowered and "not converged" in message
