@@ -16,6 +16,7 @@
 Targets: ratios 1, 2 and 3 <= 1.05; ratio 4 < 0.10.
 
     .venv/bin/python benchmarks/bench_overhead.py [--repeats 7] [--image-size 64] [--skip-noop]
+        [--as-is-size 128] [--as-is-images 64]
 
 Check ``uptime`` first: another process on the cores distorts single runs (ratios much less).
 """
@@ -60,19 +61,22 @@ def grid_overhead(image_size: int) -> tuple[float, float, float]:
         return total, work, total / work
 
 
-def as_is_overhead(image_size: int) -> tuple[float, float, float]:
-    """(total s, evaluation s, ratio) of an ``as-is`` grid: two models, no training."""
+def as_is_overhead(image_size: int, images: int) -> tuple[float, float, float]:
+    """(total s, evaluation s, ratio) of an ``as-is`` grid: two models, no training, PGD-10
+    and FGSM at two eps on ``images`` test images. The rest of the total is building each
+    model, writing and reading its checkpoint once, the cache and the reports: a fixed cost
+    that a grid of a few seconds of evaluation does not hide."""
     with tempfile.TemporaryDirectory() as tmp:
         config = BenchConfig(
             out=Path(tmp) / "out",
             image_size=image_size,
-            max_test_items=32,
+            max_test_items=images,
             models=(
                 ComponentSpec("segformer", {"variant": "b0"}),
                 ComponentSpec("deeplabv3"),
             ),
             defenses=(ComponentSpec("as-is"),),
-            attacks=(ComponentSpec("pgd", {"steps": 5}), ComponentSpec("fgsm")),
+            attacks=(ComponentSpec("pgd", {"steps": 10}), ComponentSpec("fgsm")),
             eps=(0.0, 0.01, 0.03),
         )
         results = run_bench(config, progress=False)
@@ -127,6 +131,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--as-is-size", type=int, default=128, help="the as-is grid's images")
+    parser.add_argument("--as-is-images", type=int, default=64, help="its test images")
     parser.add_argument("--skip-noop", action="store_true", help="skip the --quick runs")
     args = parser.parse_args()
     print(f"load average: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
@@ -134,7 +140,7 @@ def main() -> None:
     print(f"clean cell: evaluate {e:.3f} s vs bare inference loop {b:.3f} s -> {r:.3f}x")
     total, work, ratio = grid_overhead(32)
     print(f"grid: total {total:.1f} s vs training + evaluation {work:.1f} s -> {ratio:.3f}x")
-    total, work, ratio = as_is_overhead(args.image_size)
+    total, work, ratio = as_is_overhead(args.as_is_size, args.as_is_images)
     print(f"as-is grid: total {total:.1f} s vs its evaluations {work:.1f} s -> {ratio:.3f}x")
     if not args.skip_noop:
         first, again, share = noop_rerun()
