@@ -29,8 +29,8 @@ Example:
     >>> from robustseg import ATTACKS
     >>> "pgd" in ATTACKS
     True
-    >>> ATTACKS.list("*pgd")[:2]
-    ['cospgd', 'pgd']
+    >>> ATTACKS.list("*pgd")
+    ['advlib:pdpgd', 'apgd', 'cospgd', 'pgd', 'segpgd']
 """
 
 from __future__ import annotations
