@@ -287,8 +287,8 @@ def run_apgd(
     state = _initial_state(setup, images, labels, start, clean)
     marks, last = set(checkpoints(steps)), 0
     for k in range(steps):
-        if early_stop:
-            state = _retire(state, out, _finished(state, ignore_index))
+        if early_stop and bool((done := _finished(state, ignore_index)).any()):
+            state = _retire(state, out, done)  # copies the state: only when images leave
             if state["rows"].numel() == 0:
                 return out
         _step(setup, state, momentum=k > 0)
