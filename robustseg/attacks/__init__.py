@@ -27,6 +27,7 @@ from robustseg.attacks.base import Attack
 from robustseg.attacks.bim import BIM
 from robustseg.attacks.cospgd import CosPGD
 from robustseg.attacks.fgsm import FGSM
+from robustseg.attacks.fitted import FittedAttack, load_fitted
 from robustseg.attacks.losses import LOSSES
 from robustseg.attacks.pgd import PGD
 from robustseg.attacks.random_search import RandomSearch
@@ -34,6 +35,7 @@ from robustseg.attacks.sea import SEA, dataset_level_worst, per_image_worst
 from robustseg.attacks.segpgd import SegPGD
 from robustseg.attacks.targets import TARGET_GOALS, make_target
 from robustseg.attacks.torchattacks_adapter import SUPPORTED, UNSUPPORTED, TorchAttack
+from robustseg.attacks.universal import Universal
 
 __all__ = [
     "APGD",
@@ -47,10 +49,13 @@ __all__ = [
     "UNSUPPORTED",
     "Attack",
     "CosPGD",
+    "FittedAttack",
     "RandomSearch",
     "SegPGD",
     "TorchAttack",
+    "Universal",
     "dataset_level_worst",
+    "load_fitted",
     "make_target",
     "per_image_worst",
 ]

@@ -144,6 +144,8 @@ class FittedAttack(Attack):
         self.steps = check_int("steps", steps, minimum=1)
         self.state: dict[str, Tensor] | None = None
         self.fit_info: dict[str, Any] | None = None
+        #: The steps of the current (or last) :meth:`fit`: ``steps`` unless overridden.
+        self.fit_steps = self.steps
 
     # ------------------------------------------------------------------ to implement
     @abstractmethod
@@ -209,6 +211,7 @@ class FittedAttack(Attack):
                 f"Expected `model` to be a torch.nn.Module, but got {type(model).__name__}"
             )
         total = self.steps if steps is None else check_int("steps", steps, minimum=1)
+        self.fit_steps = total
         rng: RandomSource | None = None
         first_pass = [0, 0]  # batches, images
         state = self.state

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from robustseg import ATTACKS
+from robustseg.attacks.fitted import FittedAttack
 from robustseg.errors import ConfigError
 from robustseg.models.base import SegModel
 
@@ -91,13 +92,21 @@ def requires(name: str) -> None:
 
 
 def create_attack(name: str, **kwargs: Any) -> Any:
-    """``ATTACKS.create(name, **kwargs)`` with few steps where the attack takes ``steps``."""
+    """``ATTACKS.create(name, **kwargs)`` with few steps where the attack takes ``steps``.
+
+    A :class:`~robustseg.attacks.fitted.FittedAttack` (``universal``, ``patch``) comes
+    back fitted, on two training images of :func:`make_tiny` (other images than any test
+    batch), so the contract checks apply it like any attack.
+    """
     requires(name)
     if name == "random-search":
         kwargs = {"queries": 10, **kwargs}
     try:
-        return ATTACKS.create(name, steps=3, **kwargs)
+        attack = ATTACKS.create(name, steps=3, **kwargs)
     except ConfigError as exc:
         if "steps" not in exc.message:
             raise
-    return ATTACKS.create(name, **kwargs)
+        attack = ATTACKS.create(name, **kwargs)
+    if isinstance(attack, FittedAttack):
+        attack.fit(make_tiny(), [make_batch(2, seed=99)])
+    return attack
