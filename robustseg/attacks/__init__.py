@@ -22,6 +22,7 @@ the random source (:mod:`robustseg.seeding`) and the argument checks
 """
 
 from robustseg.attacks import advlib_adapter as _advlib_adapter  # noqa: F401  (registers advlib:*)
+from robustseg.attacks import patch as _patch  # noqa: F401  (registers patch)
 from robustseg.attacks.apgd import APGD
 from robustseg.attacks.base import Attack
 from robustseg.attacks.bim import BIM
