@@ -212,26 +212,30 @@ class FittedAttack(Attack):
             )
         total = self.steps if steps is None else check_int("steps", steps, minimum=1)
         self.fit_steps = total
+        previous = self.state, self.fit_info
+        try:
+            with attack_guard(model), torch.inference_mode(False), torch.enable_grad():
+                self.fit_info = self._fit_loop(model, batches, total)
+        except BaseException:
+            self.state, self.fit_info = previous  # a failed fit leaves the earlier state
+            raise
+        return self
+
+    def _fit_loop(self, model: nn.Module, batches: Iterable[Any], total: int) -> dict[str, Any]:
+        """The ``total`` steps of :meth:`fit` (model guarded); returns :attr:`fit_info`."""
         rng: RandomSource | None = None
         first_pass = [0, 0]  # batches, images
-        state = self.state
-        with attack_guard(model), torch.inference_mode(False), torch.enable_grad():
-            for step, (passes, batch) in zip(range(1, total + 1), _cycle(batches), strict=False):
-                images, labels = self._fit_batch(model, batch, step)
-                if rng is None:
-                    rng = RandomSource(self.seed, None, images.device)
-                    self.state = self._init_state(images, rng)
-                if passes == 0:
-                    first_pass = [first_pass[0] + 1, first_pass[1] + images.shape[0]]
-                forward = CheckedForward(model, {"labels": labels}, ignore_index=self.ignore_index)
-                try:
-                    with amp_context(self.amp, images.device):
-                        self._fit_step(forward, images, labels, step, rng)
-                except BaseException:
-                    self.state = state
-                    raise
-        self.fit_info = {"steps": total, "batches": first_pass[0], "images": first_pass[1]}
-        return self
+        for step, (passes, batch) in zip(range(1, total + 1), _cycle(batches), strict=False):
+            images, labels = self._fit_batch(model, batch, step)
+            if rng is None:
+                rng = RandomSource(self.seed, None, images.device)
+                self.state = self._init_state(images, rng)
+            if passes == 0:
+                first_pass = [first_pass[0] + 1, first_pass[1] + images.shape[0]]
+            forward = CheckedForward(model, {"labels": labels}, ignore_index=self.ignore_index)
+            with amp_context(self.amp, images.device):
+                self._fit_step(forward, images, labels, step, rng)
+        return {"steps": total, "batches": first_pass[0], "images": first_pass[1]}
 
     def _fit_batch(self, model: nn.Module, batch: Any, step: int) -> tuple[Tensor, Tensor]:
         """A training batch checked, on the model's device, with its loss labels."""
@@ -271,9 +275,9 @@ class FittedAttack(Attack):
         """
         if self.state is None:
             raise ConfigError(
-                f"The fitted attack '{self.name}' has no learnt state",
-                hint="fit it on training images first (attack.fit(model, batches)) "
-                "or load a saved one (attack.load(path))",
+                f"The fitted attack '{self.name}' has no learnt state: fit it on training "
+                "images first",
+                hint="attack.fit(model, train_batches), or attack.load(path) of a saved state",
             )
         if target_mask is not None:
             raise ConfigError(
@@ -304,8 +308,9 @@ class FittedAttack(Attack):
     def _require_state(self, what: str) -> dict[str, Tensor]:
         if self.state is None:
             raise ConfigError(
-                f"Cannot {what}: the fitted attack '{self.name}' has no learnt state",
-                hint="fit it on training images first (attack.fit(model, batches))",
+                f"Cannot {what}: the fitted attack '{self.name}' has no learnt state: fit "
+                "it on training images first",
+                hint="attack.fit(model, train_batches), or attack.load(path) of a saved state",
             )
         return self.state
 
