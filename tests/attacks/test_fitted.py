@@ -123,7 +123,7 @@ def test_load_refuses_another_attack_or_changed_files(name: str, tmp_path: Path)
     sidecar_path(path).unlink()
     with pytest.raises(ConfigError, match=r"Cannot read the sidecar .*fitted.json"):
         target.load(path)
-    with pytest.raises(ConfigError, match="not to end in .json"):
+    with pytest.raises(ConfigError, match=r"not to end in \.json"):
         attack.save(tmp_path / "fitted.json")
 
 
@@ -137,7 +137,7 @@ def test_target_mask_at_apply_is_refused(name: str) -> None:
 
 def test_bad_batches() -> None:
     attack = _unfitted("universal", eps=0.03)
-    with pytest.raises(ConfigError, match="`batches` to hold at least one .* but it is empty"):
+    with pytest.raises(ConfigError, match=r"`batches` to hold at least one .* but it is empty"):
         attack.fit(make_tiny(), [])
     with pytest.raises(ConfigError, match="a second pass over it is empty"):
         attack.fit(make_tiny(), iter(TRAIN), steps=3)
@@ -148,7 +148,7 @@ def test_bad_batches() -> None:
         attack.fit(make_tiny(), [(images, labels.masked_fill(labels == 2, 7))])
     with pytest.raises(ConfigError, match="`steps` to be an int >= 1, but got 0"):
         attack.fit(make_tiny(), TRAIN, steps=0)
-    with pytest.raises(ConfigError, match="`model` to be a torch.nn.Module"):
+    with pytest.raises(ConfigError, match=r"`model` to be a torch\.nn\.Module"):
         attack.fit("model", TRAIN)  # type: ignore[arg-type]
     assert not attack.is_fitted
 
