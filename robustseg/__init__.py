@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 from robustseg._version import __version__
+from robustseg.corruptions import CORRUPTIONS
 from robustseg.errors import (
     AttackError,
     CheckpointError,
@@ -36,6 +37,7 @@ _LAZY = {
 }
 
 __all__ = ["ATTACKS", "DATASETS", "DEFENSES", "DISTANCES", "MODELS", "REGISTRIES", "Registry"]
+__all__ += ["CORRUPTIONS"]
 __all__ += [
     "AttackError",
     "CheckpointError",
