@@ -133,7 +133,7 @@ def test_l2_stays_in_the_l2_ball_at_every_size() -> None:
 
 
 def test_size_learns_at_a_fixed_resolution() -> None:
-    model, _, (images, labels) = _setup()
+    model = _setup()[0]
     attack = _fit(eps=0.03, size=(16, 24), steps=10)
     assert attack.perturbation.shape == (3, 16, 24)
     assert attack.describe()["size"] == [16, 24]
