@@ -12,13 +12,14 @@ scene), ``"obstacle-to-free"`` (obstacle pixels around and behind the patch beco
 the robot drives into them) and ``"free-to-obstacle"`` (a phantom obstacle: the patch and
 the free space around it look blocked). The patch pixels replace image pixels: there is
 no eps ball. ``eps`` and ``norm`` are fixed to ``1.0`` and ``"linf"`` (the whole pixel
-range, so the attack contract's ball is the trivial one) and the budget is ``area``.
+range, so the attack contract's ball is the trivial one), refused as arguments and left out
+of :meth:`~Patch.describe`: the budget is ``area`` (or ``patch_size``).
 
 Example:
     >>> from robustseg import ATTACKS
     >>> attack = ATTACKS.create("patch", area=0.05, steps=10)
-    >>> attack.describe()["area"], attack.describe()["eps"]
-    (0.05, 1.0)
+    >>> attack.describe()["area"], "eps" in attack.describe(), attack.eps
+    (0.05, False, 1.0)
 """
 
 from __future__ import annotations
@@ -229,6 +230,14 @@ class Patch(FittedAttack):
             "tv": self.tv,
             **_eot.describe_ranges(self.ranges),
         }
+
+    def describe(self) -> dict[str, Any]:
+        """As :meth:`Attack.describe <robustseg.attacks.base.Attack.describe>`, without
+        ``eps`` and ``norm`` (fixed, not parameters of a patch): ``area`` is its budget."""
+        described = super().describe()
+        for key in self.fixed_parameters:
+            described.pop(key, None)
+        return described
 
     def _resolve_target(self, labels: Tensor, target_mask: Tensor | None, images: Tensor) -> None:
         """The goal is built from the ground truth and the placed patch, per step."""
