@@ -171,3 +171,12 @@ def test_targeted_fit_uses_the_goal() -> None:
     attack.fit(make_tiny(), TRAIN)
     untargeted = _unfitted("universal", eps=0.03).fit(make_tiny(), TRAIN)
     assert attack.fit_digest() != untargeted.fit_digest()
+
+
+@pytest.mark.parametrize("module", ["robustseg.attacks.fitted", "robustseg.attacks.universal"])
+def test_docstring_examples(module: str) -> None:
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
