@@ -28,6 +28,7 @@ nav:
   - Your own data and models: own-data.md
   - Writing a plugin: plugins.md
   - Library use: library.md
+  - Corruptions: corruptions.md
   - Reliability and security: reliability.md
   - Distributed and workers: distributed.md
   - Reference:
