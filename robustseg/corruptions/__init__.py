@@ -19,6 +19,7 @@ registry is first used.
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 from robustseg.registry import Registry
@@ -41,10 +42,8 @@ _LAZY = {
 
 
 def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'robustseg.corruptions' has no attribute {name!r}")
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'robustseg.corruptions' has no attribute {name!r}")
+    globals()[name] = value = getattr(importlib.import_module(module), name)
+    return value

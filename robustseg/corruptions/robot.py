@@ -87,18 +87,23 @@ class LowLight(Corruption):
     """Under-exposure: ``gain * x ** gamma`` plus Gaussian sensor noise."""
 
     name = "robot:low-light"
-    _gain = (0.7, 0.5, 0.35, 0.25, 0.15)
-    _gamma = (1.2, 1.4, 1.6, 1.8, 2.0)
-    _noise = (0.01, 0.02, 0.03, 0.04, 0.05)
+    #: (gain, gamma, noise sigma) per severity.
+    _levels = (
+        (0.7, 1.2, 0.01),
+        (0.5, 1.4, 0.02),
+        (0.35, 1.6, 0.03),
+        (0.25, 1.8, 0.04),
+        (0.15, 2.0, 0.05),
+    )
 
     def _corrupt(self, images: Tensor, severity: int, seeds: list[int]) -> Tensor:
-        enhance = _kornia("enhance")
-        dark = enhance.adjust_gamma(images, self._gamma[severity - 1], self._gain[severity - 1])
+        gain, gamma, sigma = self._levels[severity - 1]
+        dark = _kornia("enhance").adjust_gamma(images, gamma, gain)
         shape = images.shape[1:]
         noise = torch.stack(
             [torch.randn(shape, generator=torch.Generator().manual_seed(s)) for s in seeds]
         )
-        return dark + self._noise[severity - 1] * noise.to(images.device, images.dtype)
+        return dark + sigma * noise.to(images.device, images.dtype)
 
 
 class Glare(Corruption):
@@ -126,21 +131,27 @@ class Rain(Corruption):
     """Rain streaks (kornia's RandomRain) on a dimmed scene."""
 
     name = "robot:rain"
-    _density = (0.001, 0.002, 0.004, 0.006, 0.008)
-    _length = (0.03, 0.04, 0.05, 0.06, 0.08)
-    _dim = (0.95, 0.9, 0.85, 0.8, 0.75)
+    #: (drops per pixel, streak length as a fraction of the height, scene brightness).
+    _levels = (
+        (0.001, 0.03, 0.95),
+        (0.002, 0.04, 0.9),
+        (0.004, 0.05, 0.85),
+        (0.006, 0.06, 0.8),
+        (0.008, 0.08, 0.75),
+    )
 
     def _corrupt(self, images: Tensor, severity: int, seeds: list[int]) -> Tensor:
+        density, fraction, dim = self._levels[severity - 1]
         height, width = images.shape[-2:]
-        drops = max(1, round(self._density[severity - 1] * height * width))
-        length = min(height - 1, max(2, round(self._length[severity - 1] * height)))
+        drops = max(1, round(density * height * width))
+        length = min(height - 1, max(2, round(fraction * height)))
         augment = _kornia("augmentation").RandomRain(
             number_of_drops=(drops, drops),
             drop_height=(length, length),
             drop_width=(-min(2, width - 1), min(2, width - 1)),
             p=1.0,
         )
-        return _kornia_per_image(augment, images * self._dim[severity - 1], seeds)
+        return _kornia_per_image(augment, images * dim, seeds)
 
 
 class Snow(Corruption):
