@@ -3,8 +3,8 @@
 What a robot's camera meets beside the -C benchmarks' corruptions, each at severities 1-5
 (the tables below), computed on the images' device. Random parameters (the blur direction,
 the flare's position, the sensor noise, the rain drops) are drawn on the CPU from one
-generator per image seeded by the image's seed, so a corruption is the same on every device
-and does not depend on the batch. Sizes are fractions of the image, so a severity means the
+generator per image seeded by the image's seed, so the draws are the same on every device
+and do not depend on the batch. Sizes are fractions of the image, so a severity means the
 same at every resolution.
 
 ============================  ==========================================================

@@ -38,9 +38,7 @@ def images() -> torch.Tensor:
 
 def test_registry_lists_every_entry() -> None:
     assert set(ALL) <= set(CORRUPTIONS.list())
-    assert CORRUPTIONS.list("robot:*") == sorted(ROBOT, key=str.lower) or set(
-        CORRUPTIONS.list("robot:*")
-    ) == set(ROBOT)
+    assert set(CORRUPTIONS.list("robot:*")) == set(ROBOT)
     assert {CORRUPTIONS.create(n).family for n in COMMON} == {"common"}
     assert {CORRUPTIONS.create(n).family for n in ROBOT} == {"robot"}
 

@@ -35,11 +35,12 @@ def test_two_corruptions_two_severities(data: Any, model: Any) -> None:
     corrupt = CORRUPTIONS.create("gaussian_noise")
     images = torch.stack([data[i][0] for i in range(len(data))])
     noisy = corrupt(images, 5, seed=0, sample_ids=list(range(len(data))))
-    with torch.no_grad():
-        pred = model(noisy).argmax(1)
-    one = evaluate(model, data, attack=CorruptedImages(corrupt, 5, 0), batch_size=1)
+    one = evaluate(
+        model, data, attack=CorruptedImages(corrupt, 5, 0), batch_size=1, keep_inputs=True
+    )
+    assert one.inputs is not None and torch.equal(one.inputs, noisy)  # scored on these
     assert res.miou("gaussian_noise", 5) == pytest.approx(one.miou)
-    assert one.predictions is None and pred.shape[0] == len(data)
+    assert res.miou("gaussian_noise", 5) != res.clean.miou
     assert res.results["gaussian_noise"][5].attack == {
         "name": "gaussian_noise", "family": "common", "severity": 5, "seed": 0,
     }  # fmt: skip
