@@ -37,7 +37,7 @@ __all__ = [
 ]
 
 #: The smallest distance of a patch centre below the horizon, as a fraction of the height.
-_MIN_DEPTH = 0.1
+_MIN_DEPTH = 0.25
 #: Floor-square corners (lateral, forward): top-left (far), top-right, bottom-right, bottom-left.
 _CORNERS = ((-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5))
 
@@ -165,10 +165,44 @@ def _blur(tensor: Tensor, sigma: Tensor, max_sigma: float) -> Tensor:
     return kornia.filters.gaussian_blur2d(tensor, (size, size), sig, border_type="constant")
 
 
+def _warp_window(
+    src: Tensor, square: Tensor, quad: Tensor, size: tuple[int, int], margin: int
+) -> Tensor:
+    """``src`` ``[B, C, s, s]`` warped onto ``quad`` ``[B, 4, 2]``, pasted into ``size``.
+
+    Each image's patch is warped into a window around its own quad only, ``margin``
+    pixels larger on every side (for the blur): cheap, independent of batch-mates, and it
+    keeps away from the horizon, where a floor homography sends pixels to infinity.
+    """
+    import kornia
+    from torch.nn import functional as F
+
+    height, width = size
+    homography = kornia.geometry.transform.get_perspective_transform(
+        square.expand(src.shape[0], -1, -1), quad
+    )
+    low = quad.detach().amin(dim=1).floor().long() - margin  # [B, 2] (x, y)
+    high = quad.detach().amax(dim=1).ceil().long() + margin
+    pasted = []
+    for i in range(src.shape[0]):
+        x0, y0 = (int(v) for v in low[i])
+        box_w = min(int(high[i, 0]) - x0 + 1, width + 2 * margin)
+        box_h = min(int(high[i, 1]) - y0 + 1, height + 2 * margin)
+        shift = torch.eye(3, dtype=src.dtype, device=src.device)
+        shift[0, 2], shift[1, 2] = -x0, -y0
+        window = kornia.geometry.transform.warp_perspective(
+            src[i : i + 1], shift @ homography[i : i + 1], (box_h, box_w), align_corners=True
+        )
+        pad = (x0, width - x0 - box_w, y0, height - y0 - box_h)
+        pasted.append(F.pad(window[0], pad))
+    return torch.stack(pasted)
+
+
 def place(
     images: Tensor,
     patch: Tensor,
     t: Transforms,
+    quad: Tensor,
     ranges: EOTRanges,
     *,
     clip: Tensor | None = None,
@@ -177,16 +211,17 @@ def place(
     """Paste ``patch`` into ``images`` under the transformations ``t`` (differentiable).
 
     The patch gets its brightness and contrast change, is warped by the homography from
-    its square to :func:`corners` (kornia ``warp_perspective``, bilinear), blurred with
-    its coverage (so its edges blend like a camera's), clipped to ``clip`` (the floor
-    hides nothing; whatever is not floor hides the patch) and noised. Images whose
-    ``t.valid`` is false are returned unchanged.
+    its square to ``quad`` (kornia ``get_perspective_transform`` / ``warp_perspective``,
+    bilinear), blurred with its coverage (so its edges blend like a camera's), clipped
+    to ``clip`` (the floor hides nothing; whatever is not floor hides the patch) and
+    noised. Images whose ``t.valid`` is false are returned unchanged.
 
     Args:
         images: ``[B, 3, H, W]`` in [0, 1].
-        patch: ``[3, s, s]`` in [0, 1].
+        patch: ``[3, s, s]`` in [0, 1] (any resolution: the warp scales it).
         t: one transformation per image.
-        ranges: the ranges ``t`` was drawn from (perspective, horizon, the blur bound).
+        quad: ``[B, 4, 2]`` where the patch's corners go (:func:`corners`).
+        ranges: the ranges ``t`` was drawn from (the blur bound).
         clip: ``[B, H, W]`` bool, where the patch may show (``None``: everywhere).
         noise: ``[B, 3, H, W]`` standard normal noise (``None``: no noise).
 
@@ -205,13 +240,9 @@ def place(
         dtype=images.dtype,
         device=images.device,
     )
-    homography = kornia.geometry.transform.get_perspective_transform(
-        square.expand(batch, -1, -1), corners(t, side, (height, width), ranges)
-    )
     ones = torch.ones(batch, 1, side, side, dtype=images.dtype, device=images.device)
-    both = kornia.geometry.transform.warp_perspective(
-        torch.cat([src, ones], dim=1), homography, (height, width), align_corners=True
-    )
+    margin = math.ceil(2 * ranges.blur) + 2
+    both = _warp_window(torch.cat([src, ones], dim=1), square, quad, (height, width), margin)
     if ranges.blur > 0:
         both = _blur(both, t.sigma, ranges.blur)
     keep = t.valid.to(images.dtype)[:, None, None, None]

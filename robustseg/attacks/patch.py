@@ -282,7 +282,9 @@ class Patch(FittedAttack):
         noise = rng.normal_(torch.empty_like(images)) if self.ranges.noise > 0 else None
         side = self.side(height, width)
         quad = _eot.corners(draws, side, (height, width), self.ranges)
-        scenes, coverage = _eot.place(images, patch, draws, self.ranges, clip=clip, noise=noise)
+        scenes, coverage = _eot.place(
+            images, patch, draws, quad, self.ranges, clip=clip, noise=noise
+        )
         return scenes, coverage, quad, draws
 
     # ------------------------------------------------------------------ fitting
