@@ -233,3 +233,19 @@ def test_fitted_patch_beats_a_random_patch_on_held_out_scenes(goal: str | None) 
         assert fitted_miou < random_miou - 0.01, (fitted_miou, random_miou)
     else:
         assert fitted_rate > random_rate + 0.003, (fitted_rate, random_rate)
+
+
+@pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+def test_model_untouched_and_dtypes(training: bool) -> None:
+    model = make_tiny(num_classes=2).train(training)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    attack = ATTACKS.create("patch", area=0.05, steps=2).fit(model, [_scenes(seed=5)])
+    assert model.training is training
+    assert all(p.grad is None and p.requires_grad for p in model.parameters())
+    images, labels = _scenes()
+    adv = attack(model, images.double(), labels)
+    assert adv.dtype == torch.float64 and float(adv.min()) >= 0 and float(adv.max()) <= 1
+    with pytest.raises(ConfigError, match="float16"):
+        attack(model, images.half(), labels)
+    if not training:  # eval mode: BatchNorm statistics untouched by the fit
+        assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
