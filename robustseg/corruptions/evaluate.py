@@ -37,16 +37,21 @@ class CorruptedImages:
     model and the labels are not used).
 
     Args:
-        corruption: the corruption.
+        corruption: the corruption (a :class:`Corruption`, or a plugin's callable of the
+            same call shape).
         severity: 1 to 5.
         seed: the seed of its randomness.
+        name: its registry name; default its ``name`` attribute.
     """
 
-    def __init__(self, corruption: Corruption, severity: int, seed: int = 0) -> None:
+    def __init__(
+        self, corruption: Corruption, severity: int, seed: int = 0, *, name: str | None = None
+    ) -> None:
         self.corruption = corruption
         self.severity = check_severity(severity)
         self.seed = check_int("seed", seed)
-        self.name = f"{corruption.name}@{self.severity}"
+        self.corruption_name = name or str(getattr(corruption, "name", type(corruption).__name__))
+        self.name = f"{self.corruption_name}@{self.severity}"
 
     def __call__(
         self,
@@ -61,7 +66,9 @@ class CorruptedImages:
 
     def describe(self) -> dict[str, Any]:
         """The corruption's description with its severity and seed."""
-        return {**self.corruption.describe(), "severity": self.severity, "seed": self.seed}
+        describe = getattr(self.corruption, "describe", None)
+        base = describe() if callable(describe) else {"name": self.corruption_name}
+        return {**base, "severity": self.severity, "seed": self.seed}
 
 
 @dataclass
@@ -71,7 +78,8 @@ class CorruptionResults:
     Attributes:
         clean: the clean evaluation.
         results: ``results[name][severity]`` is the evaluation under that corruption.
-        families: the family (``"common"`` or ``"robot"``) of each evaluated corruption.
+        families: the family of each evaluated corruption: ``"common"``, ``"robot"``, or a
+            plugin's ``family`` attribute (``"other"`` without one).
     """
 
     clean: EvalResult
@@ -181,14 +189,14 @@ def evaluate_corruptions(
         "progress": progress,
     }
     out = CorruptionResults(clean=evaluate(model, dataset, **options))
-    for corruption in corruptions:
-        out.families[corruption.name] = corruption.family
-        out.results[corruption.name] = {
+    for name, corruption in zip(names, corruptions, strict=True):
+        out.families[name] = str(getattr(corruption, "family", "other"))
+        out.results[name] = {
             severity: evaluate(
                 model,
                 dataset,
-                attack=CorruptedImages(corruption, severity, seed),
-                description=f"{corruption.name} severity {severity}",
+                attack=CorruptedImages(corruption, severity, seed, name=name),
+                description=f"{name} severity {severity}",
                 **options,
             )
             for severity in checked

@@ -67,3 +67,20 @@ def test_bad_arguments(data: Any, model: Any) -> None:
         evaluate_corruptions(model, data, "contrast", [1])
     with pytest.raises(ConfigError, match="`severities`"):
         evaluate_corruptions(model, data, ["contrast"], [])
+
+
+class Invert:
+    """A plugin's corruption: only the call shape, no base class, family or describe."""
+
+    def __call__(self, images: Any, severity: int, *, seed: int = 0, sample_ids: Any = None) -> Any:
+        return 1 - images
+
+
+def test_a_plugin_corruption_without_the_base_class(data: Any, model: Any) -> None:
+    with CORRUPTIONS.scope():
+        CORRUPTIONS.register("test:invert", obj=Invert)
+        res = evaluate_corruptions(model, data, ["test:invert"], [2], device="cpu")
+    assert res.families == {"test:invert": "other"}
+    assert res.results["test:invert"][2].attack == {"name": "test:invert", "severity": 2, "seed": 0}
+    assert math.isnan(res.mean_corruption_miou)
+    assert res.mean_miou("other") == res.miou("test:invert", 2)
