@@ -96,11 +96,16 @@ def create_attack(name: str, **kwargs: Any) -> Any:
 
     A :class:`~robustseg.attacks.fitted.FittedAttack` (``universal``, ``patch``) comes
     back fitted, on two training images of :func:`make_tiny` (other images than any test
-    batch), so the contract checks apply it like any attack.
+    batch), so the contract checks apply it like any attack. An attack that fixes ``eps``
+    (``patch``: no eps ball, ``eps = 1``) is created without the ``eps`` asked for, and a
+    check that needs ``eps = 0`` is skipped for it.
     """
     requires(name)
     if name == "random-search":
         kwargs = {"queries": 10, **kwargs}
+    fixes_eps = "eps" in getattr(ATTACKS.get(name), "fixed_parameters", {})
+    if fixes_eps and kwargs.pop("eps", None) == 0.0:
+        pytest.skip(f"'{name}' fixes eps (it has no eps ball to shrink to zero)")
     try:
         attack = ATTACKS.create(name, steps=3, **kwargs)
     except ConfigError as exc:
