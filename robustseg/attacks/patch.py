@@ -67,11 +67,11 @@ def import_kornia() -> ModuleType:
         MissingDependencyError: it is not installed (with the install command as hint).
     """
     try:
-        return importlib.import_module("kornia")
+        kornia = importlib.import_module("kornia")
     except ImportError as exc:
-        raise MissingDependencyError(
-            f"The patch attack needs the package kornia ({exc})", hint=INSTALL_HINT
-        ) from None
+        message = f"The patch attack needs the package kornia ({exc})"
+        raise MissingDependencyError(message, hint=INSTALL_HINT) from None
+    return kornia
 
 
 def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
