@@ -198,3 +198,22 @@ def test_applies_to_other_models_and_dtypes() -> None:
     adv = attack(make_tiny(), images.double(), labels)
     assert adv.dtype == torch.float64
     assert float((adv - images.double()).abs().max()) <= 0.03 + 1e-12
+
+
+def test_fits_from_a_dataloader_and_mixed_sizes() -> None:
+    """A DataLoader is iterated again for more steps than one pass; batches of another
+    size than the first are trained through the resized perturbation."""
+    model = _setup()[0]
+    data = DATASETS.create("synthetic-indoor", split="train", image_size=SIZE, num_items=8)
+    loader = torch.utils.data.DataLoader(data, batch_size=4)
+    attack = ATTACKS.create("universal", eps=0.03, steps=5).fit(model, loader)
+    assert attack.fit_info == {"steps": 5, "batches": 2, "images": 8}
+    images, labels = next(iter(loader))
+    large = torch.nn.functional.interpolate(images, size=(48, 48), mode="bilinear").clamp(0, 1)
+    large_labels = torch.nn.functional.interpolate(labels[:, None].float(), size=(48, 48))
+    mixed = [(images, labels), (large, large_labels[:, 0].long())]
+    fitted = ATTACKS.create("universal", eps=0.03, steps=4).fit(model, mixed)
+    assert fitted.perturbation.shape == (3, SIZE, SIZE)
+    assert float(fitted.perturbation.abs().max()) <= 0.03
+    alone = ATTACKS.create("universal", eps=0.03, steps=4).fit(model, mixed[:1])
+    assert fitted.fit_digest() != alone.fit_digest()  # the 48 px batch took its steps
