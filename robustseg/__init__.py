@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import Any
 
 from robustseg._version import __version__
-from robustseg.corruptions import CORRUPTIONS
 from robustseg.errors import (
     AttackError,
     CheckpointError,
@@ -28,7 +27,16 @@ from robustseg.errors import (
     RobustSegError,
     UnknownNameError,
 )
-from robustseg.registry import ATTACKS, DATASETS, DEFENSES, DISTANCES, MODELS, REGISTRIES, Registry
+from robustseg.registry import (
+    ATTACKS,
+    CORRUPTIONS,
+    DATASETS,
+    DEFENSES,
+    DISTANCES,
+    MODELS,
+    REGISTRIES,
+    Registry,
+)
 
 # Public names importable from the top level without importing torch up front.
 _LAZY = {
@@ -36,8 +44,16 @@ _LAZY = {
     "SegDataset": "robustseg.datasets.base",
 }
 
-__all__ = ["ATTACKS", "DATASETS", "DEFENSES", "DISTANCES", "MODELS", "REGISTRIES", "Registry"]
-__all__ += ["CORRUPTIONS"]
+__all__ = [
+    "ATTACKS",
+    "CORRUPTIONS",
+    "DATASETS",
+    "DEFENSES",
+    "DISTANCES",
+    "MODELS",
+    "REGISTRIES",
+    "Registry",
+]
 __all__ += [
     "AttackError",
     "CheckpointError",

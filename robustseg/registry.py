@@ -10,6 +10,7 @@ registry                  entry-point group             what ``create`` returns
 :data:`ATTACKS`           ``robustseg.attacks``         an attack (``attack(model, x, y)``)
 :data:`DEFENSES`          ``robustseg.defenses``        a defense (``defense.loss(...)``)
 :data:`DISTANCES`         ``robustseg.distances``       a feature distance ``d(a, b)``
+:data:`CORRUPTIONS`       ``robustseg.corruptions``     a corruption (``c(x, severity)``)
 ========================  ============================  ================================
 
 Built-in entries register with the :meth:`Registry.register` decorator when their module is
@@ -57,6 +58,7 @@ from robustseg.validation import parse_bool
 
 __all__ = [
     "ATTACKS",
+    "CORRUPTIONS",
     "DATASETS",
     "DEFENSES",
     "DISTANCES",
@@ -629,8 +631,13 @@ DEFENSES: Registry[Callable[..., Any]] = Registry(
 DISTANCES: Registry[Callable[..., Any]] = Registry(
     "distances", singular="distance", builtins=("robustseg.defenses.distances",)
 )
+CORRUPTIONS: Registry[Callable[..., Any]] = Registry(
+    "corruptions",
+    singular="corruption",
+    builtins=("robustseg.corruptions.common", "robustseg.corruptions.robot"),
+)
 
 #: Every registry by its kind name, as used by ``robustseg list KIND``.
 REGISTRIES: dict[str, Registry[Callable[..., Any]]] = {
-    reg.kind: reg for reg in (MODELS, DATASETS, ATTACKS, DEFENSES, DISTANCES)
+    reg.kind: reg for reg in (MODELS, DATASETS, ATTACKS, DEFENSES, DISTANCES, CORRUPTIONS)
 }

@@ -12,7 +12,7 @@ import pytest
 import torch
 from plugin_fixture import install_broken_plugin
 
-from robustseg import ATTACKS, DATASETS, DEFENSES, DISTANCES, MODELS
+from robustseg import ATTACKS, CORRUPTIONS, DATASETS, DEFENSES, DISTANCES, MODELS
 from robustseg.errors import ConfigError, DuplicateNameError, UnknownNameError
 from robustseg.registry import (
     REGISTRIES,
@@ -138,8 +138,10 @@ def test_unregister() -> None:
 
 
 def test_library_registries_are_exported() -> None:
-    assert set(REGISTRIES) == {"models", "datasets", "attacks", "defenses", "distances"}
-    for reg in (MODELS, DATASETS, ATTACKS, DEFENSES, DISTANCES):
+    assert set(REGISTRIES) == {
+        "models", "datasets", "attacks", "defenses", "distances", "corruptions"
+    }  # fmt: skip
+    for reg in (MODELS, DATASETS, ATTACKS, DEFENSES, DISTANCES, CORRUPTIONS):
         assert reg.group == f"robustseg.{reg.kind}"
 
 

@@ -22,17 +22,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from robustseg.registry import Registry
+from robustseg.registry import CORRUPTIONS
 
 __all__ = ["CORRUPTIONS", "Corruption", "CorruptionResults", "evaluate_corruptions"]
-
-#: Every corruption by name: ``CORRUPTIONS.create(name)`` returns a
-#: :class:`~robustseg.corruptions.base.Corruption`.
-CORRUPTIONS: Registry[Any] = Registry(
-    "corruptions",
-    singular="corruption",
-    builtins=("robustseg.corruptions.common", "robustseg.corruptions.robot"),
-)
 
 _LAZY = {
     "Corruption": "robustseg.corruptions.base",

@@ -116,7 +116,8 @@ def test_describe_is_json(name: str) -> None:
     attack = create_attack(name, eps=0.02, seed=1)
     described = attack.describe()
     assert described["name"] == name == attack.name
-    assert described["eps"] == 0.02
+    if "eps" not in getattr(ATTACKS.get(name), "fixed_parameters", {}):
+        assert described["eps"] == 0.02
     json.dumps(described, allow_nan=False)
 
 
