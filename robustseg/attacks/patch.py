@@ -213,6 +213,8 @@ class Patch(FittedAttack):
         import_kornia()
         #: Images left clean by :meth:`__call__` / :meth:`place` (no free space, "skip").
         self.skipped = 0
+        #: Image draws of the last :meth:`fit` left without the patch (one per image and step).
+        self.fit_skipped = 0
         self._moments: tuple[Tensor, Tensor] | None = None
 
     def _parameters(self) -> dict[str, Any]:
@@ -293,6 +295,7 @@ class Patch(FittedAttack):
         low, high = self._bounds
         patch = rng.uniform_(torch.empty(1, 3, side, side, dtype=images.dtype), low, high)
         self._moments = None
+        self.fit_skipped = 0
         return {PERTURBATION: patch[0].to(images.device)}
 
     def _goal_labels(self, labels: Tensor, coverage: Tensor, quad: Tensor) -> Tensor:
@@ -302,7 +305,7 @@ class Patch(FittedAttack):
         if self.target is None:
             if self.placement == "anywhere":
                 return labels.masked_fill(covered, ignore)
-            return labels
+            return labels.clone()
         near = _eot.loss_region(quad, (labels.shape[-2], labels.shape[-1]), self.reach)
         near = torch.ones_like(covered) if near is None else near
         free = labels == self.free_class
@@ -334,8 +337,10 @@ class Patch(FittedAttack):
         if state is None:  # set by fit before the first step
             return
         patch = state[PERTURBATION].detach().clone().requires_grad_(True)
-        scenes, coverage, quad, _ = self._scene(images, labels, patch, rng)
+        scenes, coverage, quad, draws = self._scene(images, labels, patch, rng)
+        self.fit_skipped += int((~draws.valid).sum())
         goal = self._goal_labels(labels, coverage.detach(), quad.detach())
+        goal[~draws.valid] = self.ignore_index  # a skipped image has nothing to learn from
         objective = self._objective(forward(scenes), goal, patch)
         (grad,) = torch.autograd.grad(objective, patch)
         with torch.no_grad():
