@@ -115,8 +115,10 @@ def test_image_without_free_space_skipped_and_counted() -> None:
     adv = anywhere(make_tiny(num_classes=2), images, labels)
     assert anywhere.skipped == 0 and not torch.equal(adv[1], images[1])
     assert attack.fit_skipped == 0
+    before = labels.clone()
     attack.fit(make_tiny(num_classes=2), [(images, labels)], steps=3)
     assert attack.fit_skipped == 3  # image 1, at each of the three steps
+    assert torch.equal(labels, before)
 
 
 def test_perspective_trapezoid_smaller_further_up() -> None:
