@@ -254,3 +254,21 @@ def test_model_untouched_and_dtypes(training: bool) -> None:
         attack(model, images.half(), labels)
     if not training:  # eval mode: BatchNorm statistics untouched by the fit
         assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+def test_goal_targets_follow_the_patch() -> None:
+    labels = torch.zeros(1, SIZE, SIZE, dtype=torch.long)
+    labels[:, 16:] = FREE
+    labels[:, 24:27] = 0  # an obstacle just below the patch
+    coverage = torch.zeros(1, 1, SIZE, SIZE)
+    coverage[:, :, 20:24, 8:12] = 1.0
+    quad = torch.tensor([[[8.0, 20.0], [11.0, 20.0], [11.0, 23.0], [8.0, 23.0]]])
+    to_free = ATTACKS.create("patch", target="obstacle-to-free", reach=1.0)
+    goal = to_free._goal_labels(labels, coverage, quad)
+    hit = goal != 255
+    assert bool((goal[hit] == FREE).all()) and bool((labels[hit] == 0).all())
+    assert bool(hit[:, 24:27, 5:15].all())  # the obstacle near the patch ...
+    assert not bool(hit[:, :16].any()) and not bool(hit[:, :, 15:].any())  # ... only
+    phantom = ATTACKS.create("patch", target="free-to-obstacle", reach=None)
+    goal = phantom._goal_labels(labels, coverage, quad)
+    assert bool((goal[labels == FREE] == 0).all()) and bool((goal[labels == 0] == 255).all())
