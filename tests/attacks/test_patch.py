@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -79,6 +80,18 @@ def test_kornia_missing_gives_install_hint(monkeypatch: pytest.MonkeyPatch) -> N
     with pytest.raises(MissingDependencyError, match="kornia") as info:
         ATTACKS.create("patch", area=0.05)
     assert info.value.hint == INSTALL_HINT == "pip install 'robustseg[patch]'"
+
+
+def test_kornia_is_imported_lazily() -> None:
+    code = (
+        "import sys; from robustseg import ATTACKS; import robustseg.attacks.patch; "
+        "assert 'patch' in ATTACKS.list(); ATTACKS.create('pgd'); "
+        "print('kornia' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "False"
 
 
 def test_unfitted_patch_refused() -> None:
