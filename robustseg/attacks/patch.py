@@ -215,6 +215,7 @@ class Patch(FittedAttack):
         self.skipped = 0
         #: Image draws of the last :meth:`fit` left without the patch (one per image and step).
         self.fit_skipped = 0
+        self._seen: list[float] = [0.0, 0]  # coverage summed, images with the patch
         self._moments: tuple[Tensor, Tensor] | None = None
 
     def _parameters(self) -> dict[str, Any]:
@@ -365,9 +366,19 @@ class Patch(FittedAttack):
     # ------------------------------------------------------------------ applying
     def _apply(self, images: Tensor, labels: Tensor, rng: RandomSource) -> Tensor:
         patch = self._require_state("apply")[PERTURBATION].to(images)
-        scenes, _, _, draws = self._scene(images, labels, patch, rng)
+        scenes, coverage, _, draws = self._scene(images, labels, patch, rng)
         self.skipped += int((~draws.valid).sum())
+        self._seen[0] += float(coverage.sum()) / (images.shape[-2] * images.shape[-1])
+        self._seen[1] += int(draws.valid.sum())
         return scenes
+
+    @property
+    def mean_coverage(self) -> float:
+        """The mean fraction of an image the placed patch covered, over every image it was
+        placed on by :meth:`__call__` / :meth:`place` (NaN before any): what ``area`` came
+        to under the perspective, the scale and the clipping to the free space."""
+        covered, placed = self._seen
+        return covered / placed if placed else float("nan")
 
     def place(self, images: Tensor, labels: Tensor, *, seed: int | None = None) -> Tensor:
         """The scenes with the fitted patch placed (for a gallery), without a model.

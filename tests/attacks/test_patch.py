@@ -107,10 +107,13 @@ def test_unfitted_patch_refused() -> None:
 def test_patch_only_inside_free_space() -> None:
     images, labels = _scenes(batch=8)
     attack = _fitted(area=0.1)
+    assert attack.mean_coverage != attack.mean_coverage  # NaN: not placed yet
     adv = attack(make_tiny(num_classes=2), images, labels, sample_ids=list(range(8)))
     changed = (adv != images).any(dim=1)
     assert int(changed.sum()) > 8 * 20  # every image got its patch
     assert not bool((changed & (labels != FREE)).any())
+    assert 0.0 < attack.mean_coverage <= 0.1 * 1.1**2  # at most the area, scaled
+    assert attack.mean_coverage <= float(changed.float().mean())  # blur edges change more
     anywhere = _fitted(area=0.1, placement="anywhere")
     adv = anywhere(make_tiny(num_classes=2), images, labels, sample_ids=list(range(8)))
     assert bool(((adv != images).any(dim=1) & (labels != FREE)).any())
