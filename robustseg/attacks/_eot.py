@@ -11,8 +11,8 @@ The perspective is that of a forward-looking pinhole camera at height 1 over a f
 floor, focal length ``H`` pixels, horizon at row ``horizon * H``: a floor square whose
 centre is seen at pixel ``(cx, cy)`` lies at depth ``Z = f / (cy - y_h)``; its corners are
 projected exactly, so it is a trapezoid, narrower at its far (upper) edge, and smaller
-further up the image. Its side on the floor is chosen so that at the bottom row of the
-image it would be ``patch_size * scale`` pixels wide.
+further up the image. Its side on the floor is chosen so that, centred on the bottom row
+of the image (the nearest floor), it would cover about ``(side * scale)**2`` pixels.
 """
 
 from __future__ import annotations
@@ -149,7 +149,8 @@ def corners(t: Transforms, side: int, size: tuple[int, int], ranges: EOTRanges) 
     below = (cy - y_h).clamp(min=_MIN_DEPTH * height)
     depth = focal / below
     x0 = (cx - width / 2) * depth / focal
-    floor_side = side * t.scale[:, None] / max(height - y_h, _MIN_DEPTH * height)
+    nearest = max(height - y_h, _MIN_DEPTH * height)  # the bottom row, below the horizon
+    floor_side = side * t.scale[:, None] * math.sqrt(focal / nearest**3)
     z = depth + floor_side * forward
     x = width / 2 + focal * (x0 + floor_side * lateral) / z
     y = y_h + focal / z

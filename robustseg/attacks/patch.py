@@ -125,8 +125,9 @@ class Patch(FittedAttack):
 
     Args:
         area: the patch's size as a fraction of the image, in (0, 1) (default 0.05): a
-            square of side ``round(sqrt(area * H * W))`` pixels for ``H x W`` images, as
-            printed and seen at the bottom row (perspective makes it smaller further up).
+            square of side ``round(sqrt(area * H * W))`` pixels for ``H x W`` images; with
+            ``perspective`` the floor square that covers that much seen on the bottom row
+            (smaller further up: :attr:`mean_coverage` says what it covered).
         patch_size: the side in pixels instead of ``area``.
         placement: ``"free"`` (the centre on a free-space pixel, the patch clipped to the
             free space: what is not floor hides it) or ``"anywhere"``.
