@@ -1,7 +1,8 @@
 """Defenses (training objectives); registry ``DEFENSES``. Feature distances: ``DISTANCES``.
 
 Built-in defenses: ``none``, ``at`` (Madry et al. 2018), ``mixed-at`` (Goodfellow et al.
-2015 / Kannan et al. 2018), ``hidden-at`` (An et al. 2024) and ``as-is`` (no training: the
+2015 / Kannan et al. 2018), ``hidden-at`` (An et al. 2024), ``patch-at`` (universal
+adversarial training against a floor patch, Shafahi et al. 2020) and ``as-is`` (no training: the
 given model as it is). Built-in distances for
 ``hidden-at``: ``mse``, ``l1``, ``cosine``, ``kl``, ``infonce``.
 
@@ -25,6 +26,7 @@ from robustseg.defenses.distances import Distance
 from robustseg.defenses.hidden_at import HiddenAdversarialTraining
 from robustseg.defenses.mixed_at import MixedAdversarialTraining
 from robustseg.defenses.none import NoDefense
+from robustseg.defenses.patch_at import PatchAdversarialTraining
 
 __all__ = [
     "DEFAULT_TRAINING_ATTACK",
@@ -35,6 +37,7 @@ __all__ = [
     "HiddenAdversarialTraining",
     "MixedAdversarialTraining",
     "NoDefense",
+    "PatchAdversarialTraining",
     "build_attack",
     "check_batch",
     "distances",
