@@ -151,7 +151,7 @@ def corners(t: Transforms, side: int, size: tuple[int, int], ranges: EOTRanges) 
     x0 = (cx - width / 2) * depth / focal
     nearest = max(height - y_h, _MIN_DEPTH * height)  # the bottom row, below the horizon
     floor_side = side * t.scale[:, None] * math.sqrt(focal / nearest**3)
-    z = depth + floor_side * forward
+    z = torch.maximum(depth + floor_side * forward, 0.25 * depth)  # a huge patch: not behind
     x = width / 2 + focal * (x0 + floor_side * lateral) / z
     y = y_h + focal / z
     y = y + (cy - y_h - below)  # a centre closer to the horizon keeps its own row
@@ -166,14 +166,23 @@ def _blur(tensor: Tensor, sigma: Tensor, max_sigma: float) -> Tensor:
     return kornia.filters.gaussian_blur2d(tensor, (size, size), sig, border_type="constant")
 
 
+def _horizons(t: Transforms, height: int, ranges: EOTRanges) -> Tensor:
+    """Each image's horizon row ``[B]`` in its patch's homography (far above: none)."""
+    if not ranges.perspective:
+        return torch.full_like(t.scale, -float(height) * 4)
+    cy = t.centre[:, 1]
+    return cy - (cy - ranges.horizon * height).clamp(min=_MIN_DEPTH * height)
+
+
 def _warp_window(
-    src: Tensor, square: Tensor, quad: Tensor, size: tuple[int, int], margin: int
+    src: Tensor, square: Tensor, quad: Tensor, size: tuple[int, int], margin: int, top: Tensor
 ) -> Tensor:
     """``src`` ``[B, C, s, s]`` warped onto ``quad`` ``[B, 4, 2]``, pasted into ``size``.
 
     Each image's patch is warped into a window around its own quad only, ``margin``
-    pixels larger on every side (for the blur): cheap, independent of batch-mates, and it
-    keeps away from the horizon, where a floor homography sends pixels to infinity.
+    pixels larger on every side (for the blur) and below row ``top`` ``[B]`` (the horizon,
+    where a floor homography sends pixels to infinity): cheap, and independent of
+    batch-mates.
     """
     import kornia
     from torch.nn import functional as F
@@ -182,13 +191,15 @@ def _warp_window(
     homography = kornia.geometry.transform.get_perspective_transform(
         square.expand(src.shape[0], -1, -1), quad
     )
-    low = quad.detach().amin(dim=1).floor().long() - margin  # [B, 2] (x, y)
-    high = quad.detach().amax(dim=1).ceil().long() + margin
+    limit = torch.tensor([width - 1, height - 1], device=quad.device) + margin
+    low = (quad.detach().amin(dim=1).floor().long() - margin).clamp(min=-margin)  # [B, 2]
+    high = torch.minimum(quad.detach().amax(dim=1).ceil().long() + margin, limit)
+    low[:, 1] = torch.maximum(low[:, 1], top.detach().floor().long() + 1)
+    high = torch.maximum(high, low)
     pasted = []
     for i in range(src.shape[0]):
         x0, y0 = (int(v) for v in low[i])
-        box_w = min(int(high[i, 0]) - x0 + 1, width + 2 * margin)
-        box_h = min(int(high[i, 1]) - y0 + 1, height + 2 * margin)
+        box_w, box_h = int(high[i, 0]) - x0 + 1, int(high[i, 1]) - y0 + 1
         shift = torch.eye(3, dtype=src.dtype, device=src.device)
         shift[0, 2], shift[1, 2] = -x0, -y0
         window = kornia.geometry.transform.warp_perspective(
@@ -243,7 +254,8 @@ def place(
     )
     ones = torch.ones(batch, 1, side, side, dtype=images.dtype, device=images.device)
     margin = math.ceil(2 * ranges.blur) + 2
-    both = _warp_window(torch.cat([src, ones], dim=1), square, quad, (height, width), margin)
+    top = _horizons(t, height, ranges)
+    both = _warp_window(torch.cat([src, ones], dim=1), square, quad, (height, width), margin, top)
     if ranges.blur > 0:
         both = _blur(both, t.sigma, ranges.blur)
     keep = t.valid.to(images.dtype)[:, None, None, None]

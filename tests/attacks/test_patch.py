@@ -288,3 +288,17 @@ def test_goal_targets_follow_the_patch() -> None:
     phantom = ATTACKS.create("patch", target="free-to-obstacle", reach=None)
     goal = phantom._goal_labels(labels, coverage, quad)
     assert bool((goal[labels == FREE] == 0).all()) and bool((goal[labels == 0] == 255).all())
+
+
+@pytest.mark.parametrize(("height", "width", "area"), [(24, 80, 0.1), (32, 32, 0.5)])
+def test_placement_is_finite_near_the_horizon(height: int, width: int, area: float) -> None:
+    """Centres near the horizon and large patches: no NaN (the homography diverges there)."""
+    attack = ATTACKS.create("patch", area=area, scale=(0.8, 1.3), rotation=45.0)
+    images = torch.rand(4, 3, height, width, generator=torch.Generator().manual_seed(0))
+    labels = torch.ones(4, height, width, dtype=torch.long)  # free everywhere
+    patch = torch.rand(3, 8, 8)
+    for seed in range(40):
+        scenes, coverage, _, _ = attack._scene(
+            images, labels, patch, RandomSource(seed, None, "cpu")
+        )
+        assert bool(torch.isfinite(scenes).all()) and bool(torch.isfinite(coverage).all()), seed
