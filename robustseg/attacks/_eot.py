@@ -175,19 +175,26 @@ def _horizons(t: Transforms, height: int, ranges: EOTRanges) -> Tensor:
 
 
 def _warp_window(
-    src: Tensor, square: Tensor, quad: Tensor, size: tuple[int, int], margin: int, top: Tensor
+    src: Tensor,
+    square: Tensor,
+    quad: Tensor,
+    size: tuple[int, int],
+    top: Tensor,
+    t: Transforms,
+    ranges: EOTRanges,
 ) -> Tensor:
-    """``src`` ``[B, C, s, s]`` warped onto ``quad`` ``[B, 4, 2]``, pasted into ``size``.
+    """``src`` ``[B, C, s, s]`` warped onto ``quad`` ``[B, 4, 2]``, blurred, pasted into ``size``.
 
-    Each image's patch is warped into a window around its own quad only, ``margin``
-    pixels larger on every side (for the blur) and below row ``top`` ``[B]`` (the horizon,
-    where a floor homography sends pixels to infinity): cheap, and independent of
-    batch-mates.
+    Each image's patch is warped and blurred (sigma ``t.sigma``) in a window around its
+    own quad only, large enough on every side for the blur and below row ``top`` ``[B]``
+    (the horizon, where a floor homography sends pixels to infinity): cheap, and
+    independent of batch-mates.
     """
     import kornia
     from torch.nn import functional as F
 
     height, width = size
+    margin = math.ceil(2 * ranges.blur) + 2
     homography = kornia.geometry.transform.get_perspective_transform(
         square.expand(src.shape[0], -1, -1), quad
     )
@@ -205,6 +212,8 @@ def _warp_window(
         window = kornia.geometry.transform.warp_perspective(
             src[i : i + 1], shift @ homography[i : i + 1], (box_h, box_w), align_corners=True
         )
+        if ranges.blur > 0:
+            window = _blur(window, t.sigma[i : i + 1], ranges.blur)
         pad = (x0, width - x0 - box_w, y0, height - y0 - box_h)
         pasted.append(F.pad(window[0], pad))
     return torch.stack(pasted)
@@ -253,11 +262,10 @@ def place(
         device=images.device,
     )
     ones = torch.ones(batch, 1, side, side, dtype=images.dtype, device=images.device)
-    margin = math.ceil(2 * ranges.blur) + 2
     top = _horizons(t, height, ranges)
-    both = _warp_window(torch.cat([src, ones], dim=1), square, quad, (height, width), margin, top)
-    if ranges.blur > 0:
-        both = _blur(both, t.sigma, ranges.blur)
+    both = _warp_window(
+        torch.cat([src, ones], dim=1), square, quad, (height, width), top, t, ranges
+    )
     keep = t.valid.to(images.dtype)[:, None, None, None]
     if clip is not None:
         keep = keep * clip.to(images.dtype)[:, None]
