@@ -2,9 +2,9 @@
 
 Built-in defenses: ``none``, ``at`` (Madry et al. 2018), ``mixed-at`` (Goodfellow et al.
 2015 / Kannan et al. 2018), ``hidden-at`` (An et al. 2024), ``patch-at`` (universal
-adversarial training against a floor patch, Shafahi et al. 2020) and ``as-is`` (no training: the
-given model as it is). Built-in distances for
-``hidden-at``: ``mse``, ``l1``, ``cosine``, ``kl``, ``infonce``.
+adversarial training against a floor patch, Shafahi et al. 2020) and ``as-is`` (no
+training: the given model as it is). Built-in distances for ``hidden-at``: ``mse``, ``l1``,
+``cosine``, ``kl``, ``infonce``.
 
 Example:
     >>> from robustseg import DEFENSES

@@ -7,8 +7,8 @@ first takes ``patch_steps`` EOT optimisation steps against the current model (in
 the model's parameters frozen, so no parameter ``.grad`` is written), then it is placed on
 every image of the batch with a fresh EOT draw (position on the free space, scale, rotation,
 perspective, photometric changes) and the model is trained on the patched scenes, in train
-mode. The patch tracks the model over the run; one patch step per batch costs one eval-mode
-forward and one backward to the patch, against the K of PGD-based ``at``.
+mode. The patch tracks the model over the run; each patch step costs one eval-mode forward,
+one backward to the patch and one EOT placement.
 """
 
 from __future__ import annotations
@@ -69,7 +69,8 @@ def _patch_attack(
         raise ConfigError(
             f"Expected the training attack of 'patch-at' to be 'patch', but got "
             f"{spec.get('name')!r}",
-            hint="patch-at trains against a floor patch; use at / mixed-at for L-p attacks",
+            hint="give attack='patch' (CLI: --attack patch) or the patch's arguments to the "
+            "defense (--defense-arg area=0.1); at / mixed-at train against L-p attacks",
         )
     clash = sorted(set(extra) & set(spec))
     clash += ["area"] if area is not None and {"area", "patch_size"} & set(spec) else []
