@@ -118,7 +118,7 @@ class PatchAdversarialTraining(Defense):
 
     Limitation: the engine checkpoints the model and optimiser, not the defense, so a
     resumed run (and each process of a distributed run) starts from a fresh patch, drawn
-    from the same seed; it re-adapts to the model within a few hundred updates.
+    from the same seed, which then re-adapts to the model.
 
     Args:
         clean_weight: ``w`` in [0, 1] (default 0: the patched loss only, whose scenes are
