@@ -98,6 +98,20 @@ def _check_size(patch_size: Any, area: Any) -> tuple[int | None, float | None]:
     return None, float(value)
 
 
+def _check_goal(target: Any, targeted: bool) -> None:
+    if isinstance(target, torch.Tensor):
+        raise ConfigError(
+            "Expected argument `target` of 'patch' to be a goal name, but got a mask",
+            hint="use target='obstacle-to-free' or 'free-to-obstacle' (the goal follows "
+            "the patch's placement)",
+        )
+    if targeted and target is None:
+        raise ConfigError(
+            "The targeted attack 'patch' needs a target goal",
+            hint="pass target='obstacle-to-free' or target='free-to-obstacle'",
+        )
+
+
 def _check_ranges(scale: Any, **values: Any) -> _eot.EOTRanges:
     if not isinstance(scale, (tuple, list)) or len(scale) != 2:
         raise ConfigError(f"Expected argument `scale` to be a pair (low, high), but got {scale!r}")
@@ -187,17 +201,7 @@ class Patch(FittedAttack):
                     hint="a patch replaces pixels: its budget is `area` (or `patch_size`)",
                 )
         super().__init__(**common, **self.fixed_parameters)
-        if isinstance(self.target, torch.Tensor):
-            raise ConfigError(
-                "Expected argument `target` of 'patch' to be a goal name, but got a mask",
-                hint="use target='obstacle-to-free' or 'free-to-obstacle' (the goal follows "
-                "the patch's placement)",
-            )
-        if self.targeted and self.target is None:
-            raise ConfigError(
-                "The targeted attack 'patch' needs a target goal",
-                hint="pass target='obstacle-to-free' or target='free-to-obstacle'",
-            )
+        _check_goal(self.target, self.targeted)
         self.patch_size, self.area = _check_size(patch_size, area)
         self.placement = _choice("placement", placement, PLACEMENTS)
         self.no_free_space = _choice("no_free_space", no_free_space, NO_FREE_SPACE)

@@ -73,6 +73,8 @@ def test_unknown_goal_placement_and_fixed_eps_refused() -> None:
         ATTACKS.create("patch", eps=0.03)
     with pytest.raises(ConfigError, match="needs a target goal"):
         ATTACKS.create("patch", targeted=True)
+    with pytest.raises(ConfigError, match="goal name, but got a mask"):
+        ATTACKS.create("patch", target=torch.zeros(1, SIZE, SIZE, dtype=torch.long))
 
 
 def test_kornia_missing_gives_install_hint(monkeypatch: pytest.MonkeyPatch) -> None:
