@@ -166,6 +166,20 @@ def test_deterministic_under_the_seed() -> None:
     assert float(loss.detach()) == first[0][0]
 
 
+def test_the_patch_follows_the_goal_and_the_model() -> None:
+    images, labels = batch(3)
+
+    def patch_after(goal: str, model_seed: int) -> torch.Tensor:
+        defense = DEFENSES.create("patch-at", goal=goal, **FAST)
+        defense.loss(tiny_model(model_seed), images, labels, sample_ids=[0, 1, 2])
+        return defense.patch  # type: ignore[return-value]
+
+    untargeted = patch_after("untargeted", 0)
+    assert torch.equal(untargeted, patch_after("untargeted", 0))
+    assert not torch.equal(untargeted, patch_after("obstacle-to-free", 0))
+    assert not torch.equal(untargeted, patch_after("untargeted", 1))
+
+
 def test_placement_per_image_does_not_depend_on_batch_mates() -> None:
     images, labels = batch(3)
     model = tiny_model()
