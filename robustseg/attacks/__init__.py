@@ -1,7 +1,10 @@
 """Adversarial attacks in pixel space [0, 1]; registry ``ATTACKS``.
 
 Built-in entries: ``fgsm``, ``pgd``, ``bim``, ``segpgd``, ``cospgd``, ``apgd``, ``sea``,
-the gradient-free ``random-search``, the torchattacks adapter's ``ta:<ClassName>`` (for
+the gradient-free ``random-search``, the fitted attacks ``universal`` (one perturbation
+for all images) and ``patch`` (a universal floor patch under EOT; kornia), which learn on
+training images with ``fit`` before they are applied, the torchattacks adapter's
+``ta:<ClassName>`` (for
 example ``ta:PGD``) and the adv-lib adapter's minimal-norm ``advlib:<attack>`` (for
 example ``advlib:alma_prox``); torchattacks and adv-lib are imported only when such an
 entry is created. Every attack is an :class:`Attack`::
