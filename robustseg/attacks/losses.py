@@ -106,6 +106,11 @@ def _check_reduction(reduction: Any) -> str:
     return str(reduction)
 
 
+def _label_index(logits: Tensor, labels: Tensor) -> Tensor:
+    """``labels`` as a gather index ``[B, 1, H, W]`` (ignored pixels clamped into range)."""
+    return labels.clamp(0, logits.shape[1] - 1).unsqueeze(1)
+
+
 def _reduce(
     per_pixel: Tensor, labels: Tensor, *, ignore_index: int, targeted: bool, reduction: str
 ) -> Tensor:
@@ -231,8 +236,8 @@ def cospgd_loss(
     ce = F.cross_entropy(logits, labels, ignore_index=ignore_index, reduction="none")
     with torch.no_grad():
         probs = logits.detach().softmax(dim=1)
-        index = labels.clamp(0, logits.shape[1] - 1).unsqueeze(1)
-        cos = probs.gather(1, index).squeeze(1) / probs.norm(dim=1).clamp_(min=1e-12)
+        p_label = probs.gather(1, _label_index(logits, labels)).squeeze(1)
+        cos = p_label / probs.norm(dim=1).clamp_(min=1e-12)
         if targeted:
             cos = 1.0 - cos
     return _reduce(
@@ -242,11 +247,6 @@ def cospgd_loss(
 
 # ----------------------------------------------------------------------------------------
 # The losses of SEA (Croce, Singh & Hein 2024): masked CE, class-balanced masked CE, JS.
-
-
-def _label_index(logits: Tensor, labels: Tensor) -> Tensor:
-    """``labels`` as a gather index ``[B, 1, H, W]`` (ignored pixels clamped into range)."""
-    return labels.clamp(0, logits.shape[1] - 1).unsqueeze(1)
 
 
 def _unfooled_ce(logits: Tensor, labels: Tensor, *, ignore_index: int, targeted: bool) -> Tensor:

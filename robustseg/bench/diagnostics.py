@@ -41,7 +41,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-import robustseg.attacks.random_search  # noqa: F401  (registers random-search)
 from robustseg._modes import eval_mode
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.gallery_data import main_eps
