@@ -34,6 +34,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
+from robustseg._atomic import atomic_write
 from robustseg.attacks import _eot
 from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks._printable import PRINTABLE_RANGE, non_printability, total_variation
@@ -419,6 +420,5 @@ class Patch(FittedAttack):
 
         patch = self._require_state(f"save the patch to {path}")[PERTURBATION]
         pixels = (patch.detach().cpu().float().clamp(0, 1) * 255).round().to(torch.uint8)
-        target = Path(path)
-        Image.fromarray(pixels.permute(1, 2, 0).numpy(), mode="RGB").save(target, format="PNG")
-        return target
+        picture = Image.fromarray(pixels.permute(1, 2, 0).numpy(), mode="RGB")
+        return atomic_write(path, lambda tmp: picture.save(tmp, format="PNG"))

@@ -2,7 +2,9 @@
 
 For the first ``--num-images`` items of the split it writes adversarial images, amplified
 perturbations, panels and ``summary.json`` under ``--out`` (see
-:mod:`robustseg.engine.attack_run`) and prints the scores as a table.
+:mod:`robustseg.engine.attack_run`) and prints the scores as a table. A fitted attack
+(``patch``, ``universal``) is first fitted on ``--fit-images`` items of ``--fit-split``, or
+loaded with ``--fitted`` (see :mod:`robustseg.cli._fitting`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,20 @@ _DatasetOption = Annotated[
     typer.Option(
         help="DATASETS name (default: the checkpoint's training data, else synthetic-indoor)."
     ),
+]
+_FittedOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--fitted",
+        help="A fitted attack's saved state (OUT/fitted/NAME.safetensors of an earlier run): "
+        "apply it instead of fitting again.",
+    ),
+]
+_FitSplitOption = Annotated[
+    str, typer.Option(help="Split a fitted attack (patch, universal) is fitted on.")
+]
+_FitImagesOption = Annotated[
+    int, typer.Option(help="Fit a fitted attack on the first N items of --fit-split.")
 ]
 _FRESH_HINT = "use a checkpoint trained on this dataset, or pass --model-arg num_classes=..."
 
@@ -107,14 +123,23 @@ def attack_command(
     no_progress: opt.NoProgressOption = False,
     sliding_window: SlidingWindowOption = None,
     max_memory: MaxMemoryOption = None,
+    fitted: _FittedOption = None,
+    fit_split: _FitSplitOption = "train",
+    fit_images: _FitImagesOption = 64,
 ) -> None:
     """Attack a model on a dataset split; write adversarial images, perturbations, panels
-    and a metrics summary."""
+    and a metrics summary. A patch or universal perturbation is fitted on --fit-split first
+    (or loaded with --fitted) and saved under OUT/fitted."""
+    from robustseg.attacks.fitted import FittedAttack
+    from robustseg.cli._fitting import applied_summary, ready_fitted
     from robustseg.engine.attack_run import run_attack
-    from robustseg.engine.attack_setup import attack_for, check_attack_name
+    from robustseg.engine.attack_setup import check_attack_name
+    from robustseg.engine.distributed import resolve_device
+    from robustseg.registry import DATASETS
 
     opt.check_count(num_images, "--num-images")
     opt.check_count(batch_size, "--batch-size")
+    opt.check_count(fit_images, "--fit-images")
     check_attack_name(attack)  # before loading anything
     attack_args = opt.parse_attack_args(attack_arg)
     budget, window = inference_settings(max_memory, sliding_window)
@@ -123,9 +148,17 @@ def attack_command(
         checkpoint, (model, model_arg, seed), split=split, dataset=dataset, overrides=overrides
     )
     net = windowed(net, window)
-    adversary = attack_for(
-        attack, data.dataset, eps=eps, seed=seed, steps=steps, target=target, args=attack_args
-    )
+    adversary = _adversary(
+        attack, data, fitted, attack_args=attack_args,
+        eps=eps, seed=seed, steps=steps, target=target,
+    )  # fmt: skip
+    about: dict[str, Any] = {"model": model_info, "dataset": data.describe()}
+    if isinstance(adversary, FittedAttack):
+        fit_data = DATASETS.create(data.name, split=fit_split, **data.kwargs)
+        about["fit"] = ready_fitted(
+            adversary, net, fit_data, fit_images=fit_images, batch_size=batch_size,
+            steps=None, device=resolve_device(device), out=out,
+        )  # fmt: skip
     run = run_attack(
         net,
         data.dataset,
@@ -136,12 +169,57 @@ def attack_command(
         progress=not no_progress,
         max_memory=budget,
     )
-    summary = run.write(out, about={"model": model_info, "dataset": data.describe()})
+    if isinstance(adversary, FittedAttack):
+        about["fit"].update(applied_summary(adversary))
+    summary = run.write(out, about=about)
     _print_table(Console(), *run.scores(), title=f"{attack} on {len(run.per_image)} images")
+    if "fit" in about:
+        _print_fit(Console(), adversary, about["fit"])
     Console().print(
         f"wrote {len(run.per_image)} images, perturbations and panels to {out} "
         f"({run.seconds:.1f} s); scores: {summary}"
     )
+
+
+def _adversary(
+    attack: str,
+    data: Any,
+    fitted: Path | None,
+    *,
+    attack_args: dict[str, Any],
+    **settings: Any,
+) -> Any:
+    """The attack to run: created for the data, or a fitted one loaded from ``fitted``."""
+    from robustseg.cli._fitting import is_fitted_attack, load_saved
+    from robustseg.engine.attack_setup import attack_for
+
+    if fitted is None:
+        return attack_for(attack, data.dataset, args=attack_args, **settings)
+    if not is_fitted_attack(attack):
+        raise ConfigError(
+            f"Expected --fitted only with a fitted attack (patch, universal), but --attack is "
+            f"'{attack}'"
+        )
+    if attack_args or settings.get("target") is not None:
+        raise ConfigError(
+            "Expected no --attack-arg / --target with --fitted: the saved state was fitted "
+            "with its own arguments (its .json sidecar lists them)"
+        )
+    return load_saved(fitted, attack)
+
+
+def _print_fit(console: Console, adversary: Any, fit: dict[str, Any]) -> None:
+    """Where the fitted state went and, for a patch, what its area came to."""
+    console.print(
+        f"fitted state: {fit['state']}" + (f", image: {fit['image']}" if "image" in fit else "")
+    )
+    if "mean_coverage" in fit:
+        asked = f"area {adversary.area:g}" if adversary.area else f"side {adversary.patch_size} px"
+        console.print(
+            f"patch ({asked}) covered {fit['mean_coverage']:.2%} of an image on average "
+            "(perspective, scale and clipping to the free space); images left clean for want "
+            f"of free space: {fit['skipped']}"
+        )
 
 
 def _print_table(console: Console, clean: Any, adv: Any, *, title: str) -> None:

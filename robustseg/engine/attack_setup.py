@@ -63,12 +63,14 @@ def attack_for(
     """Create the ATTACKS entry ``name`` for images of ``dataset``.
 
     ``seed`` and the dataset's ``ignore_index`` are passed when the attack takes them (a
-    plugin attack may not); a named ``target`` goal gets the dataset's ``free_class``.
+    plugin attack may not); a named ``target`` goal gets the dataset's ``free_class``. An
+    attack that fixes its radius (``patch``: its budget is an area) is created without
+    ``eps``.
 
     Args:
         name: the ATTACKS name.
         dataset: the SegDataset attacked (``ignore_index``, ``free_class``).
-        eps: the radius in pixel space.
+        eps: the radius in pixel space (unused by an attack that fixes it).
         seed: the seed of the attack's random starts.
         steps: iterations of an iterative attack (``None``: the attack's default).
         target: a targeted goal such as ``"obstacle-to-free"`` (``None``: untargeted).
@@ -98,4 +100,6 @@ def attack_for(
         kwargs["target"] = target
         if free_class is not None:
             kwargs.setdefault("free_class", free_class)
+    if "eps" in getattr(ATTACKS.get(name), "fixed_parameters", {}):
+        return ATTACKS.create(name, **kwargs)
     return ATTACKS.create(name, eps=eps, **kwargs)
