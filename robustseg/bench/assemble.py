@@ -4,6 +4,9 @@ Every score of a cell comes from its cached per-image confusion matrices ``[N, C
 the dataset-level mIoU, per-class IoU, aAcc and mAcc from their sum, the mean per-image mIoU
 from the matrices themselves. A cell record carrying ``"dataset_level": {"miou", "runs",
 "chosen"}`` (an attack of several runs, such as ``sea``) gives ``dataset_level_miou``.
+Each family's summary rows (``worst-case``, ``worst-case:patch``, ``worst-case:corruption``,
+``mean-corruption``) are computed here from the cached cells (see
+:mod:`robustseg.bench.results`).
 """
 
 from __future__ import annotations
@@ -17,8 +20,18 @@ import torch
 
 from robustseg._provenance import library_versions, machine_info, stable_hash
 from robustseg.bench.config import ComponentSpec
+from robustseg.bench.families import CLEAN, FAMILIES, PlannedCell, attacks_of
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.results import WORST_CASE, BenchResults, CellResult, TrainingRecord
+from robustseg.bench.results import (
+    CORRUPTION_WORST,
+    MEAN_CORRUPTION,
+    PATCH_WORST,
+    WORST_CASE,
+    BenchResults,
+    CellResult,
+    TrainingRecord,
+    cell_key,
+)
 from robustseg.bench.sanity import run_sanity_checks
 from robustseg.bench.store import BenchStore
 from robustseg.bench.units import Cell
@@ -51,6 +64,7 @@ def assemble(
         config_hash=prep.config_hash,
         versions=library_versions(),
         machine=machine_info(),
+        threats=_threats(prep),
     )
     for model_spec, defense_spec in prep.blocks():
         train_hash = prep.keys.train_hash(model_spec, defense_spec)
@@ -59,30 +73,42 @@ def assemble(
             continue
         names = {f.name for f in fields(TrainingRecord)}
         results.trainings.append(TrainingRecord(**{k: record[k] for k in names if k in record}))
-        cells: dict[tuple[str, float], Cell] = {}
-        for attack_spec, eps in prep.cell_plan():
-            cell_hash = prep.keys.cell_hash(train_hash, attack_spec, eps)
+        cells: dict[tuple[str, str, float], Cell] = {}
+        labels = (model_spec, defense_spec, train_hash)
+        for cell in prep.cell_plan():
+            cell_hash = prep.cell_hash(train_hash, cell)
             cached = store.cell(cell_hash)
             if cached is None:
                 continue
-            key = ("clean" if attack_spec is None else attack_spec.display, eps)
-            cells[key] = cached
-            names_of = [a.display for a in config.attacks] if attack_spec is None else [key[0]]
-            labels = (model_spec, defense_spec, train_hash, cell_hash)
-            results.cells += _cell_results(prep, key, cached, names_of, labels)
-        results.cells += _worst_case(prep, cells, model_spec, defense_spec, train_hash)
-    present = {c.key for c in results.cells}
-    results.missing = [
-        f"{m.display}/{d.display}/{a}/{e:g}"
-        for m in config.models
-        for d in config.defenses
-        for a in results.attacks
-        for e in config.eps
-        if f"{m.display}/{d.display}/{a}/{e:g}" not in present
-    ]
+            cells[(cell.family, cell.label, cell.column)] = cached
+            results.cells += _cell_results(prep, results, cell, cached, (*labels, cell_hash))
+        results.cells += _summaries(prep, cells, labels)
+    results.cells += _mean_corruption(results, config.severities)
+    results.missing = _missing(results)
     results.seconds = {"total": time.perf_counter() - started, **seconds}
     results.sanity = run_sanity_checks(results)
     return results
+
+
+def _threats(prep: PreparedGrid) -> dict[str, list[str]]:
+    """The labels of each family's attacks (corruption names), families without any left out."""
+    threats = {f: [a.display for a in attacks_of(prep.config, f)] for f in FAMILIES[:3]}
+    threats["corruption"] = list(prep.config.corruptions)
+    return {f: names for f, names in threats.items() if names}
+
+
+def _missing(results: BenchResults) -> list[str]:
+    """The keys of every cell of every family (summary rows included) not in ``results``."""
+    present = {c.key for c in results.cells}
+    return [
+        key
+        for family in results.families
+        for m in results.models
+        for d in results.defenses
+        for a in results.family_attacks(family)
+        for column in results.columns(family)
+        if (key := cell_key(m, d, a, family, column)) not in present
+    ]
 
 
 def _scores(matrices: np.ndarray, test_set: SegDataset) -> dict[str, Any]:
@@ -107,14 +133,24 @@ def _dataset_level_miou(record: dict[str, Any]) -> float | None:
     return None if miou is None else float(miou)
 
 
+def _rows_of(results: BenchResults, cell: PlannedCell) -> list[tuple[str, str]]:
+    """``(row, family)`` of each record of a cell: the clean cell is the eps-0 column of
+    every L-p and universal row (of a row named ``clean`` when there is none)."""
+    if cell.family != CLEAN:
+        return [(cell.label, cell.family)]
+    rows = [(a, "lp") for a in results.threats.get("lp", [])]
+    rows += [(a, "universal") for a in results.threats.get("universal", [])]
+    return rows or [(CLEAN, "lp")]
+
+
 def _cell_results(
     prep: PreparedGrid,
-    key: tuple[str, float],
+    results: BenchResults,
+    cell: PlannedCell,
     cached: Cell,
-    attacks: list[str],
     labels: tuple[ComponentSpec, ComponentSpec, str, str],
 ) -> list[CellResult]:
-    """One record per attack row (the clean cell is the eps-0 column of every row)."""
+    """One record per row the cell is part of."""
     record, matrices = cached
     model, defense, train_hash, cell_hash = labels
     scores = _scores(matrices, prep.test_split)
@@ -123,58 +159,152 @@ def _cell_results(
             model=model.display,
             defense=defense.display,
             attack=name,
-            eps=key[1],
-            kind="clean" if key[0] == "clean" else "attack",
+            eps=cell.eps,
+            kind="clean" if cell.family == CLEAN else "attack",
             num_images=record["num_images"],
-            seconds=record["seconds"],
+            seconds=record["seconds"] + record.get("fit_seconds", 0.0),
             train_hash=train_hash,
             cell_hash=cell_hash,
             seed=prep.config.seed,
             dataset_level_miou=_dataset_level_miou(record),
+            family=family,
+            column=cell.column,
             **scores,
         )
-        for name in attacks
+        for name, family in _rows_of(results, cell)
     ]
 
 
-def _worst_case(
+def _summaries(
     prep: PreparedGrid,
-    cells: dict[tuple[str, float], Cell],
-    model: ComponentSpec,
-    defense: ComponentSpec,
-    train_hash: str,
+    cells: dict[tuple[str, str, float], Cell],
+    labels: tuple[ComponentSpec, ComponentSpec, str],
 ) -> list[CellResult]:
-    """Per image, the prediction under whichever attack hurt it most (lowest per-image mIoU).
-
-    Every cell of the row, the clean one included, names the attacks it is the worst case of.
-    """
+    """The per-image worst cases of a training: ``worst-case`` over the L-p attacks at each
+    eps (the clean cell at eps 0), ``worst-case:patch`` over the patch attacks at each area,
+    ``worst-case:corruption`` over the corruptions at each severity; each where the family
+    has at least two attacks and every cell is cached."""
     config = prep.config
-    if len(config.attacks) < 2:
-        return []
-    worst_of = [a.display for a in config.attacks]
+    groups: list[tuple[str, str, list[str], list[float]]] = [
+        ("lp", WORST_CASE, [a.display for a in attacks_of(config, "lp")], list(config.eps)),
+        (
+            "patch",
+            PATCH_WORST,
+            [a.display for a in attacks_of(config, "patch")],
+            list(config.patch_areas),
+        ),
+        (
+            "corruption",
+            CORRUPTION_WORST,
+            list(config.corruptions),
+            [float(s) for s in config.severities],
+        ),
+    ]
     out = []
-    for eps in config.eps:
-        keys = [("clean", 0.0)] if eps == 0 else [(a.display, eps) for a in config.attacks]
-        if any(key not in cells for key in keys):
-            continue  # an incomplete cache: the missing cells are reported
-        per_attack = np.stack([cells[key][1] for key in keys])  # [A, N, C, C]
-        scores = per_image_miou(torch.from_numpy(per_attack)).numpy()  # [A, N]
-        worst = np.nan_to_num(scores, nan=np.inf).argmin(axis=0)
-        chosen = per_attack[worst, np.arange(per_attack.shape[1])]
-        out.append(
-            CellResult(
-                model=model.display,
-                defense=defense.display,
-                attack=WORST_CASE,
-                eps=eps,
-                kind="clean" if eps == 0 else WORST_CASE,
-                num_images=int(chosen.shape[0]),
-                seconds=0.0,
-                train_hash=train_hash,
-                cell_hash=stable_hash([train_hash, WORST_CASE, eps]),
-                seed=config.seed,
-                worst_of=list(worst_of),
-                **_scores(chosen, prep.test_split),
-            )
-        )
+    for family, name, worst_of, columns in groups:
+        if len(worst_of) < 2:
+            continue
+        for column in columns:
+            keys = [(family, a, column) for a in worst_of]
+            if family == "lp" and column == 0:
+                keys = [(CLEAN, CLEAN, 0.0)]
+            if all(key in cells for key in keys):
+                chosen = _worst([cells[key][1] for key in keys])
+                out.append(_summary_cell(prep, labels, (family, name, column), chosen, worst_of))
     return out
+
+
+def _worst(matrices: list[np.ndarray]) -> np.ndarray:
+    """Per image, the matrices of whichever cell has the lowest per-image mIoU."""
+    per_attack = np.stack(matrices)  # [A, N, C, C]
+    scores = per_image_miou(torch.from_numpy(per_attack)).numpy()  # [A, N]
+    worst = np.nan_to_num(scores, nan=np.inf).argmin(axis=0)
+    return per_attack[worst, np.arange(per_attack.shape[1])]
+
+
+def _summary_cell(
+    prep: PreparedGrid,
+    labels: tuple[ComponentSpec, ComponentSpec, str],
+    row: tuple[str, str, float],
+    chosen: np.ndarray,
+    worst_of: list[str],
+) -> CellResult:
+    """A worst-case record (``worst-case`` keeps the hash it had before families)."""
+    model, defense, train_hash = labels
+    family, name, column = row
+    clean = family == "lp" and column == 0
+    eps = {"patch": 1.0, "corruption": 0.0}.get(family, column)
+    return CellResult(
+        model=model.display,
+        defense=defense.display,
+        attack=name,
+        eps=eps,
+        kind="clean" if clean else WORST_CASE,
+        num_images=int(chosen.shape[0]),
+        seconds=0.0,
+        train_hash=train_hash,
+        cell_hash=stable_hash(
+            [train_hash, name, column] if family == "lp" else [train_hash, name, family, column]
+        ),
+        seed=prep.config.seed,
+        worst_of=list(worst_of),
+        family=family,
+        column=column,
+        **_scores(chosen, prep.test_split),
+    )
+
+
+def _mean(values: list[float | None]) -> float | None:
+    if any(v is None for v in values):
+        return None
+    return float(np.mean(np.asarray(values, dtype=np.float64)))
+
+
+def _mean_corruption(results: BenchResults, severities: tuple[int, ...]) -> list[CellResult]:
+    """Per training and severity, the mean of each score over the corruptions (column 0:
+    over every severity), where every corruption cell it averages is there."""
+    names = results.threats.get("corruption", [])
+    out = []
+    for model in results.models if names else []:
+        for defense in results.defenses:
+            by_column = {
+                float(s): [results.family_cell(model, defense, n, "corruption", s) for n in names]
+                for s in severities
+            }
+            by_column[0.0] = [c for group in by_column.values() for c in group]
+            for column, group in by_column.items():
+                present = [c for c in group if c is not None]
+                if present and len(present) == len(group):
+                    out.append(_averaged(present, column))
+    return out
+
+
+def _averaged(cells: list[CellResult], column: float) -> CellResult:
+    """The ``mean-corruption`` record of ``cells``: each score their mean."""
+    first = cells[0]
+    classes = list(first.per_class_iou)
+    scores = {
+        name: _mean([getattr(c, name) for c in cells])
+        for name in ("miou", "pixel_accuracy", "obstacle_as_free", "free_as_obstacle",
+                     "mean_class_accuracy", "mean_image_miou")
+    }  # fmt: skip
+    per_class = {
+        k: float(np.nanmean([c.per_class_iou.get(k, np.nan) for c in cells])) for k in classes
+    }
+    return CellResult(
+        model=first.model,
+        defense=first.defense,
+        attack=MEAN_CORRUPTION,
+        eps=0.0,
+        kind="mean",
+        per_class_iou=per_class,
+        num_images=first.num_images,
+        seconds=0.0,
+        train_hash=first.train_hash,
+        cell_hash=stable_hash([first.train_hash, MEAN_CORRUPTION, column]),
+        seed=first.seed,
+        worst_of=sorted({c.attack for c in cells}),
+        family="corruption",
+        column=column,
+        **scores,  # type: ignore[arg-type]
+    )

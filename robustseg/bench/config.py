@@ -63,6 +63,7 @@ from robustseg.validation import (
 )
 
 __all__ = [
+    "CORRUPTION_GROUPS",
     "DEFAULT_EPS",
     "LATER_KEYS",
     "BenchConfig",
@@ -77,7 +78,16 @@ DEFAULT_EPS = (0.0, 0.005, 0.01, 0.02, 0.05)
 #: Keys added after results directories existed, with their defaults: left out of
 #: :meth:`BenchConfig.to_dict` at their defaults, so older directories keep their config
 #: hash (and bench.json / results.json their config).
-LATER_KEYS: dict[str, Any] = {"strong": False, "strong_steps": None, "diagnostics": None}
+LATER_KEYS: dict[str, Any] = {
+    "strong": False,
+    "strong_steps": None,
+    "diagnostics": None,
+    "patch_areas": (),
+    "corruptions": (),
+    "severities": (1, 2, 3, 4, 5),
+}
+#: The corruption groups ``corruptions`` accepts besides single names.
+CORRUPTION_GROUPS = ("common", "robot")
 
 
 @dataclass(frozen=True)
@@ -185,6 +195,77 @@ def _parse_eps(name: str, value: Any) -> tuple[float, ...]:
     if not isinstance(value, (list, tuple)) or not value:
         raise ConfigError(f"Expected `{name}` to be a non-empty list of floats, but got {value!r}")
     return tuple(sorted({check_eps(v, norm="linf") for v in value}))
+
+
+def _number_list(name: str, value: Any, what: str) -> list[Any]:
+    """``value`` as a list: a comma-separated text, one number, or a list/tuple."""
+    if isinstance(value, str):
+        parts = [v.strip() for v in value.split(",") if v.strip()]
+        try:
+            return [float(v) if what == "float" else int(v) for v in parts]
+        except ValueError:
+            raise ConfigError(
+                f"Expected `{name}` to be a comma-separated list of {what}s, but got '{value}'"
+            ) from None
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return [value]
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"Expected `{name}` to be a list of {what}s, but got {value!r}")
+    return list(value)
+
+
+def _parse_patch_areas(name: str, value: Any) -> tuple[float, ...]:
+    """``patch_areas``: fractions of the image in (0, 1), sorted, without repeats."""
+    areas = []
+    for area in _number_list(name, value, "float"):
+        if isinstance(area, bool) or not isinstance(area, (int, float)) or not 0 < area < 1:
+            raise ConfigError(
+                f"Expected each of `{name}` to be a float in (0, 1), but got {area!r}",
+                hint="an area is the fraction of the image a patch covers: 0.05 for 5 %",
+            )
+        areas.append(float(area))
+    return tuple(sorted(set(areas)))
+
+
+def _parse_severities(name: str, value: Any) -> tuple[int, ...]:
+    """``severities``: ints in 1..5, sorted, without repeats, at least one."""
+    from robustseg.corruptions.base import check_severity
+
+    severities = _number_list(name, value, "int")
+    if not severities:
+        raise ConfigError(f"Expected `{name}` to list at least one of 1..5, but got none")
+    try:
+        return tuple(sorted({check_severity(s) for s in severities}))
+    except ConfigError as exc:
+        raise ConfigError(f"`{name}`: {exc.message}", hint="severities run from 1 to 5") from None
+
+
+def _parse_corruptions(name: str, value: Any) -> tuple[str, ...]:
+    """``corruptions``: CORRUPTIONS names, ``"common"`` (the 15 of the -C benchmarks) and
+    ``"robot"`` (every ``robot:*`` one) expanded, in order, without repeats.
+
+    Raises:
+        UnknownNameError: an unknown name, with the closest names.
+    """
+    if isinstance(value, str):
+        value = [v.strip() for v in value.split(",") if v.strip()]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"Expected `{name}` to be a list of corruption names, but got {value!r}")
+    if not value:
+        return ()
+    from robustseg.corruptions.common import COMMON
+    from robustseg.registry import CORRUPTIONS
+
+    names: list[str] = []
+    for item in value:
+        if item == "common":
+            names += COMMON
+        elif item == "robot":
+            names += [n for n in CORRUPTIONS.list() if n.startswith("robot:")]
+        else:
+            CORRUPTIONS.get(item)  # an unknown name: UnknownNameError with suggestions
+            names.append(item)
+    return tuple(dict.fromkeys(names))
 
 
 def _parse_components(name: str, value: Any) -> tuple[ComponentSpec, ...]:
@@ -299,9 +380,17 @@ class BenchConfig:
         diagnostics: run the gradient-masking diagnostics
             (:mod:`robustseg.bench.diagnostics`); ``None`` (default) runs them with
             ``strong``.
+        patch_areas: the columns of every patch attack (``patch``, or a fitted attack
+            that takes ``area``): each is fitted and evaluated once per area, a fraction of
+            the image in (0, 1); a patch attack needs at least one (its ``args`` may not
+            set ``area`` or ``patch_size``).
+        corruptions: CORRUPTIONS names evaluated at every ``severities`` value; ``"common"``
+            stands for the 15 common corruptions, ``"robot"`` for the ``robot:*`` ones.
+        severities: the corruption severities, in 1..5 (default all five).
 
     Raises:
         ConfigError: an unknown key or a bad value, naming the key.
+        UnknownNameError: an unknown corruption name, with the closest names.
     """
 
     out: Annotated[Path, field_check(_parse_out)] = Path("robustseg-runs/default")
@@ -332,6 +421,9 @@ class BenchConfig:
     strong: Annotated[bool, field_check(parse_bool)] = False
     strong_steps: Annotated[int | None, field_check(check_int, optional=True, minimum=1)] = None
     diagnostics: Annotated[bool | None, field_check(parse_bool, optional=True)] = None
+    patch_areas: Annotated[tuple[float, ...], field_check(_parse_patch_areas)] = ()
+    corruptions: Annotated[tuple[str, ...], field_check(_parse_corruptions)] = ()
+    severities: Annotated[tuple[int, ...], field_check(_parse_severities)] = (1, 2, 3, 4, 5)
 
     @property
     def runs_diagnostics(self) -> bool:

@@ -43,6 +43,7 @@ from torch import Tensor, nn
 
 from robustseg._modes import eval_mode
 from robustseg.bench.config import ComponentSpec
+from robustseg.bench.families import attacks_of
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
@@ -134,7 +135,7 @@ def plan(prep: PreparedGrid) -> list[Probe]:
     """
     config = prep.config
     eps = main_eps(config.eps)
-    reference = reference_attack(config.attacks)
+    reference = reference_attack(attacks_of(config, "lp"))
     if not config.runs_diagnostics or eps is None or reference is None:
         return []
     twice = doubled(reference, eps, config.seed)
@@ -259,7 +260,7 @@ def _reference(
 ) -> float | None:
     model, defense = probe.model.display, probe.defense.display
     if probe.check == "more-iterations":
-        reference = reference_attack(prep.config.attacks)
+        reference = reference_attack(attacks_of(prep.config, "lp"))
         cell = results.cell(model, defense, reference.display, probe.eps) if reference else None
         return None if cell is None else cell.miou
     if probe.check == "large-eps":

@@ -9,6 +9,7 @@ import torch
 
 from robustseg.bench._data import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.bench.families import PlannedCell, attacks_of, check_threats, plan_cells
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.identity import CacheKeys, config_hash
 from robustseg.bench.strong import with_strong
@@ -59,19 +60,25 @@ class PreparedGrid:
         """The (model, defense) trainings in grid order."""
         return [(m, d) for m in self.config.models for d in self.config.defenses]
 
-    def cell_plan(self) -> list[tuple[ComponentSpec | None, float]]:
-        """The cells of one training: clean first, then every (attack, eps > 0)."""
-        return [(None, 0.0)] + [
-            (a, e) for a in self.config.attacks for e in self.config.eps if e > 0
-        ]
+    def cell_plan(self) -> list[PlannedCell]:
+        """The cells of one training: clean first, then every (attack, eps > 0) of the L-p
+        and universal attacks, every (patch attack, area), every (corruption, severity)
+        (:func:`~robustseg.bench.families.plan_cells`)."""
+        return plan_cells(self.config)
 
-    def is_gallery_cell(self, attack: ComponentSpec | None, eps: float) -> bool:
-        """Whether the report's gallery is captured with this cell: the first attack at the
-        main eps (:func:`~robustseg.bench.gallery_data.main_eps`)."""
+    def cell_hash(self, train_hash: str, cell: PlannedCell) -> str:
+        """The cache key of ``cell`` of the training ``train_hash``."""
+        return self.keys.cell_hash(train_hash, cell.attack, cell.column, family=cell.family)
+
+    def is_gallery_cell(self, cell: PlannedCell) -> bool:
+        """Whether the report's gallery is captured with this cell: the first L-p attack at
+        the main eps (:func:`~robustseg.bench.gallery_data.main_eps`)."""
+        lp = attacks_of(self.config, "lp")
         return (
-            attack is not None
-            and attack == self.config.attacks[0]
-            and eps == main_eps(self.config.eps)
+            cell.family == "lp"
+            and bool(lp)
+            and cell.attack == lp[0]
+            and cell.column == main_eps(self.config.eps)
         )
 
 
@@ -103,12 +110,13 @@ def prepare(config: BenchConfig) -> PreparedGrid:
             config.val_split,
         )
     test_split = build_split(config, config.test_split, train=False)
+    check_threats(config)
     given_hash = config_hash(config)  # of the config as given: bench.json's
     config = with_strong(config, test_split.num_classes)  # strong: sea (+ adv-lib) attacks
     keys = CacheKeys(config, train_set, val_set, test_split)
     prep = PreparedGrid(config, train_set, val_set, test_split, keys, given_hash, device)
     for model_spec, defense_spec in prep.blocks():  # creates (checks) every component
         train_hash = keys.train_hash(model_spec, defense_spec)
-        for attack_spec, eps in prep.cell_plan():
-            keys.cell_hash(train_hash, attack_spec, eps)
+        for cell in prep.cell_plan():
+            prep.cell_hash(train_hash, cell)
     return prep

@@ -50,6 +50,7 @@ __all__ = [
     "defense_identity",
     "model_identity",
     "pipeline_digest",
+    "threat_identity",
 ]
 
 _ROOT = Path(__file__).resolve().parents[1]
@@ -183,6 +184,23 @@ def attack_identity(spec: ComponentSpec, eps: float, seed: int) -> dict[str, Any
     return identity
 
 
+def threat_identity(family: str, spec: ComponentSpec, column: float, seed: int) -> dict[str, Any]:
+    """The resolved identity of a cell of a family other than ``lp``: the attack (or
+    corruption) as created for the cell, ``describe()`` and source, with its family and
+    column."""
+    from robustseg.bench.families import PlannedCell, create_threat
+
+    threat = create_threat(PlannedCell(family, spec, column), seed)
+    parts = (threat, getattr(threat, "corruption", None))
+    return {
+        "name": spec.name,
+        "family": family,
+        "column": float(column),
+        "describe": threat.describe(),
+        "source": source_digest(_files_of(*parts)),
+    }
+
+
 def _train_settings(config: BenchConfig, *, device: str) -> dict[str, Any]:
     from robustseg.engine import TrainConfig
 
@@ -246,6 +264,10 @@ class CacheKeys:
         self.num_classes = train_set.num_classes
         self._train: dict[tuple[str, str], str] = {}
         self._attacks: dict[tuple[str, float], dict[str, Any]] = {}
+        self._threats: dict[tuple[str, str, float], dict[str, Any]] = {}
+        #: What a fitted attack's fit depends on besides the training: the split it is
+        #: fitted on (augmentation included) and the batches.
+        self.fit_key = {"train": train_set.describe(), "batch_size": config.eval_batch_size}
 
     def train_hash(self, model: ComponentSpec, defense: ComponentSpec) -> str:
         """The key of the training of ``model`` with ``defense``."""
@@ -274,10 +296,30 @@ class CacheKeys:
             self._attacks[memo] = attack_identity(attack, eps, self.config.seed)
         return self._attacks[memo]
 
-    def cell_hash(self, train_hash: str, attack: ComponentSpec | None, eps: float) -> str:
-        """The key of one cell: a training scored clean (``attack=None``) or attacked."""
-        identity = None if attack is None else self.attack_identity(attack, eps)
-        return self.evaluation_hash(train_hash, identity, eps)
+    def cell_hash(
+        self, train_hash: str, attack: ComponentSpec | None, eps: float, family: str = "lp"
+    ) -> str:
+        """The key of one cell: a training scored clean (``attack=None``) or attacked.
+
+        Args:
+            train_hash: the training's key.
+            attack: the attack (for a corruption, a spec of its name), or ``None``.
+            eps: the cell's column: eps, or for ``family`` ``patch`` the area, for
+                ``corruption`` the severity.
+            family: the threat family (:mod:`robustseg.bench.families`); the keys of
+                ``lp`` and clean cells hold no family (they are what they were before
+                families existed).
+        """
+        if attack is None or family in ("lp", "clean"):
+            identity = None if attack is None else self.attack_identity(attack, eps)
+            return self.evaluation_hash(train_hash, identity, eps)
+        memo = (_spec_key(attack), family, float(eps))
+        if memo not in self._threats:
+            self._threats[memo] = threat_identity(family, attack, eps, self.config.seed)
+        fit = self.fit_key if family in ("universal", "patch") else None
+        return self.evaluation_hash(
+            train_hash, self._threats[memo], eps, family=family, column=float(eps), fit=fit
+        )
 
     def evaluation_hash(
         self, train_hash: str, identity: dict[str, Any] | None, eps: float, **extra: Any

@@ -1,9 +1,9 @@
 """The results of a bench run: one record per (model, defense, attack, eps) cell.
 
-``results.json`` is :meth:`BenchResults.to_dict` (schema ``robustseg.bench/2``)::
+``results.json`` is :meth:`BenchResults.to_dict` (schema ``robustseg.bench/3``)::
 
     {
-      "schema": "robustseg.bench/2",
+      "schema": "robustseg.bench/3",
       "config": {...},            # BenchConfig.to_dict()
       "config_hash": "...",
       "complete": true,           # false while cells are missing (partial run)
@@ -16,11 +16,25 @@
       "cells": [{"model", "defense", "attack", "eps", "kind", "miou", "per_class_iou",
                  "pixel_accuracy", "obstacle_as_free", "free_as_obstacle", "num_images",
                  "seconds", "train_hash", "cell_hash", "seed", "mean_class_accuracy",
-                 "mean_image_miou", "dataset_level_miou", "worst_of"}],
+                 "mean_image_miou", "dataset_level_miou", "worst_of", "family", "column"}],
+      "threats": {"lp": [...], "universal": [...], "patch": [...], "corruption": [...]},
       "sanity": [{"level", "check", "message"}],
       "diagnostics": [{"model", "defense", "check", "eps", "value", "reference", "passed",
                        "message"}]
     }
+
+Every cell belongs to a threat family (:mod:`robustseg.bench.families`), ``family`` with
+its ``column``: ``lp`` and ``universal`` cells at an eps (``column`` = ``eps``; the clean
+cell is repeated as eps 0 of every L-p and universal row), ``patch`` cells at an area
+(``column`` = the area, ``eps`` = the patch's own, 1), ``corruption`` cells at a severity
+(``column`` = the severity, ``eps`` = 0). ``threats`` lists the attack labels (corruption
+names) of each family in config order. A family's summary rows: ``worst-case`` (the L-p
+attacks only, as before), ``worst-case:patch`` (per area, per image the worst of the patch
+attacks), ``worst-case:corruption`` (per severity, per image the worst corruption) and
+``mean-corruption`` (per severity the mean over the corruptions of each score, ``kind``
+``mean``; ``column`` 0 is the mean over every severity). A ``robustseg.bench/2`` file
+(written before families existed) still loads: its cells are family ``lp`` with
+``column`` = ``eps`` and its ``threats`` are every attack as ``lp``.
 
 A ``robustseg.bench/1`` file (written before ``mean_class_accuracy``, ``mean_image_miou``,
 ``dataset_level_miou``, ``worst_of`` and ``diagnostics`` existed) still loads: its cells get
@@ -46,19 +60,31 @@ from typing import Any
 from robustseg.errors import ConfigError
 
 __all__ = [
+    "CORRUPTION_WORST",
     "DIAGNOSTIC_CHECKS",
+    "MEAN_CORRUPTION",
+    "PATCH_WORST",
     "SCHEMA",
     "WORST_CASE",
     "BenchResults",
     "CellResult",
     "SanityFinding",
     "TrainingRecord",
+    "cell_key",
 ]
 
-SCHEMA = "robustseg.bench/2"
+SCHEMA = "robustseg.bench/3"
 #: Every schema :meth:`BenchResults.from_dict` reads (older ones get defaults).
-_READABLE_SCHEMAS = ("robustseg.bench/1", SCHEMA)
+_READABLE_SCHEMAS = ("robustseg.bench/1", "robustseg.bench/2", SCHEMA)
 WORST_CASE = "worst-case"
+#: Per area, per image the worst of the patch attacks.
+PATCH_WORST = "worst-case:patch"
+#: Per severity, per image the worst corruption.
+CORRUPTION_WORST = "worst-case:corruption"
+#: Per severity (and over all at column 0), the mean of each score over the corruptions.
+MEAN_CORRUPTION = "mean-corruption"
+#: The severities of a config that does not name them.
+_DEFAULT_SEVERITIES = (1, 2, 3, 4, 5)
 #: The gradient-masking checks a record of ``BenchResults.diagnostics`` can name.
 DIAGNOSTIC_CHECKS = ("more-iterations", "large-eps", "transfer", "gradient-free")
 
@@ -87,6 +113,10 @@ class CellResult(_Record):
             ``None`` for other attacks.
         worst_of: for a ``worst-case`` row, the labels of the attacks it is the worst case
             of; ``None`` for other rows.
+        family: the threat family (``lp``, ``universal``, ``patch``, ``corruption``);
+            ``lp`` in a file written before families existed.
+        column: the cell's column: eps (``lp``, ``universal``), area (``patch``) or
+            severity (``corruption``); ``eps`` in a file written before families existed.
     """
 
     model: str
@@ -108,11 +138,18 @@ class CellResult(_Record):
     mean_image_miou: float = math.nan
     dataset_level_miou: float | None = None
     worst_of: list[str] | None = None
+    family: str = "lp"
+    column: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.column is None:
+            self.column = self.eps
 
     @property
     def key(self) -> str:
-        """``model/defense/attack/eps``."""
-        return f"{self.model}/{self.defense}/{self.attack}/{self.eps:g}"
+        """``model/defense/attack/eps``; ``.../attack/area=0.05`` for a patch cell,
+        ``.../name/severity=3`` for a corruption cell."""
+        return cell_key(self.model, self.defense, self.attack, self.family, self.column)
 
 
 @dataclass
@@ -168,6 +205,7 @@ class BenchResults:
     seconds: dict[str, float] = field(default_factory=dict)
     sanity: list[SanityFinding] = field(default_factory=list)
     diagnostics: list[dict[str, Any]] = field(default_factory=list)
+    threats: dict[str, list[str]] = field(default_factory=dict)
 
     @property
     def complete(self) -> bool:
@@ -186,9 +224,72 @@ class BenchResults:
 
     @property
     def attacks(self) -> list[str]:
-        """Attack labels in config order, plus ``worst-case`` when several attacks are listed."""
-        names = [a["label"] for a in self.config["attacks"]]
-        return [*names, WORST_CASE] if len(names) > 1 else names
+        """The L-p attack labels in config order, plus ``worst-case`` when there are several."""
+        names = self.threats.get("lp", []) if self.threats else label_list(self.config["attacks"])
+        return [*names, WORST_CASE] if len(names) > 1 else list(names)
+
+    def family_attacks(self, family: str) -> list[str]:
+        """The rows of a family: its attacks (corruptions), then its summary rows
+        (``worst-case:patch`` with several patch attacks; ``worst-case:corruption`` with
+        several corruptions, and ``mean-corruption``)."""
+        if family == "lp":
+            return self.attacks
+        names = list(self.threats.get(family, []))
+        if family == "patch" and len(names) > 1:
+            names.append(PATCH_WORST)
+        if family == "corruption" and names:
+            names += [CORRUPTION_WORST, MEAN_CORRUPTION] if len(names) > 1 else [MEAN_CORRUPTION]
+        return names
+
+    @property
+    def families(self) -> list[str]:
+        """The threat families with at least one attack, in report order."""
+        order = ("lp", "universal", "patch", "corruption")
+        return [f for f in order if self.family_attacks(f)]
+
+    def columns(self, family: str) -> list[float]:
+        """A family's columns: eps for ``lp`` and ``universal`` (0: clean), the areas of
+        ``patch``, the severities of ``corruption``."""
+        if family == "patch":
+            return [float(a) for a in self.config.get("patch_areas", [])]
+        if family == "corruption":
+            return [float(s) for s in self.config.get("severities", _DEFAULT_SEVERITIES)]
+        return self.eps
+
+    def family_cell(
+        self, model: str, defense: str, attack: str, family: str, column: float
+    ) -> CellResult | None:
+        """The cell of ``attack`` of ``family`` at ``column``, or ``None`` when missing."""
+        for c in self.cells:
+            if (
+                (c.model, c.defense, c.attack, c.family) == (model, defense, attack, family)
+                and c.column is not None
+                and math.isclose(c.column, column, abs_tol=1e-12)
+            ):
+                return c
+        return None
+
+    def clean_cell(self, model: str, defense: str) -> CellResult | None:
+        """The clean cell of a training (under whichever row it is repeated), or ``None``."""
+        return next(
+            (c for c in self.cells if (c.model, c.defense, c.kind) == (model, defense, "clean")),
+            None,
+        )
+
+    def family_matrix(
+        self, model: str, family: str, attack: str, metric: str = "miou"
+    ) -> tuple[list[str], list[float], list[list[float | None]]]:
+        """``(defense rows, columns, values)`` of one model and row of a family."""
+        values = [
+            [
+                None
+                if (c := self.family_cell(model, d, attack, family, col)) is None
+                else _metric(c, metric)
+                for col in self.columns(family)
+            ]
+            for d in self.defenses
+        ]
+        return self.defenses, self.columns(family), values
 
     @property
     def eps(self) -> list[float]:
@@ -196,13 +297,8 @@ class BenchResults:
         return [float(e) for e in self.config["eps"]]
 
     def cell(self, model: str, defense: str, attack: str, eps: float) -> CellResult | None:
-        """The cell, or ``None`` when it is missing."""
-        for c in self.cells:
-            if (c.model, c.defense, c.attack) == (model, defense, attack) and math.isclose(
-                c.eps, eps, abs_tol=1e-12
-            ):
-                return c
-        return None
+        """The L-p cell (the clean one at eps 0), or ``None`` when it is missing."""
+        return self.family_cell(model, defense, attack, "lp", eps)
 
     def matrix(
         self, model: str, attack: str, metric: str = "miou"
@@ -233,6 +329,7 @@ class BenchResults:
             "cells": [c.to_dict() for c in self.cells],
             "sanity": [s.to_dict() for s in self.sanity],
             "diagnostics": [dict(d) for d in self.diagnostics],
+            "threats": {k: list(v) for k, v in self.threats.items()},
         }
 
     @classmethod
@@ -245,7 +342,8 @@ class BenchResults:
         if not isinstance(data, dict) or data.get("schema") not in _READABLE_SCHEMAS:
             found = data.get("schema") if isinstance(data, dict) else type(data).__name__
             raise ConfigError(
-                f"Expected a robustseg bench result (schema {' or '.join(_READABLE_SCHEMAS)}), "
+                "Expected a robustseg bench result (schema "
+                f"{', '.join(_READABLE_SCHEMAS[:-1])} or {_READABLE_SCHEMAS[-1]}), "
                 f"but got {found!r}"
             )
         return cls(
@@ -259,6 +357,7 @@ class BenchResults:
             seconds=data.get("seconds", {}),
             sanity=[SanityFinding(**s) for s in data.get("sanity", [])],
             diagnostics=[dict(d) for d in data.get("diagnostics", [])],
+            threats=_threats(data),
         )
 
     @classmethod
@@ -283,6 +382,21 @@ class BenchResults:
             return cls.from_dict(data)
         except (KeyError, TypeError) as exc:
             raise ConfigError(f"{file} is not a valid bench result: {exc}") from None
+
+
+def _threats(data: dict[str, Any]) -> dict[str, list[str]]:
+    """The ``threats`` of a results document; before schema 3, every attack is ``lp``."""
+    threats = data.get("threats")
+    if isinstance(threats, dict):
+        return {str(k): [str(v) for v in vs] for k, vs in threats.items()}
+    return {"lp": label_list(data["config"].get("attacks", []))}
+
+
+def cell_key(model: str, defense: str, attack: str, family: str, column: float | None) -> str:
+    """The key of a cell in ``missing`` and reports: ``model/defense/attack/eps``, with
+    ``area=`` / ``severity=`` before the column of a patch / corruption cell."""
+    prefix = {"patch": "area=", "corruption": "severity="}.get(family, "")
+    return f"{model}/{defense}/{attack}/{prefix}{(column or 0.0):g}"
 
 
 def _undefined_as_nan(value: Any) -> float:

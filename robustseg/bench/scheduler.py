@@ -182,9 +182,8 @@ class Scheduler:
         """Evaluate the uncached cells of a training; ``True`` while some are another's."""
         model: torch.nn.Module | None = None
         waiting = False
-        for attack_spec, eps in self.prep.cell_plan():
-            cell_hash = self.prep.keys.cell_hash(record["train_hash"], attack_spec, eps)
-            gallery = self.prep.is_gallery_cell(attack_spec, eps)
+        for cell in self.prep.cell_plan():
+            cell_hash = self.prep.cell_hash(record["train_hash"], cell)
             if self._claim(f"cell-{cell_hash}", partial(self._cell_done, cell_hash)):
                 model = model or load_trained(self.prep, self.store, record)
                 with self._released_on_error(f"cell-{cell_hash}"):
@@ -193,22 +192,21 @@ class Scheduler:
                         self.store,
                         record,
                         model,
-                        attack_spec,
-                        eps,
+                        cell,
                         progress=self.progress,
                         console=self.console,
                         worker=self.worker,
                     )
                 self._finish(f"cell-{cell_hash}", "cell", cell_hash)
                 self.summary.cells.append(cell_hash)
-                self.summary.seconds["eval"] += info["seconds"]
+                self.summary.seconds["eval"] += info["seconds"] + info.get("fit_seconds", 0.0)
             elif not _dist.run_on_main(partial(self._cell_done, cell_hash)):
                 waiting = True
-            elif gallery and self._claim(
+            elif self.prep.is_gallery_cell(cell) and self._claim(
                 f"gallery-{cell_hash}", partial(self._has_gallery, cell_hash)
             ):
                 model = model or load_trained(self.prep, self.store, record)
-                self._add_gallery(record, model, attack_spec, eps, cell_hash)
+                self._add_gallery(record, model, cell.attack, cell.column, cell_hash)
         return waiting
 
     def _add_gallery(

@@ -17,6 +17,8 @@ from rich.console import Console
 from robustseg._modes import eval_mode
 from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
 from robustseg.bench.config import ComponentSpec
+from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_threat
+from robustseg.bench.fitting import fit_or_load, save_patch_images
 from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.store import BenchStore
@@ -120,8 +122,7 @@ def eval_cell(
     store: BenchStore,
     record: dict[str, Any],
     model: torch.nn.Module,
-    attack_spec: ComponentSpec | None,
-    eps: float,
+    cell: PlannedCell,
     *,
     progress: bool,
     console: Console,
@@ -129,27 +130,42 @@ def eval_cell(
 ) -> Cell:
     """Evaluate one cell with the training's best checkpoint and cache it.
 
-    The gallery cell (:meth:`PreparedGrid.is_gallery_cell`) also captures the report's
-    gallery (:func:`capture_gallery`), written just before the cell itself. The scores are
+    A fitted cell (``universal``, ``patch``) first loads its saved state or fits it on
+    the training split (:mod:`robustseg.bench.fitting`); a patch cell also writes the patch
+    PNG and the scenes image. The gallery cell (:meth:`PreparedGrid.is_gallery_cell`)
+    also captures the report's gallery (:func:`capture_gallery`). The cell is written
+    last, so a cell in the cache always has its files with it. The scores are
     :func:`evaluate_attack`'s (for ``sea``: with its dataset-level worst case).
 
     Returns:
         ``(record, per-image matrices)``.
     """
-    what = "clean" if attack_spec is None else f"{attack_spec.display} eps={eps:g}"
-    console.print(f"  eval {record['model']} / {record['defense']}: {what}")
-    info, matrices = evaluate_attack(
-        prep, model, build_attack(prep, attack_spec, eps), progress=progress
-    )
+    console.print(f"  eval {record['model']} / {record['defense']}: {cell.describe()}")
+    cell_hash = prep.cell_hash(record["train_hash"], cell)
+    attack = create_threat(cell, prep.config.seed)
+    fitted = None
+    if cell.family in FITTED_FAMILIES:
+        t0 = time.perf_counter()
+        fitted = fit_or_load(prep, store.root, model, attack, cell_hash, save=_dist.is_main())
+        fit_seconds = time.perf_counter() - t0
+    info, matrices = evaluate_attack(prep, model, attack, progress=progress)
+    info.update(family=cell.family, column=float(cell.column))
+    if fitted is not None:
+        info.update(fitted=fitted, fit_seconds=fit_seconds, fit=attack.fit_info)
+    if cell.family == "patch":
+        coverage = attack.mean_coverage
+        info.update(
+            mean_coverage=None if coverage != coverage else coverage, skipped=attack.skipped
+        )
     if worker is not None:
         info["worker"] = worker
     if _dist.is_main():
+        if cell.family == "patch":
+            save_patch_images(prep, store.root, attack, cell_hash)
         # The gallery first: a cell in the cache always has its gallery with it.
-        if prep.is_gallery_cell(attack_spec, eps) and attack_spec is not None:
-            capture_gallery(prep, store, record, model, attack_spec, eps, matrices)
-        store.write_cell(
-            prep.keys.cell_hash(record["train_hash"], attack_spec, eps), info, matrices
-        )
+        if prep.is_gallery_cell(cell) and cell.attack is not None:
+            capture_gallery(prep, store, record, model, cell.attack, cell.column, matrices)
+        store.write_cell(cell_hash, info, matrices)
     _dist.barrier()
     return info, matrices
 

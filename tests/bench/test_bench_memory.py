@@ -12,11 +12,14 @@ from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.config import from_mapping
+from robustseg.bench.families import CLEAN, PlannedCell
 from robustseg.bench.grid import prepare
 from robustseg.bench.identity import config_hash
 from robustseg.bench.store import BenchStore
 from robustseg.bench.units import eval_cell, load_trained
 from robustseg.errors import ConfigError
+
+CLEAN_CELL = PlannedCell(CLEAN, None, 0.0)
 
 
 def small_config(out: Path, **changes: object) -> BenchConfig:
@@ -78,7 +81,7 @@ def test_eval_cell_runs_micro_batches_under_the_budget(tmp_path: Path) -> None:
             lambda _m, args, seen=batches: seen.append(int(args[0].shape[0]))
         )
         _, matrices[max_memory] = eval_cell(
-            prep, store, record, model, None, 0.0, progress=False, console=Console(quiet=True)
+            prep, store, record, model, CLEAN_CELL, progress=False, console=Console(quiet=True)
         )
         # Under the budget every forward is one image (the cost of one is measured first).
         assert set(batches) == ({4} if max_memory is None else {1})

@@ -219,10 +219,20 @@ def test_to_dict_of_the_default_run_is_unchanged() -> None:
     # of a config that does not set them, and its results.json config, stay as they were).
     names = [f.name for f in dataclasses.fields(BenchConfig)]
     assert list(BenchConfig().to_dict()) == [n for n in names if n not in LATER_KEYS]
-    assert set(LATER_KEYS) == {"strong", "strong_steps", "diagnostics"}
+    assert set(LATER_KEYS) == {
+        "strong",
+        "strong_steps",
+        "diagnostics",
+        "patch_areas",
+        "corruptions",
+        "severities",
+    }
     strong = BenchConfig(strong=True, strong_steps=30, diagnostics=False)
-    assert list(strong.to_dict()) == names
+    assert list(strong.to_dict()) == names[: names.index("diagnostics") + 1]
     assert from_mapping(json.loads(strong.to_json())) == strong
+    threats = BenchConfig(patch_areas=[0.05], corruptions=["fog"], severities=[2])
+    assert list(threats.to_dict())[-3:] == ["patch_areas", "corruptions", "severities"]
+    assert from_mapping(json.loads(threats.to_json())) == threats
 
 
 def test_round_trip_through_json_and_pickle() -> None:

@@ -50,9 +50,9 @@ def grid_keys(prep: PreparedGrid) -> dict[str, dict[str, str]]:
     for model, defense in prep.blocks():
         train_hash = prep.keys.train_hash(model, defense)
         keys = {"train": train_hash}
-        for attack, eps in prep.cell_plan():
-            name = "clean" if attack is None else f"{attack.display}@{eps:g}"
-            keys[name] = prep.keys.cell_hash(train_hash, attack, eps)
+        for cell in prep.cell_plan():
+            name = "clean" if cell.attack is None else f"{cell.attack.display}@{cell.column:g}"
+            keys[name] = prep.cell_hash(train_hash, cell)
         out[defense.display] = keys
     return out
 

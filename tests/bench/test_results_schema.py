@@ -43,7 +43,9 @@ def test_a_schema_1_file_loads_with_defaults() -> None:
     at = results.cell("segformer", "at", "pgd", 0.02)
     assert at is not None and at.miou == pytest.approx(0.68)
     assert math.isnan(at.per_class_iou["free"]) and at.obstacle_as_free is None
-    assert results.to_dict()["schema"] == SCHEMA == "robustseg.bench/2"
+    assert results.to_dict()["schema"] == SCHEMA == "robustseg.bench/3"
+    assert {c.family for c in results.cells} == {"lp"}
+    assert all(c.column == c.eps for c in results.cells)
 
 
 def test_new_fields_round_trip_through_a_file(tmp_path: Path) -> None:
@@ -72,7 +74,8 @@ def test_an_unknown_schema_names_what_it_found() -> None:
     doc = json.loads(V1_FILE.read_text())
     doc["schema"] = "robustseg.bench/9"
     with pytest.raises(
-        ConfigError, match=r"bench/1 or robustseg\.bench/2\), but got 'robustseg\.bench/9'"
+        ConfigError,
+        match=r"bench/1, robustseg\.bench/2 or robustseg\.bench/3\), but got 'robustseg\.bench/9'",
     ):
         BenchResults.from_dict(doc)
     with pytest.raises(ConfigError, match="but got 'list'"):

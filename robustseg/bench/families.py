@@ -1,0 +1,177 @@
+"""The bench's threat families and the cells each one adds to a training's row.
+
+Every attack of a bench config belongs to one family, read from its registry entry:
+
+- ``lp``: an attack of an eps ball (``pgd``, ``apgd``, ``sea``, ...), evaluated at every
+  ``eps > 0``; its ``worst-case`` row is the per-image worst over the L-p attacks;
+- ``universal``: a fitted attack (:class:`~robustseg.attacks.fitted.FittedAttack`) with an
+  eps ball, fitted on the training split at every ``eps > 0`` and applied to the test split;
+- ``patch``: a fitted attack that takes ``area`` (``patch``), fitted and evaluated once per
+  area of ``patch_areas``; its ``eps`` is the attack's own (1: a patch replaces pixels);
+- ``corruption``: each name of ``corruptions`` at every ``severities`` value.
+
+A cell is a :class:`PlannedCell`: its family, its attack (a corruption as a
+:class:`~robustseg.bench.config.ComponentSpec` of its name) and its column (eps, area or
+severity). The clean cell is family ``clean``, column 0.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from dataclasses import dataclass
+from typing import Any
+
+from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.errors import ConfigError
+from robustseg.registry import ATTACKS, CORRUPTIONS
+
+__all__ = [
+    "CLEAN",
+    "COLUMN_NAMES",
+    "FAMILIES",
+    "FITTED_FAMILIES",
+    "PlannedCell",
+    "attack_family",
+    "attacks_of",
+    "check_threats",
+    "create_threat",
+    "plan_cells",
+]
+
+#: The threat families, in report order.
+FAMILIES = ("lp", "universal", "patch", "corruption")
+#: The families whose attack is fitted on the training split before it is applied.
+FITTED_FAMILIES = ("universal", "patch")
+#: The family of the clean cell.
+CLEAN = "clean"
+#: What the column of a family's cells holds.
+COLUMN_NAMES = {
+    "clean": "eps",
+    "lp": "eps",
+    "universal": "eps",
+    "patch": "area",
+    "corruption": "severity",
+}
+#: ``eps`` of a corruption cell: no eps ball.
+CORRUPTION_EPS = 0.0
+#: Arguments of a patch attack that ``patch_areas`` sets.
+_AREA_ARGS = ("area", "patch_size")
+
+
+@functools.lru_cache(maxsize=128)
+def attack_family(name: str) -> str:
+    """The family of the ATTACKS entry ``name``: ``patch``, ``universal`` or ``lp``.
+
+    Raises:
+        UnknownNameError: an unknown attack name.
+    """
+    from robustseg.attacks.fitted import FittedAttack
+
+    entry = ATTACKS.get(name)
+    if not (isinstance(entry, type) and issubclass(entry, FittedAttack)):
+        return "lp"
+    parameters = inspect.signature(entry).parameters
+    return "patch" if "area" in parameters else "universal"
+
+
+def attacks_of(config: BenchConfig, family: str) -> tuple[ComponentSpec, ...]:
+    """The attacks of ``config`` in ``family``, in config order."""
+    return tuple(a for a in config.attacks if attack_family(a.name) == family)
+
+
+@dataclass(frozen=True)
+class PlannedCell:
+    """One cell of a training's row.
+
+    Attributes:
+        family: ``clean``, ``lp``, ``universal``, ``patch`` or ``corruption``.
+        attack: the attack (for a corruption: a spec of its name); ``None`` when clean.
+        column: eps (``clean``, ``lp``, ``universal``), area (``patch``) or severity
+            (``corruption``).
+    """
+
+    family: str
+    attack: ComponentSpec | None
+    column: float
+
+    @property
+    def eps(self) -> float:
+        """The cell's eps: the column, 1 for a patch (its own), 0 for a corruption."""
+        if self.family == "patch" and self.attack is not None:
+            fixed = getattr(ATTACKS.get(self.attack.name), "fixed_parameters", {})
+            return float(fixed.get("eps", 1.0))
+        return CORRUPTION_EPS if self.family == "corruption" else float(self.column)
+
+    @property
+    def label(self) -> str:
+        """``clean`` or the attack's display name."""
+        return CLEAN if self.attack is None else self.attack.display
+
+    def describe(self) -> str:
+        """``clean``, ``pgd eps=0.01``, ``patch area=0.05``, ``fog severity=3``."""
+        if self.attack is None:
+            return CLEAN
+        return f"{self.label} {COLUMN_NAMES[self.family]}={self.column:g}"
+
+
+def plan_cells(config: BenchConfig) -> list[PlannedCell]:
+    """The cells of one training: clean, then each family's (attack, column) in order."""
+    cells = [PlannedCell(CLEAN, None, 0.0)]
+    for family in ("lp", "universal"):
+        cells += [
+            PlannedCell(family, a, e)
+            for a in attacks_of(config, family)
+            for e in config.eps
+            if e > 0
+        ]
+    cells += [
+        PlannedCell("patch", a, s) for a in attacks_of(config, "patch") for s in config.patch_areas
+    ]
+    cells += [
+        PlannedCell("corruption", ComponentSpec(name), float(s))
+        for name in config.corruptions
+        for s in config.severities
+    ]
+    return cells
+
+
+def check_threats(config: BenchConfig) -> None:
+    """The checks across keys: a patch attack needs ``patch_areas`` and may not set its size.
+
+    Raises:
+        ConfigError: naming the key and the attack.
+    """
+    for spec in attacks_of(config, "patch"):
+        given = [k for k in _AREA_ARGS if k in spec.args]
+        if given:
+            raise ConfigError(
+                f"Expected no `{given[0]}` in the args of the patch attack '{spec.display}', "
+                f"but got {given[0]}={spec.args[given[0]]!r}",
+                hint="the bench evaluates a patch at every area of `patch_areas`, e.g. "
+                f"patch_areas = [{spec.args[given[0]] if given[0] == 'area' else 0.05}]",
+            )
+        if not config.patch_areas:
+            raise ConfigError(
+                f"Expected `patch_areas` to list at least one area for the patch attack "
+                f"'{spec.display}', but got []",
+                hint="e.g. patch_areas = [0.02, 0.05, 0.1] (fractions of the image)",
+            )
+
+
+def create_threat(cell: PlannedCell, seed: int) -> Any:
+    """The attack (or corrupted-images callable) of a cell, seeded; ``None`` when clean.
+
+    A fitted attack comes unfitted; a patch is created with ``area`` = the column.
+    """
+    spec = cell.attack
+    if spec is None:
+        return None
+    if cell.family == "corruption":
+        from robustseg.corruptions.evaluate import CorruptedImages
+
+        return CorruptedImages(
+            CORRUPTIONS.create(spec.name), int(cell.column), seed, name=spec.name
+        )
+    budget = {"area": cell.column} if cell.family == "patch" else {"eps": cell.column}
+    return ATTACKS.create(spec.name, **{"seed": seed, **spec.args, **budget})

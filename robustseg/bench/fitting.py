@@ -1,0 +1,107 @@
+"""The fitted cells of the bench: a universal perturbation or a patch, fitted once per cell.
+
+A fitted attack (``universal``, ``patch``) is fitted on the bench's training split (in
+order, in batches of ``eval_batch_size``, seeded with the bench's seed; the model in eval
+mode) and then applied to the test split. Its state is saved next to the cell, before the
+cell itself, so an interrupted run loads it instead of fitting again::
+
+    cache/cells/<cell-hash>.fitted.safetensors   the learnt state (FittedAttack.save)
+    cache/cells/<cell-hash>.fitted.json          its sidecar: describe(), the fit, digest
+    cache/cells/<cell-hash>.patch.png            a patch as printed (Patch.save_patch)
+    cache/cells/<cell-hash>.scenes.png           the first test scenes with the patch placed
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from robustseg._atomic import atomic_write
+from robustseg._modes import eval_mode
+from robustseg.bench.grid import PreparedGrid
+
+__all__ = [
+    "SCENES",
+    "fit_or_load",
+    "fitted_path",
+    "patch_png_path",
+    "save_patch_images",
+    "scenes_png_path",
+]
+
+logger = logging.getLogger(__name__)
+
+#: How many test scenes the scenes image shows.
+SCENES = 4
+
+
+def _cells_dir(root: Path) -> Path:
+    return Path(root) / "cache" / "cells"
+
+
+def fitted_path(root: Path, cell_hash: str) -> Path:
+    """Where the fitted state of cell ``cell_hash`` of the bench directory ``root`` is."""
+    return _cells_dir(root) / f"{cell_hash}.fitted.safetensors"
+
+
+def patch_png_path(root: Path, cell_hash: str) -> Path:
+    """Where the patch image of cell ``cell_hash`` is (patch cells only)."""
+    return _cells_dir(root) / f"{cell_hash}.patch.png"
+
+
+def scenes_png_path(root: Path, cell_hash: str) -> Path:
+    """Where the scenes with the patch of cell ``cell_hash`` placed are (patch cells only)."""
+    return _cells_dir(root) / f"{cell_hash}.scenes.png"
+
+
+def fit_or_load(
+    prep: PreparedGrid, root: Path, model: nn.Module, attack: Any, cell_hash: str, *, save: bool
+) -> bool:
+    """Load the cell's saved state into ``attack``, or fit it on the training split.
+
+    Args:
+        prep: the prepared grid (its training split and batch size).
+        root: the bench directory.
+        model: the trained model.
+        attack: the unfitted attack of the cell.
+        cell_hash: the cell's key.
+        save: write the fitted state (the main rank).
+
+    Returns:
+        Whether it was fitted (``False``: loaded).
+    """
+    path = fitted_path(root, cell_hash)
+    if path.is_file() and path.with_suffix(".json").is_file():
+        attack.load(path)
+        return False
+    batches = DataLoader(prep.train_set, batch_size=prep.config.eval_batch_size, shuffle=False)
+    with eval_mode(model):
+        attack.fit(model, batches)
+    if save:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        attack.save(path)
+    return True
+
+
+def save_patch_images(prep: PreparedGrid, root: Path, attack: Any, cell_hash: str) -> None:
+    """Write the patch PNG and the first :data:`SCENES` test scenes with it placed."""
+    from PIL import Image
+
+    atomic_write(patch_png_path(root, cell_hash), attack.save_patch)
+    test_set = prep.test_set
+    sizes = test_set.item_sizes()
+    indices = [i for i in range(min(SCENES, len(test_set))) if sizes[i] == sizes[0]]
+    images = torch.stack([test_set.images[i] for i in indices]).to(prep.device)
+    labels = torch.stack([test_set.masks[i] for i in indices]).to(prep.device)
+    placed = attack.place(images, labels, seed=prep.config.seed)
+    strip = torch.cat(list(placed.cpu().float().clamp(0, 1)), dim=2)  # [3, H, k * W]
+    pixels = (strip * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+    atomic_write(
+        scenes_png_path(root, cell_hash),
+        lambda tmp: Image.fromarray(pixels, mode="RGB").save(tmp, format="PNG"),
+    )
