@@ -13,8 +13,6 @@ cell itself, so an interrupted run loads it instead of fitting again::
 
 from __future__ import annotations
 
-import logging
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -24,49 +22,29 @@ from torch.utils.data import DataLoader
 from robustseg._atomic import atomic_write
 from robustseg._modes import eval_mode
 from robustseg.bench.grid import PreparedGrid
+from robustseg.bench.store import BenchStore
 
-__all__ = [
-    "SCENES",
-    "fit_or_load",
-    "fitted_path",
-    "patch_png_path",
-    "save_patch_images",
-    "scenes_png_path",
-]
+__all__ = ["SCENES", "fit_or_load", "save_patch_images"]
 
-logger = logging.getLogger(__name__)
 
 #: How many test scenes the scenes image shows.
 SCENES = 4
 
 
-def _cells_dir(root: Path) -> Path:
-    return Path(root) / "cache" / "cells"
-
-
-def fitted_path(root: Path, cell_hash: str) -> Path:
-    """Where the fitted state of cell ``cell_hash`` of the bench directory ``root`` is."""
-    return _cells_dir(root) / f"{cell_hash}.fitted.safetensors"
-
-
-def patch_png_path(root: Path, cell_hash: str) -> Path:
-    """Where the patch image of cell ``cell_hash`` is (patch cells only)."""
-    return _cells_dir(root) / f"{cell_hash}.patch.png"
-
-
-def scenes_png_path(root: Path, cell_hash: str) -> Path:
-    """Where the scenes with the patch of cell ``cell_hash`` placed are (patch cells only)."""
-    return _cells_dir(root) / f"{cell_hash}.scenes.png"
-
-
 def fit_or_load(
-    prep: PreparedGrid, root: Path, model: nn.Module, attack: Any, cell_hash: str, *, save: bool
+    prep: PreparedGrid,
+    store: BenchStore,
+    model: nn.Module,
+    attack: Any,
+    cell_hash: str,
+    *,
+    save: bool,
 ) -> bool:
     """Load the cell's saved state into ``attack``, or fit it on the training split.
 
     Args:
         prep: the prepared grid (its training split and batch size).
-        root: the bench directory.
+        store: the bench directory's cache.
         model: the trained model.
         attack: the unfitted attack of the cell.
         cell_hash: the cell's key.
@@ -75,7 +53,7 @@ def fit_or_load(
     Returns:
         Whether it was fitted (``False``: loaded).
     """
-    path = fitted_path(root, cell_hash)
+    path = store.fitted_path(cell_hash)
     if path.is_file() and path.with_suffix(".json").is_file():
         attack.load(path)
         return False
@@ -88,11 +66,11 @@ def fit_or_load(
     return True
 
 
-def save_patch_images(prep: PreparedGrid, root: Path, attack: Any, cell_hash: str) -> None:
+def save_patch_images(prep: PreparedGrid, store: BenchStore, attack: Any, cell_hash: str) -> None:
     """Write the patch PNG and the first :data:`SCENES` test scenes with it placed."""
     from PIL import Image
 
-    atomic_write(patch_png_path(root, cell_hash), attack.save_patch)
+    atomic_write(store.patch_png(cell_hash), attack.save_patch)
     test_set = prep.test_set
     sizes = test_set.item_sizes()
     indices = [i for i in range(min(SCENES, len(test_set))) if sizes[i] == sizes[0]]
@@ -102,6 +80,6 @@ def save_patch_images(prep: PreparedGrid, root: Path, attack: Any, cell_hash: st
     strip = torch.cat(list(placed.cpu().float().clamp(0, 1)), dim=2)  # [3, H, k * W]
     pixels = (strip * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
     atomic_write(
-        scenes_png_path(root, cell_hash),
+        store.scenes_png(cell_hash),
         lambda tmp: Image.fromarray(pixels, mode="RGB").save(tmp, format="PNG"),
     )

@@ -10,6 +10,8 @@
       cache/cells/<cell-hash>.json  scores of one (trained model, attack, eps)
       cache/cells/<cell-hash>.npy   its per-image confusion matrices [N, C, C]
       cache/cells/<cell-hash>.gallery.npz  the report's gallery (one cell per training)
+      cache/cells/<cell-hash>.fitted.safetensors (+ .fitted.json)  a fitted cell's state
+      cache/cells/<cell-hash>.patch.png, .scenes.png  a patch cell's patch and scenes
 
 Every file is written atomically, and a cell's ``.json`` is written after its ``.npy``, so
 a cell is either absent or complete; a run killed at any point resumes from the cache.
@@ -113,6 +115,19 @@ class BenchStore:
         except (OSError, ValueError):
             return None
         return record, matrices
+
+    def fitted_path(self, cell_hash: str) -> Path:
+        """Where the fitted state of a universal or patch cell is saved (its sidecar beside
+        it, ``.fitted.json``)."""
+        return self.cells / f"{cell_hash}.fitted.safetensors"
+
+    def patch_png(self, cell_hash: str) -> Path:
+        """Where the patch of a patch cell is saved, as printed."""
+        return self.cells / f"{cell_hash}.patch.png"
+
+    def scenes_png(self, cell_hash: str) -> Path:
+        """Where the first test scenes with a patch cell's patch placed are saved."""
+        return self.cells / f"{cell_hash}.scenes.png"
 
     def has_cell(self, cell_hash: str) -> bool:
         """Whether the cell is cached (both files are there), without reading it."""

@@ -146,7 +146,7 @@ def eval_cell(
     fitted = None
     if cell.family in FITTED_FAMILIES:
         t0 = time.perf_counter()
-        fitted = fit_or_load(prep, store.root, model, attack, cell_hash, save=_dist.is_main())
+        fitted = fit_or_load(prep, store, model, attack, cell_hash, save=_dist.is_main())
         fit_seconds = time.perf_counter() - t0
     info, matrices = evaluate_attack(prep, model, attack, progress=progress)
     info.update(family=cell.family, column=float(cell.column))
@@ -161,7 +161,7 @@ def eval_cell(
         info["worker"] = worker
     if _dist.is_main():
         if cell.family == "patch":
-            save_patch_images(prep, store.root, attack, cell_hash)
+            save_patch_images(prep, store, attack, cell_hash)
         # The gallery first: a cell in the cache always has its gallery with it.
         if prep.is_gallery_cell(cell) and cell.attack is not None:
             capture_gallery(prep, store, record, model, cell.attack, cell.column, matrices)

@@ -10,7 +10,8 @@ from typing import Any
 
 from robustseg.bench.results import BenchResults, eps_label
 from robustseg.report import plots
-from robustseg.report.best import marked_matrix
+from robustseg.report.best import best_per_column, marked_matrix
+from robustseg.report.threats import FamilyTable
 
 
 @dataclass
@@ -84,6 +85,19 @@ def matrix_table(
     ]
     header = [eps_label(e) for e in results.eps]
     return MatrixTable(caption, kind or metric, model, attack, header, rows)
+
+
+def family_matrix_table(table: FamilyTable, *, colours: bool = True) -> MatrixTable:
+    """A :class:`~robustseg.report.threats.FamilyTable` as a matrix of the page, the best
+    of each column marked (CSS class ``family-<family> <metric>``)."""
+    lower = table.lower_is_better
+    marks = best_per_column([values for _, values in table.rows], lower_is_better=lower)
+    rows = [
+        (defense, [_cell(v, best, lower, colours) for v, best in zip(values, flags, strict=True)])
+        for (defense, values), flags in zip(table.rows, marks, strict=True)
+    ]
+    kind = f"family-{table.family} {table.metric}"
+    return MatrixTable(table.title, kind, table.model, table.attack, table.header, rows)
 
 
 def _format(value: Any) -> str:

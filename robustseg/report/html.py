@@ -5,7 +5,9 @@ results first: the headline (the most robust defense per model, a warning box fo
 gradient-masking diagnostic, the robust matrix labelled with the attacks it is the worst case
 of, the dataset-level worst case of an attack that recorded one, and the mIoU-against-eps
 curves), every attack's matrix and the heatmap, aAcc / mAcc / mean per-image mIoU, the
-safety rates, the gallery of worst-hit test images, the sanity checks and diagnostics (a
+safety rates, one panel per further threat family (universal perturbations, patches with the
+patch itself and scenes with it placed, corruptions with their bars), the gallery of worst-hit
+test images, the sanity checks and diagnostics (a
 warning box when one failed) and the training curves; the configuration, versions, machine
 and timings come last. Charts are matplotlib SVG inlined in
 the page, images are ``data:`` URIs: the file names no URL, needs no network and no
@@ -23,7 +25,7 @@ from typing import Any
 import jinja2
 
 from robustseg._version import __version__
-from robustseg.bench.results import WORST_CASE, BenchResults
+from robustseg.bench.results import WORST_CASE, BenchResults, cell_key
 from robustseg.report import plots
 from robustseg.report._tables import key_values, matrix_table
 from robustseg.report.diagnostics import (
@@ -35,6 +37,7 @@ from robustseg.report.diagnostics import (
 from robustseg.report.gallery import COLUMNS, build_gallery
 from robustseg.report.headline import headline, robust_attack, robust_label
 from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, dataset_level_attacks, has_score
+from robustseg.report.threat_panels import threat_panels
 from robustseg.report.training import build_training
 from robustseg.validation import check_int
 
@@ -87,11 +90,12 @@ def _attack_names(results: BenchResults) -> str:
 
 def _missing(results: BenchResults) -> dict[str, Any]:
     keys = [
-        f"{m}/{d}/{a}/{e:g}"
+        cell_key(m, d, a, family, column)
+        for family in results.families or ["lp"]
         for m in results.models
         for d in results.defenses
-        for a in results.attacks
-        for e in results.eps
+        for a in results.family_attacks(family)
+        for column in results.columns(family)
     ]
     present = {c.key for c in results.cells}
     cells = [k for k in keys if k not in present]
@@ -324,6 +328,7 @@ def render_html(
         "scores": _scores(results, drawing),
         "checks": _checks(results),
         "safety": _safety(results, drawing),
+        "threats": threat_panels(results, Path(out), colours=drawing),
         "gallery": build_gallery(Path(out), results, size=size),
         "gallery_columns": COLUMNS,
         "training": build_training(Path(out), results, charts=drawing),

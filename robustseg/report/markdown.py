@@ -7,7 +7,7 @@ import io
 
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.results import BenchResults, eps_label, format_value
-from robustseg.report.best import marked_matrix
+from robustseg.report.best import best_per_column, marked_matrix
 from robustseg.report.diagnostics import (
     DIAGNOSTIC_COLUMNS,
     diagnostic_rows,
@@ -21,6 +21,7 @@ from robustseg.report.scores import (
     score_rows,
     score_title,
 )
+from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables
 
 __all__ = ["matrix_csv", "matrix_markdown"]
 
@@ -86,6 +87,33 @@ def _scores(results: BenchResults, model: str) -> list[str]:
     return lines
 
 
+def _family_table(table: FamilyTable) -> list[str]:
+    """One table of a threat family, the best of each column bold."""
+    values = [row for _, row in table.rows]
+    marks = best_per_column(values, lower_is_better=table.lower_is_better)
+    lines = ["", f"### {table.title}", ""]
+    lines.append("| " + " | ".join(["defense", *table.header]) + " |")
+    lines.append("|" + "|".join(["---"] + ["---:"] * len(table.header)) + "|")
+    for (defense, row), flags in zip(table.rows, marks, strict=True):
+        texts = [
+            f"**{format_value(v)}**" if b else format_value(v)
+            for v, b in zip(row, flags, strict=True)
+        ]
+        lines.append(f"| {defense} | " + " | ".join(texts) + " |")
+    return lines
+
+
+def _families(results: BenchResults) -> list[str]:
+    """A section per threat family beside L-p (universal, patch, corruption)."""
+    lines: list[str] = []
+    for family in results.families:
+        tables = [t for m in results.models for t in family_tables(results, m, family)]
+        if tables:
+            lines += ["", f"## {FAMILY_TITLES[family]}"]
+            lines += [line for table in tables for line in _family_table(table)]
+    return lines
+
+
 def _checks(results: BenchResults) -> list[str]:
     """The sanity checks (a warning in bold) and the gradient-masking diagnostics table."""
     lines = ["", "## Sanity checks", ""]
@@ -112,7 +140,9 @@ def matrix_markdown(results: BenchResults) -> str:
     of), the dataset-level worst case where the attack recorded one (``sea``) and, for data
     with a free-space class, the obstacle-predicted-free rates; per model a table of mIoU
     beside aAcc, mAcc and the mean per-image mIoU, clean and at the main eps (the eps
-    closest to 0.01); the sanity checks (warnings in bold) and the diagnostics table last.
+    closest to 0.01); a section per further threat family (universal perturbations by eps,
+    patches by area, corruptions by severity and per corruption); the sanity checks
+    (warnings in bold) and the diagnostics table last.
 
     Args:
         results: the bench results.
@@ -135,5 +165,6 @@ def matrix_markdown(results: BenchResults) -> str:
         for attack in results.attacks:
             lines += _table(results, model, attack)
         lines += _scores(results, model)
+    lines += _families(results)
     lines += [*_checks(results), ""]
     return "\n".join(lines)

@@ -27,6 +27,7 @@ __all__ = [
     "available",
     "cell_colours",
     "chart",
+    "corruption_bars_figure",
     "curves_figure",
     "heatmap_figure",
     "line_figure",
@@ -128,6 +129,45 @@ def curves_figure(results: BenchResults) -> Figure:
         _draw_lines(ax, series)
         ax.set(xlabel="eps (pixel space)", ylabel="mIoU", ylim=(0, 1))
         ax.set_title(_plain(f"{model} / {attack}"))
+    return fig
+
+
+def corruption_bars_figure(results: BenchResults) -> Figure:
+    """mIoU per corruption (the mean over the severities), clean first, one bar per
+    defense; one panel per model.
+
+    Args:
+        results: bench results with corruption cells (a missing value draws no bar).
+
+    Returns:
+        The figure.
+    """
+    from matplotlib.figure import Figure
+
+    from robustseg.report.threats import per_corruption_table
+
+    names = ["clean", *results.threats.get("corruption", [])]
+    defenses = results.defenses
+    fig = Figure(
+        figsize=(max(5.0, 0.35 * len(names) * len(defenses) + 2), 3.6 * len(results.models)),
+        layout="constrained",
+    )
+    width = 0.8 / max(1, len(defenses))
+    for ax, model in zip(
+        fig.subplots(len(results.models), 1, squeeze=False).flat, results.models, strict=True
+    ):
+        for i, (defense, values) in enumerate(per_corruption_table(results, model).rows):
+            xs = [
+                j + (i - (len(defenses) - 1) / 2) * width
+                for j, v in enumerate(values)
+                if v is not None
+            ]
+            ax.bar(xs, [v for v in values if v is not None], width, label=_plain(defense))
+        ax.set_xticks(range(len(names)), [_plain(n) for n in names], rotation=30, ha="right")
+        ax.set(ylabel="mIoU", ylim=(0, 1))
+        ax.set_title(_plain(f"{model}: mIoU per corruption (mean over the severities)"))
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8)
     return fig
 
 

@@ -8,7 +8,7 @@ from rich.table import Table
 
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.results import BenchResults, eps_label, format_value
-from robustseg.report.best import marked_matrix
+from robustseg.report.best import best_per_column, marked_matrix
 from robustseg.report.diagnostics import (
     DIAGNOSTIC_COLUMNS,
     diagnostic_rows,
@@ -23,6 +23,7 @@ from robustseg.report.scores import (
     score_rows,
     score_title,
 )
+from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables
 
 __all__ = ["print_matrices"]
 
@@ -54,6 +55,33 @@ def _scores_table(results: BenchResults, model: str, eps: float) -> Table:
     for row, defense, values in score_rows(results, model, eps):
         table.add_row(escape(row), escape(defense), *[format_value(v) for v in values])
     return table
+
+
+def _family_table(table: FamilyTable) -> Table:
+    """A threat family's table, the best of each column in green."""
+    out = Table()
+    out.add_column("defense", style="bold")
+    for name in table.header:
+        out.add_column(escape(name), justify="right")
+    marks = best_per_column([row for _, row in table.rows], lower_is_better=table.lower_is_better)
+    for (defense, row), flags in zip(table.rows, marks, strict=True):
+        texts = [
+            f"[green]{format_value(v)}[/green]" if b else format_value(v)
+            for v, b in zip(row, flags, strict=True)
+        ]
+        out.add_row(escape(defense), *texts)
+    return out
+
+
+def print_families(results: BenchResults, console: Console) -> None:
+    """One group of tables per threat family beside L-p (universal, patch, corruption)."""
+    for family in results.families:
+        tables = [t for m in results.models for t in family_tables(results, m, family)]
+        if tables:
+            console.print(f"[bold]{escape(FAMILY_TITLES[family])}[/bold]")
+        for table in tables:
+            _title(console, table.title)
+            console.print(_family_table(table))
 
 
 def _title(console: Console, title: str) -> None:
@@ -92,7 +120,8 @@ def print_matrices(results: BenchResults, console: Console | None = None) -> Non
     The ``worst-case`` matrix is titled as the robust mIoU with the attacks it is the worst
     case of; an attack that recorded a dataset-level worst case (``sea``) gets that matrix
     right after its own. Per model, one table gives aAcc, mAcc and the mean per-image mIoU
-    beside mIoU at the main eps (the eps closest to 0.01). A failed diagnostic is a red line.
+    beside mIoU at the main eps (the eps closest to 0.01). Then the tables of each further
+    threat family (:func:`print_families`). A failed diagnostic is a red line.
 
     Args:
         results: the bench results.
@@ -111,6 +140,7 @@ def print_matrices(results: BenchResults, console: Console | None = None) -> Non
         if eps is not None and results.cells:
             _title(console, score_title(results, model, eps))
             console.print(_scores_table(results, model, eps))
+    print_families(results, console)
     if not results.complete:
         console.print(f"[yellow]Partial result: {len(results.missing)} cells missing.[/yellow]")
     _print_checks(results, console)
