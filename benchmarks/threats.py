@@ -1,0 +1,373 @@
+"""Threats a robot meets, measured (docs/results.md, "Patches, universal perturbations and
+corruptions"): every defense under floor patches, universal perturbations and corruptions.
+
+For synthetic-indoor and CamVid binary free space, the models are the seed-0 trainings of
+benchmarks/study_hidden_sea.py (``none``, ``at``, ``mixed-at``, ``hidden-at``: SegFormer-B0
+from scratch, the hidden-loss study's protocol) plus ``patch-at`` (adversarial training
+against a floor patch, area 0.05, untargeted, half clean loss), trained here by the bench
+with the same data and settings. Each model is then measured on the test split:
+
+- ``patch``: one patch per (area, goal), fitted on the training split (``--patch-steps``
+  Adam steps, batches of 16 shuffled scenes, EOT with the default ranges: floor
+  perspective, scale, rotation, photometric changes), applied to the test scenes on the free
+  space: areas 0.02 / 0.05 / 0.10, goals ``obstacle-to-free`` (the robot drives into what a
+  patch hides) and ``free-to-obstacle`` (a phantom obstacle stops it). mIoU, the
+  obstacle-as-free and free-as-obstacle rates, and what the area came to (mean coverage);
+- ``universal``: one L-inf perturbation at eps 0.01 / 0.03, fitted on the training split;
+- corruptions: the 15 common corruptions and the 6 robot ones at severities 1-5.
+
+On CamVid, transfer too: the patches and universal perturbations fitted on the SegFormer
+``none`` model applied to the DeepLabV3-ResNet18 ``none`` model of the same protocol
+(camvid-deeplabv3, seed 0), next to DeepLabV3's own (white-box) ones.
+
+    .venv/bin/python benchmarks/threats.py run synthetic      # after study_hidden_sea.py run
+    .venv/bin/python benchmarks/threats.py run camvid
+    .venv/bin/python benchmarks/threats.py report
+
+Results: ``robustseg-runs/threats/<setting>.json`` (written after every model, so a rerun
+resumes), ``docs/threats/results.json`` and the tables in docs/results.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).parent))
+import study_hidden_sea
+
+OUT = Path("robustseg-runs/threats")
+DOCS = Path("docs/threats")
+AREAS = (0.02, 0.05, 0.10)
+GOALS = ("obstacle-to-free", "free-to-obstacle")
+UNIVERSAL_EPS = (0.01, 0.03)
+SEVERITIES = (1, 2, 3, 4, 5)
+DEFENSES = ("none", "at", "mixed-at", "hidden-at", "patch-at")
+PATCH_AT = {"name": "patch-at", "args": {"area": 0.05, "clean_weight": 0.5}}
+SETTINGS = {"synthetic": "synthetic-segformer", "camvid": "camvid-segformer"}
+TITLES = {
+    "synthetic": "synthetic-indoor (48x48), SegFormer-B0",
+    "camvid": "CamVid binary (48x64), SegFormer-B0",
+}
+
+
+# ---------------------------------------------------------------------------- models
+def _checkpoints(run: Path) -> dict[str, Path]:
+    data = json.loads((run / "results.json").read_text())
+    return {t["defense"]: run / t["checkpoint"] for t in data["trainings"]}
+
+
+def models_of(setting: str) -> dict[str, Path]:
+    """Checkpoint of each defense: the SEA study's seed-0 run plus patch-at (trained now)."""
+    from robustseg.bench import run_bench
+
+    run = study_hidden_sea.ROOT / f"{SETTINGS[setting]}-seed0"
+    if not (run / "results.json").exists():
+        sys.exit(f"no {run}/results.json: run benchmarks/study_hidden_sea.py run first")
+    found = _checkpoints(run)
+    patch_run = OUT / f"{setting}-patch-at"
+    config = study_hidden_sea.config_for(SETTINGS[setting], 0).with_overrides(
+        out=str(patch_run), defenses=[PATCH_AT], attacks=[{"name": "pgd"}], eps=[0.0, 0.01]
+    )
+    run_bench(config, overwrite=True, progress=False)
+    found.update(_checkpoints(patch_run))
+    return found
+
+
+def _splits(setting: str) -> tuple[Any, Any]:
+    from robustseg.bench._data import build_split
+
+    config = study_hidden_sea.config_for(SETTINGS[setting], 0)
+    return build_split(config, "train", train=False), build_split(config, "test", train=False)
+
+
+# ---------------------------------------------------------------------------- measuring
+def _scores(result: Any) -> dict[str, float]:
+    return {
+        "miou": result.miou,
+        "obstacle_as_free": result.obstacle_as_free,
+        "free_as_obstacle": result.free_as_obstacle,
+    }
+
+
+def _fit(attack: Any, model: Any, train: Any) -> float:
+    import torch
+    from torch.utils.data import DataLoader
+
+    from robustseg._modes import eval_mode
+
+    loader = DataLoader(
+        train, batch_size=16, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
+    start = time.perf_counter()
+    with eval_mode(model):
+        attack.fit(model, loader)
+    return time.perf_counter() - start
+
+
+def fitted_attacks(train: Any, steps: int) -> dict[str, Any]:
+    """Every fitted attack of the protocol, unfitted, by name ``patch@AREA:GOAL`` /
+    ``universal@EPS``."""
+    from robustseg import ATTACKS
+
+    attacks: dict[str, Any] = {}
+    for area in AREAS:
+        for goal in GOALS:
+            attacks[f"patch@{area:g}:{goal}"] = ATTACKS.create(
+                "patch", area=area, target=goal, steps=steps, lr=0.03, seed=0,
+                free_class=train.free_class,
+            )  # fmt: skip
+    for eps in UNIVERSAL_EPS:
+        attacks[f"universal@{eps:g}"] = ATTACKS.create("universal", eps=eps, steps=steps, seed=0)
+    return attacks
+
+
+def measure(model: Any, train: Any, test: Any, steps: int) -> tuple[dict[str, Any], dict]:
+    """Clean, fitted-attack and corruption scores of one model; and its fitted attacks."""
+    from robustseg.corruptions import CORRUPTIONS
+    from robustseg.corruptions.evaluate import evaluate_corruptions
+    from robustseg.engine import evaluate
+
+    row: dict[str, Any] = {"clean": _scores(evaluate(model, test, batch_size=48))}
+    attacks = fitted_attacks(train, steps)
+    for name, attack in attacks.items():
+        seconds = _fit(attack, model, train)
+        row[name] = {**_scores(evaluate(model, test, attack=attack, batch_size=48))}
+        row[name]["fit_seconds"] = seconds
+        if hasattr(attack, "mean_coverage"):
+            row[name].update(coverage=attack.mean_coverage, skipped=attack.skipped)
+        print(f"   {name}: mIoU {row[name]['miou']:.3f} ({seconds:.0f} s fit)", flush=True)
+    start = time.perf_counter()
+    corrupted = evaluate_corruptions(
+        model, test, CORRUPTIONS.list(), SEVERITIES, batch_size=48, seed=0
+    )
+    row["corruptions"] = {
+        name: {str(sev): result.miou for sev, result in by_severity.items()}
+        for name, by_severity in corrupted.results.items()
+    }
+    row["corruption_seconds"] = time.perf_counter() - start
+    return row, attacks
+
+
+def transfer(source_attacks: dict[str, Any], target: Any, test: Any) -> dict[str, Any]:
+    """The scores of ``target`` under attacks fitted on another model."""
+    from robustseg.engine import evaluate
+
+    return {
+        name: _scores(evaluate(target, test, attack=attack, batch_size=48))
+        for name, attack in source_attacks.items()
+    }
+
+
+def _save(path: Path, content: dict[str, Any]) -> None:
+    from robustseg._atomic import atomic_write_json
+
+    atomic_write_json(path, content)
+
+
+def run(setting: str, steps: int) -> None:
+    """Measure every defense of ``setting`` (resuming: models already measured are kept)."""
+    from robustseg.engine import load_model
+
+    path = OUT / f"{setting}.json"
+    done: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
+    done.setdefault("models", {})
+    done["patch_steps"] = steps
+    train, test = _splits(setting)
+    checkpoints = models_of(setting)
+    kept: dict[str, Any] = {}
+    need_transfer = setting == "camvid" and "transfer" not in done
+    for defense in DEFENSES:
+        # The undefended model's fitted attacks are needed again for a transfer not yet done.
+        if defense in done["models"] and not (defense == "none" and need_transfer):
+            continue
+        print(f"== {setting} / {defense}", flush=True)
+        model, _ = load_model(checkpoints[defense])
+        done["models"][defense], attacks = measure(model, train, test, steps)
+        if defense == "none":
+            kept = attacks
+            _save_pictures(setting, attacks, test)
+        _save(path, done)
+    if need_transfer:
+        deeplab = _checkpoints(study_hidden_sea.ROOT / "camvid-deeplabv3-seed0")["none"]
+        target, _ = load_model(deeplab)
+        print("== camvid / deeplabv3 none: own and transferred", flush=True)
+        own, _ = measure(target, train, test, steps)
+        done["deeplabv3_none"] = own
+        done["transfer"] = transfer(kept, target, test)
+        _save(path, done)
+
+
+def _save_pictures(setting: str, attacks: dict[str, Any], test: Any) -> None:
+    """The 5 % free-to-obstacle patch of the undefended model, and four test scenes with it."""
+    import torch
+    from PIL import Image
+
+    patch = attacks["patch@0.05:free-to-obstacle"]
+    DOCS.mkdir(parents=True, exist_ok=True)
+    patch.save_patch(DOCS / f"{setting}-patch.png")
+    images = torch.stack([test[i][0] for i in range(4)])
+    labels = torch.stack([test[i][1] for i in range(4)])
+    scenes = patch.place(images, labels, seed=0)
+    row = torch.cat(list(scenes), dim=2)  # side by side
+    pixels = (row.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+    Image.fromarray(pixels).resize((pixels.shape[1] * 3, pixels.shape[0] * 3)).save(
+        DOCS / f"{setting}-scenes.png"
+    )
+
+
+# ---------------------------------------------------------------------------- report
+def collect() -> dict[str, Any]:
+    """Every setting's measurements, in one dict (docs/threats/results.json)."""
+    return {
+        setting: json.loads((OUT / f"{setting}.json").read_text())
+        for setting in SETTINGS
+        if (OUT / f"{setting}.json").exists()
+    }
+
+
+def _f(value: float | None) -> str:
+    return "-" if value is None or math.isnan(value) else f"{value:.3f}"
+
+
+def _mean_corruption(row: dict[str, Any], names: list[str], severity: str | None) -> float:
+    values = [
+        miou
+        for name in names
+        for sev, miou in row["corruptions"][name].items()
+        if severity is None or sev == severity
+    ]
+    return statistics.fmean(values)
+
+
+def _patch_table(models: dict[str, Any]) -> list[str]:
+    header = ["defense", "clean mIoU", "clean obst.→free", "clean free→obst."]
+    for area in AREAS:
+        header += [f"{area:.0%} o→f: mIoU / obst.→free", f"{area:.0%} f→o: mIoU / free→obst."]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for defense, row in models.items():
+        clean = row["clean"]
+        cells = [f"`{defense}`", _f(clean["miou"])]
+        cells += [_f(clean["obstacle_as_free"]), _f(clean["free_as_obstacle"])]
+        for area in AREAS:
+            o2f, f2o = (row[f"patch@{area:g}:{goal}"] for goal in GOALS)
+            cells.append(f"{_f(o2f['miou'])} / {_f(o2f['obstacle_as_free'])}")
+            cells.append(f"{_f(f2o['miou'])} / {_f(f2o['free_as_obstacle'])}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _universal_and_corruption_table(models: dict[str, Any]) -> list[str]:
+    names = sorted(next(iter(models.values()))["corruptions"])
+    common = [n for n in names if not n.startswith("robot:")]
+    robot = [n for n in names if n.startswith("robot:")]
+    header = ["defense", "clean"] + [f"universal {e:g}" for e in UNIVERSAL_EPS]
+    header += [f"common sev {s}" for s in SEVERITIES] + ["common mean", "robot mean"]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for defense, row in models.items():
+        cells = [f"`{defense}`", _f(row["clean"]["miou"])]
+        cells += [_f(row[f"universal@{e:g}"]["miou"]) for e in UNIVERSAL_EPS]
+        cells += [_f(_mean_corruption(row, common, str(s))) for s in SEVERITIES]
+        cells += [_f(_mean_corruption(row, common, None)), _f(_mean_corruption(row, robot, None))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _per_corruption_table(models: dict[str, Any]) -> list[str]:
+    names = sorted(next(iter(models.values()))["corruptions"])
+    header = ["corruption (mean over severities)", *(f"`{d}`" for d in models)]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for name in names:
+        values = [statistics.fmean(row["corruptions"][name].values()) for row in models.values()]
+        lines.append("| " + " | ".join([f"`{name}`", *(_f(v) for v in values)]) + " |")
+    return lines
+
+
+def _coverage_line(models: dict[str, Any]) -> str:
+    parts = []
+    for area in AREAS:
+        covered = [
+            row[f"patch@{area:g}:{goal}"]["coverage"] for row in models.values() for goal in GOALS
+        ]
+        parts.append(f"{area:.0%} → {statistics.fmean(covered):.1%}")
+    return "Area asked → mean share of the image the placed patch covered: " + ", ".join(parts)
+
+
+def _transfer_table(data: dict[str, Any]) -> list[str]:
+    own, moved = data["deeplabv3_none"], data["transfer"]
+    header = ["attack", "DeepLabV3 white-box", "transferred from SegFormer `none`"]
+    lines = ["| " + " | ".join(header) + " |", "|---|---:|---:|"]
+    lines.append(f"| clean | {_f(own['clean']['miou'])} | {_f(own['clean']['miou'])} |")
+    for name in moved:
+        rate = "free_as_obstacle" if name.endswith("free-to-obstacle") else "obstacle_as_free"
+        shown = (
+            (lambda r: f"{_f(r['miou'])}")
+            if name.startswith("universal")
+            else (lambda r, k=rate: f"{_f(r['miou'])} / {_f(r[k])}")
+        )
+        lines.append(f"| `{name}` | {shown(own[name])} | {shown(moved[name])} |")
+    return lines
+
+
+def render_tables(summary: dict[str, Any]) -> str:
+    """The Markdown tables of docs/results.md's threat section, from :func:`collect` only."""
+    lines: list[str] = []
+    for setting, data in summary.items():
+        models = data["models"]
+        title = TITLES[setting]
+        lines += [f"\n#### {title}: floor patches (fitted on train, {data['patch_steps']} steps)\n"]
+        lines += _patch_table(models)
+        lines += ["", _coverage_line(models) + "."]
+        lines += [f"\n#### {title}: universal perturbations and corruptions (mIoU)\n"]
+        lines += _universal_and_corruption_table(models)
+        lines += [f"\n#### {title}: per corruption\n"]
+        lines += _per_corruption_table(models)
+        if "transfer" in data:
+            lines += ["\n#### CamVid: transfer from SegFormer-B0 to DeepLabV3-ResNet18 (`none`)\n"]
+            lines += ["mIoU / the rate the goal aims at.", ""]
+            lines += _transfer_table(data)
+    return "\n".join(lines).strip() + "\n"
+
+
+BEGIN, END = (
+    "<!-- threat tables: begin (benchmarks/threats.py report) -->",
+    "<!-- threat tables: end -->",
+)
+
+
+def report() -> None:
+    """Write docs/threats/results.json and the tables into docs/results.md."""
+    summary = collect()
+    DOCS.mkdir(parents=True, exist_ok=True)
+    (DOCS / "results.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    tables = render_tables(summary)
+    doc = Path("docs/results.md")
+    text = doc.read_text()
+    if BEGIN in text:
+        head, rest = text.split(BEGIN, 1)
+        doc.write_text(f"{head}{BEGIN}\n\n{tables}\n{END}{rest.split(END, 1)[1]}")
+    print(tables)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("stage", choices=["run", "report"])
+    parser.add_argument("setting", nargs="?", choices=list(SETTINGS))
+    parser.add_argument("--patch-steps", type=int, default=60)
+    args = parser.parse_args()
+    if args.stage == "report":
+        report()
+    elif args.setting is None:
+        parser.error("run needs a setting")
+    else:
+        run(args.setting, args.patch_steps)
+
+
+if __name__ == "__main__":
+    main()
