@@ -29,7 +29,9 @@ eps ``--stop-eps`` (default 0.25, the large-eps check where images are fully foo
 the same APGD run is timed with and without ``early_stop``. With ``--sea``, the wall time of
 one ``sea`` call at ``--sea-steps`` iterations per loss (default 300, SEA's budget) on a
 SegFormer-B0 batch of ``--sea-batch`` x 3 x ``--sea-size`` x ``--sea-size`` (default 8 at
-128 px); long on a CPU.
+128 px); long on a CPU. With ``--stop-checkpoint``, ``sea``'s per-image early stop on a
+trained model: the first ``--sea-batch`` test images of its data with their ground truth,
+timed with and without ``early_stop`` at each eps of ``--stop-eps-list``.
 
 Run::
 
@@ -59,7 +61,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch
 import torch.nn.functional as F
 
-from robustseg import ATTACKS, MODELS
+from robustseg import ATTACKS, DATASETS, MODELS
 
 MODELS_TO_RUN = {
     "segformer-b0": ("segformer", {"variant": "b0"}),
@@ -303,6 +305,60 @@ def bench_sea(
     return {"steps_per_loss": steps, "batch": batch, "size": size, "seconds": seconds}
 
 
+def bench_trained_stop(
+    checkpoint: str,
+    *,
+    steps: int,
+    batch: int,
+    eps: float,
+    device: torch.device,
+    data_spec: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Per-image early stop of ``sea`` on a trained model and real test images.
+
+    The first ``batch`` test images of the data the checkpoint was trained on, their ground
+    truth as labels (``data_spec``: ``{"name": DATASETS name, **arguments}`` where the
+    checkpoint does not record its data, as a bench training's does not); the same ``sea``
+    call (``steps`` per loss) timed with and without ``early_stop``; the images every valid
+    pixel of which ends up fooled are counted.
+    """
+    from robustseg.engine import load_model
+    from robustseg.engine.checkpoint_data import checkpoint_data
+
+    model, metadata = load_model(checkpoint, map_location=device)
+    model.eval()
+    if data_spec is None:  # the data the checkpoint records
+        data = checkpoint_data(metadata, split="test").dataset
+    else:
+        spec = dict(data_spec)
+        data = DATASETS.create(spec.pop("name"), split="test", **spec)
+    items = [data[i] for i in range(min(batch, len(data)))]
+    images = torch.stack([image for image, _ in items]).to(device)
+    labels = torch.stack([mask for _, mask in items]).to(device)
+    seconds, adv = {}, images
+    for early_stop in (False, True):
+        attack = ATTACKS.create("sea", eps=eps, steps=steps, seed=0, early_stop=early_stop)
+        _sync(device)
+        start = time.perf_counter()
+        adv = attack(model, images, labels)
+        _sync(device)
+        seconds[early_stop] = time.perf_counter() - start
+    with torch.no_grad():
+        wrong = model(adv).argmax(dim=1) != labels
+    valid = labels != 255
+    fooled = [bool(wrong[i][valid[i]].all()) for i in range(len(items))]
+    return {
+        "checkpoint": checkpoint,
+        "eps": eps,
+        "steps_per_loss": steps,
+        "batch": len(items),
+        "size": list(images.shape[-2:]),
+        "seconds": {"off": seconds[False], "on": seconds[True]},
+        "speedup": seconds[False] / seconds[True],
+        "images_fully_fooled": sum(fooled),
+    }
+
+
 def _print_apgd(result: dict[str, Any], device: torch.device) -> None:
     s = result["s_per_iteration"]
     kind = "peak CUDA MiB" if device.type == "cuda" else "peak RSS MiB"
@@ -343,6 +399,19 @@ def main() -> None:
     parser.add_argument("--sea-batch", type=int, default=8)
     parser.add_argument("--sea-size", type=int, default=128)
     parser.add_argument("--skip-pgd", action="store_true", help="leave out the PGD comparison")
+    parser.add_argument(
+        "--stop-checkpoint",
+        default=None,
+        help="also time sea's early stop on this trained checkpoint's test images "
+        "(--sea-steps per loss, --sea-batch images, at each of --stop-eps-list)",
+    )
+    parser.add_argument("--stop-eps-list", default="0.03,0.25")
+    parser.add_argument(
+        "--stop-data",
+        default=None,
+        help='the checkpoint\'s data as JSON, e.g. \'{"name": "camvid", "root": '
+        '"../shared/data/camvid", "image_size": [48, 64]}\' (default: what it records)',
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -377,6 +446,20 @@ def main() -> None:
             f"{sea['steps_per_loss']} iterations per loss: {sea['seconds']:.1f} s"
         )
         results.append({"sea": sea})
+    for stop_eps in args.stop_eps_list.split(",") if args.stop_checkpoint else []:
+        stop = bench_trained_stop(
+            args.stop_checkpoint, steps=args.sea_steps, batch=args.sea_batch,
+            eps=float(stop_eps), device=device,
+            data_spec=None if args.stop_data is None else json.loads(args.stop_data),
+        )  # fmt: skip
+        print(
+            f"\nsea early stop on {stop['checkpoint']} ({stop['batch']} test images of "
+            f"{stop['size'][0]}x{stop['size'][1]}, eps {stop['eps']:g}, "
+            f"{stop['steps_per_loss']} per loss): {stop['seconds']['off']:.1f} s off, "
+            f"{stop['seconds']['on']:.1f} s on (x{stop['speedup']:.2f}; "
+            f"{stop['images_fully_fooled']} of {stop['batch']} images fully fooled)"
+        )
+        results.append({"sea_early_stop": stop})
     for label in [] if args.skip_pgd else args.models.split(","):
         name, kwargs = MODELS_TO_RUN[label]
         result = bench_model(
