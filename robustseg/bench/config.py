@@ -242,11 +242,9 @@ def _parse_severities(name: str, value: Any) -> tuple[int, ...]:
 
 def _parse_corruptions(name: str, value: Any) -> tuple[str, ...]:
     """``corruptions``: CORRUPTIONS names, ``"common"`` (the 15 of the -C benchmarks) and
-    ``"robot"`` (every ``robot:*`` one) expanded, in order, without repeats.
-
-    Raises:
-        UnknownNameError: an unknown name, with the closest names.
-    """
+    ``"robot"`` (every ``robot:*`` one) expanded, in order, without repeats. The names are
+    checked when the grid is prepared, as attack names are
+    (:func:`robustseg.bench.families.check_threats`)."""
     if isinstance(value, str):
         value = [v.strip() for v in value.split(",") if v.strip()]
     if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
@@ -263,7 +261,6 @@ def _parse_corruptions(name: str, value: Any) -> tuple[str, ...]:
         elif item == "robot":
             names += [n for n in CORRUPTIONS.list() if n.startswith("robot:")]
         else:
-            CORRUPTIONS.get(item)  # an unknown name: UnknownNameError with suggestions
             names.append(item)
     return tuple(dict.fromkeys(names))
 
@@ -385,12 +382,12 @@ class BenchConfig:
             the image in (0, 1); a patch attack needs at least one (its ``args`` may not
             set ``area`` or ``patch_size``).
         corruptions: CORRUPTIONS names evaluated at every ``severities`` value; ``"common"``
-            stands for the 15 common corruptions, ``"robot"`` for the ``robot:*`` ones.
+            stands for the 15 common corruptions, ``"robot"`` for the ``robot:*`` ones (names
+            are checked when the grid is prepared, as attack names are).
         severities: the corruption severities, in 1..5 (default all five).
 
     Raises:
         ConfigError: an unknown key or a bad value, naming the key.
-        UnknownNameError: an unknown corruption name, with the closest names.
     """
 
     out: Annotated[Path, field_check(_parse_out)] = Path("robustseg-runs/default")

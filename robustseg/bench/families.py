@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from robustseg.bench.config import BenchConfig, ComponentSpec
-from robustseg.errors import ConfigError
+from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.registry import ATTACKS, CORRUPTIONS
 
 __all__ = [
@@ -137,11 +137,18 @@ def plan_cells(config: BenchConfig) -> list[PlannedCell]:
 
 
 def check_threats(config: BenchConfig) -> None:
-    """The checks across keys: a patch attack needs ``patch_areas`` and may not set its size.
+    """The checks across keys: a patch attack needs ``patch_areas`` and may not set its size;
+    every name of ``corruptions`` is a CORRUPTIONS entry.
 
     Raises:
         ConfigError: naming the key and the attack.
+        UnknownNameError: an unknown corruption, with the closest names.
     """
+    for name in config.corruptions:
+        try:
+            CORRUPTIONS.get(name)
+        except UnknownNameError as exc:
+            raise UnknownNameError(f"`corruptions`: {exc.message}", hint=exc.hint) from None
     for spec in attacks_of(config, "patch"):
         given = [k for k in _AREA_ARGS if k in spec.args]
         if given:

@@ -41,6 +41,20 @@ ModelsOption = Annotated[str | None, typer.Option(help="Comma-separated MODELS n
 DefensesOption = Annotated[str | None, typer.Option(help="Comma-separated DEFENSES names.")]
 AttacksOption = Annotated[str | None, typer.Option(help="Comma-separated ATTACKS names.")]
 EpsOption = Annotated[str | None, typer.Option(help="Comma-separated eps in pixel space [0, 1].")]
+PatchAreasOption = Annotated[
+    str | None,
+    typer.Option(help="Comma-separated patch areas in (0, 1): the columns of every patch attack."),
+]
+CorruptionsOption = Annotated[
+    str | None,
+    typer.Option(
+        help="Comma-separated CORRUPTIONS names ('common': the 15 of the -C benchmarks, "
+        "'robot': the robot:* ones), each evaluated at every --severities."
+    ),
+]
+SeveritiesOption = Annotated[
+    str | None, typer.Option(help="Comma-separated corruption severities in 1..5 (default all).")
+]
 EpochsOption = Annotated[int | None, typer.Option(help="Training epochs.")]
 DeviceOption = Annotated[str | None, typer.Option(help="auto, cpu, cuda, cuda:N.")]
 SeedOption = Annotated[int | None, typer.Option(help="Seed of data, training and attacks.")]
@@ -98,6 +112,9 @@ def bench(
     defenses: DefensesOption = None,
     attacks: AttacksOption = None,
     eps: EpsOption = None,
+    patch_areas: PatchAreasOption = None,
+    corruptions: CorruptionsOption = None,
+    severities: SeveritiesOption = None,
     epochs: EpochsOption = None,
     image_size: ImageSizeOption = None,
     device: DeviceOption = None,
@@ -122,6 +139,9 @@ def bench(
         "defenses": defenses,
         "attacks": attacks,
         "eps": parse_eps(eps) if eps is not None else None,
+        "patch_areas": patch_areas,
+        "corruptions": corruptions,
+        "severities": severities,
         "epochs": epochs,
         "image_size": parse_image_size(image_size),
         "device": device,
