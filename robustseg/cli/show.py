@@ -1,9 +1,10 @@
 """``robustseg show DIR [DIR2]``: print a finished or partial bench result again.
 
 One directory: its matrices (the ``worst-case`` one as the robust mIoU, naming the attacks it
-is the worst case of), aAcc / mAcc / mean per-image mIoU beside mIoU, the sanity checks and
-the gradient-masking diagnostics, as ``robustseg bench`` prints them. Two: the mIoU matrices
-side by side with their difference, and the failed checks of each.
+is the worst case of), aAcc / mAcc / mean per-image mIoU beside mIoU, one group of tables per
+further threat family (universal by eps, patches by area, corruptions by severity), the
+sanity checks and the gradient-masking diagnostics, as ``robustseg bench`` prints them. Two:
+the L-p mIoU matrices side by side with their difference, and the failed checks of each.
 """
 
 from __future__ import annotations
