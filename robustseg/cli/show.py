@@ -4,7 +4,8 @@ One directory: its matrices (the ``worst-case`` one as the robust mIoU, naming t
 is the worst case of), aAcc / mAcc / mean per-image mIoU beside mIoU, one group of tables per
 further threat family (universal by eps, patches by area, corruptions by severity), the
 sanity checks and the gradient-masking diagnostics, as ``robustseg bench`` prints them. Two:
-the L-p mIoU matrices side by side with their difference, and the failed checks of each.
+the mIoU matrices and the threat-family tables side by side with their difference, and the
+failed checks of each.
 """
 
 from __future__ import annotations
@@ -20,6 +21,59 @@ from rich.table import Table
 from robustseg.bench.results import BenchResults, eps_label, format_value
 
 
+def _side_by_side(
+    title: str,
+    header: list[str],
+    rows: list[tuple[str, list[float | None]]],
+    theirs: dict[str, list[float | None]],
+) -> Table:
+    """``left | right (right - left)`` per cell; a row or value the right lacks is ``-``."""
+    table = Table(title=escape(title))
+    table.add_column("defense", style="bold")
+    for name in header:
+        table.add_column(escape(name), justify="right")
+    for defense, values in rows:
+        other = theirs.get(defense, [None] * len(values))
+        cells = []
+        for value, their in zip(values, other, strict=True):
+            diff = "" if value is None or their is None else f" ({their - value:+.3f})"
+            cells.append(f"{format_value(value)} | {format_value(their)}{diff}")
+        table.add_row(escape(defense), *cells)
+    return table
+
+
+def _compare(results: BenchResults, right: BenchResults, where: str) -> list[Table]:
+    """The L-p mIoU matrices, then every threat-family table, of both results."""
+    from robustseg.report.headline import matrix_title
+    from robustseg.report.threats import family_tables
+
+    tables = []
+    for model in results.models:
+        for attack in results.attacks:
+            rows, eps_list, values = results.matrix(model, attack)
+            theirs = {
+                d: [
+                    None if (c := right.cell(model, d, attack, e)) is None else c.miou
+                    for e in eps_list
+                ]
+                for d in rows
+            }
+            title = f"{matrix_title(results, model, attack)}  {where}"
+            header = [eps_label(e) for e in eps_list]
+            tables.append(
+                _side_by_side(title, header, list(zip(rows, values, strict=True)), theirs)
+            )
+        for family in results.families:
+            other = {t.title: t for t in family_tables(right, model, family)}
+            for table in family_tables(results, model, family):
+                match = other.get(table.title)
+                theirs = {} if match is None or match.header != table.header else dict(match.rows)
+                tables.append(
+                    _side_by_side(f"{table.title}  {where}", table.header, table.rows, theirs)
+                )
+    return tables
+
+
 def show(
     directory: Annotated[
         Path, typer.Argument(help="A bench --out directory, or its results.json.")
@@ -31,7 +85,6 @@ def show(
     """Print the matrices of a bench result; with two directories, the difference."""
     from robustseg.report import print_matrices
     from robustseg.report.diagnostics import warning_messages
-    from robustseg.report.headline import matrix_title
 
     results = BenchResults.load(directory)
     if other is None:
@@ -39,23 +92,8 @@ def show(
         return
     right = BenchResults.load(other)
     console = Console()
-    for model in results.models:
-        for attack in results.attacks:
-            rows, eps_list, left_values = results.matrix(model, attack)
-            title = f"{matrix_title(results, model, attack)}  {directory} | {other} (diff)"
-            table = Table(title=escape(title))
-            table.add_column("defense", style="bold")
-            for eps in eps_list:
-                table.add_column(eps_label(eps), justify="right")
-            for defense, row in zip(rows, left_values, strict=True):
-                cells = []
-                for eps, value in zip(eps_list, row, strict=True):
-                    match = right.cell(model, defense, attack, eps)
-                    theirs = None if match is None else match.miou
-                    diff = "" if value is None or theirs is None else f" ({theirs - value:+.3f})"
-                    cells.append(f"{format_value(value)} | {format_value(theirs)}{diff}")
-                table.add_row(escape(defense), *cells)
-            console.print(table)
+    for table in _compare(results, right, f"{directory} | {other} (diff)"):
+        console.print(table)
     for where, res in ((directory, results), (other, right)):
         for message in warning_messages(res):
             console.print(f"[bold red]warning ({escape(str(where))}): {escape(message)}[/bold red]")

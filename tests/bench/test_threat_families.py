@@ -196,14 +196,35 @@ def test_the_report_and_show_have_a_panel_per_family(
     markdown = (root / "matrix.md").read_text()
     assert "## Adversarial patches" in markdown and "| none | " in markdown
     assert "mean-corruption: mean corruption mIoU" in markdown
-    try:
-        main(["show", str(root)])
-    except SystemExit as exc:
-        assert not exc.code
+    assert _cli(["show", str(root)]) == 0
     shown = capsys.readouterr().out
     for text in ("Universal perturbations", "Adversarial patches", "Natural corruptions"):
         assert text in shown
     assert "area 0.05" in shown and "severity 3" in shown and "robot:low-light" in shown
+    _cli(["show", str(root), str(root)])  # compared with itself: every difference is 0
+    compared = capsys.readouterr().out
+    assert "worst-case:patch: mIoU" in compared and "mean-corruption" in compared
+    assert "(+0.000)" in compared and "(-" not in compared
+
+
+def _cli(args: list[str]) -> int:
+    try:
+        main(args)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+def test_bench_flags_reach_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for flag, value, key in (
+        ("--patch-areas", "0.05,1.5", "patch_areas"),
+        ("--severities", "1,6", "severities"),
+        ("--corruptions", "fog,gausian_noise", "corruptions"),
+    ):
+        assert _cli(["bench", "--out", str(tmp_path / "x"), flag, value]) != 0
+        captured = capsys.readouterr()
+        assert f"`{key}`" in captured.out + captured.err
+    assert not (tmp_path / "x").exists()  # refused before any work
 
 
 def test_family_cell_keys_hold_family_column_and_attack_and_keep_the_lp_keys(
