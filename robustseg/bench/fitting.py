@@ -1,8 +1,9 @@
 """The fitted cells of the bench: a universal perturbation or a patch, fitted once per cell.
 
 A fitted attack (``universal``, ``patch``) is fitted on the bench's training split (in
-order, in batches of ``eval_batch_size``, seeded with the bench's seed; the model in eval
-mode) and then applied to the test split. Its state is saved next to the cell, before the
+order, in batches of ``eval_batch_size``, with the augmentation of the first epoch if the
+split augments, seeded with the bench's seed; the model in eval mode) and then applied to
+the test split. Its state is saved next to the cell, before the
 cell itself, so an interrupted run loads it instead of fitting again::
 
     cache/cells/<cell-hash>.fitted.safetensors   the learnt state (FittedAttack.save)
@@ -57,6 +58,9 @@ def fit_or_load(
     if path.is_file() and path.with_suffix(".json").is_file():
         attack.load(path)
         return False
+    # The augmentation (if any) of the first epoch, whatever epoch a training left it at:
+    # the fit is the same in the process that trained and in one that loaded the model.
+    prep.train_set.set_epoch(0)
     batches = DataLoader(prep.train_set, batch_size=prep.config.eval_batch_size, shuffle=False)
     with eval_mode(model):
         attack.fit(model, batches)

@@ -305,3 +305,30 @@ def test_a_schema_2_file_loads_as_lp_cells_and_renders(tmp_path: Path) -> None:
     assert 'id="threat-' not in html and 'data-attack="worst-case"' in html
     assert "## Adversarial patches" not in (tmp_path / "matrix.md").read_text()
     assert os.path.getsize(tmp_path / "matrix.csv") > 0
+
+
+def test_a_fit_sees_the_same_batches_whatever_epoch_training_left(tmp_path: Path) -> None:
+    from robustseg.bench.families import create_threat
+    from robustseg.bench.fitting import fit_or_load
+    from robustseg.engine import build_model
+
+    config = tiny_config(
+        tmp_path,
+        attacks=(ComponentSpec("universal", {"steps": 3}),),
+        dataset_args={"num_items": 8, "augment": True},
+        max_train_items=4,
+        eval_batch_size=2,
+    )
+    prep = prepare(config)
+    model = build_model("segformer", num_classes=prep.train_set.num_classes, variant="tiny")
+    cell = next(c for c in prep.cell_plan() if c.family == "universal")
+    digests = []
+    for epoch in (0, 3):  # training leaves the split at its last epoch's augmentation
+        prep.train_set.set_epoch(epoch)
+        attack = create_threat(cell, config.seed)
+        assert fit_or_load(prep, BenchStore(tmp_path / str(epoch)), model, attack, "c", save=True)
+        digests.append(attack.fit_digest())
+    assert digests[0] == digests[1]
+    loaded = create_threat(cell, config.seed)
+    assert not fit_or_load(prep, BenchStore(tmp_path / "0"), model, loaded, "c", save=False)
+    assert loaded.fit_digest() == digests[0]
