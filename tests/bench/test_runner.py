@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from bench_helpers import tiny_config
+from bench_helpers import exit_code, tiny_config
 from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
@@ -249,15 +249,6 @@ def test_show_and_cli(
     assert "segformer / pgd: mIoU" in capsys.readouterr().out
     assert exit_code(["show", str(config.out), str(config.out)]) == 0
     assert "+0.000" in capsys.readouterr().out
-
-
-def exit_code(argv: list[str]) -> int:
-    """The CLI's exit status (``main`` returns on success and exits otherwise)."""
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def test_cli_bench_bad_eps_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

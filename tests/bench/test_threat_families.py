@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from bench_helpers import tiny_config
+from bench_helpers import exit_code, tiny_config
 from PIL import Image
 from rich.console import Console
 
@@ -36,7 +36,6 @@ from robustseg.bench.results import (
     BenchResults,
 )
 from robustseg.bench.store import BenchStore
-from robustseg.cli.app import main
 from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.report import rebuild_report
 
@@ -196,23 +195,15 @@ def test_the_report_and_show_have_a_panel_per_family(
     markdown = (root / "matrix.md").read_text()
     assert "## Adversarial patches" in markdown and "| none | " in markdown
     assert "mean-corruption: mean corruption mIoU" in markdown
-    assert _cli(["show", str(root)]) == 0
+    assert exit_code(["show", str(root)]) == 0
     shown = capsys.readouterr().out
     for text in ("Universal perturbations", "Adversarial patches", "Natural corruptions"):
         assert text in shown
     assert "area 0.05" in shown and "severity 3" in shown and "robot:low-light" in shown
-    _cli(["show", str(root), str(root)])  # compared with itself: every difference is 0
+    exit_code(["show", str(root), str(root)])  # compared with itself: every difference is 0
     compared = capsys.readouterr().out
     assert "worst-case:patch: mIoU" in compared and "mean-corruption" in compared
     assert "(+0.000)" in compared and "(-" not in compared
-
-
-def _cli(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def test_bench_flags_reach_the_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -221,7 +212,7 @@ def test_bench_flags_reach_the_config(tmp_path: Path, capsys: pytest.CaptureFixt
         ("--severities", "1,6", "severities"),
         ("--corruptions", "fog,gausian_noise", "corruptions"),
     ):
-        assert _cli(["bench", "--out", str(tmp_path / "x"), flag, value]) != 0
+        assert exit_code(["bench", "--out", str(tmp_path / "x"), flag, value]) != 0
         captured = capsys.readouterr()
         assert f"`{key}`" in captured.out + captured.err
     assert not (tmp_path / "x").exists()  # refused before any work
