@@ -10,6 +10,7 @@ cell itself, so an interrupted run loads it instead of fitting again::
     cache/cells/<cell-hash>.fitted.json          its sidecar: describe(), the fit, digest
     cache/cells/<cell-hash>.patch.png            a patch as printed (Patch.save_patch)
     cache/cells/<cell-hash>.scenes.png           the first test scenes with the patch placed
+    cache/cells/<cell-hash>.universal.png        a universal perturbation, amplified
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@
       cache/cells/<cell-hash>.gallery.npz  the report's gallery (one cell per training)
       cache/cells/<cell-hash>.fitted.safetensors (+ .fitted.json)  a fitted cell's state
       cache/cells/<cell-hash>.patch.png, .scenes.png  a patch cell's patch and scenes
+      cache/cells/<cell-hash>.universal.png  a universal cell's perturbation, amplified
 
 Every file is written atomically, and a cell's ``.json`` is written after its ``.npy``, so
 a cell is either absent or complete; a run killed at any point resumes from the cache.
@@ -128,6 +129,10 @@ class BenchStore:
     def scenes_png(self, cell_hash: str) -> Path:
         """Where the first test scenes with a patch cell's patch placed are saved."""
         return self.cells / f"{cell_hash}.scenes.png"
+
+    def universal_png(self, cell_hash: str) -> Path:
+        """Where the perturbation of a universal cell is saved, amplified to be visible."""
+        return self.cells / f"{cell_hash}.universal.png"
 
     def has_cell(self, cell_hash: str) -> bool:
         """Whether the cell is cached (both files are there), without reading it."""

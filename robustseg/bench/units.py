@@ -132,8 +132,9 @@ def eval_cell(
 
     A fitted cell (``universal``, ``patch``) first loads its saved state or fits it on
     the training split (:mod:`robustseg.bench.fitting`); a patch cell also writes the patch
-    PNG and the scenes image. The gallery cell (:meth:`PreparedGrid.is_gallery_cell`)
-    also captures the report's gallery (:func:`capture_gallery`). The cell is written
+    PNG and the scenes image, a universal cell its perturbation (amplified) as a PNG. The
+    gallery cell (:meth:`PreparedGrid.is_gallery_cell`) also captures the report's gallery
+    (:func:`capture_gallery`). The cell is written
     last, so a cell in the cache always has its files with it. The scores are
     :func:`evaluate_attack`'s (for ``sea``: with its dataset-level worst case).
 
@@ -162,6 +163,8 @@ def eval_cell(
     if _dist.is_main():
         if cell.family == "patch":
             save_patch_images(prep, store, attack, cell_hash)
+        elif cell.family == "universal":
+            attack.save_image(store.universal_png(cell_hash))
         # The gallery first: a cell in the cache always has its gallery with it.
         if prep.is_gallery_cell(cell) and cell.attack is not None:
             capture_gallery(prep, store, record, model, cell.attack, cell.column, matrices)

@@ -4,8 +4,9 @@ One panel per family other than L-p present in the results (universal, patch, co
 each with its tables (:mod:`robustseg.report.threats`). The patch panel shows, for the main
 model (the first) and the ``none`` defense (else the first), each patch attack's patch as
 printed and the first test scenes with it placed, at the largest area, read from the cache
-(``cache/cells/<cell-hash>.patch.png`` / ``.scenes.png``); the corruption panel draws the
-mIoU per corruption as bars (with matplotlib).
+(``cache/cells/<cell-hash>.patch.png`` / ``.scenes.png``); the universal panel each
+universal perturbation at the largest eps, amplified (``.universal.png``); the corruption
+panel draws the mIoU per corruption as bars (with matplotlib).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, family_matrix_table
 from robustseg.report.threats import FAMILY_TITLES, family_tables
 
-__all__ = ["PatchImage", "ThreatPanel", "threat_panels"]
+__all__ = ["PatchImage", "ThreatPanel", "cached_images", "threat_panels"]
 
 
 @dataclass
@@ -50,25 +51,45 @@ def _uri(path: Path) -> str | None:
         return None
 
 
-def patch_images(results: BenchResults, out: Path) -> list[PatchImage]:
-    """The patch and the scenes of each patch attack of the main model, at the largest area
-    (cells whose images are not cached are left out)."""
-    areas = results.columns("patch")
-    if not results.models or not areas:
+def _main_row(results: BenchResults) -> tuple[str, str] | None:
+    """The (model, defense) whose images a panel shows: the first model, ``none`` (else the
+    first defense)."""
+    if not results.models or not results.defenses:
+        return None
+    return results.models[0], "none" if "none" in results.defenses else results.defenses[0]
+
+
+def cached_images(results: BenchResults, out: Path, family: str) -> list[PatchImage]:
+    """The cached images of each attack of ``family`` (``patch``: the patch and the scenes;
+    ``universal``: the amplified perturbation) of the main model at the family's largest
+    column; cells whose images are not cached are left out."""
+    columns = [c for c in results.columns(family) if c > 0]
+    row = _main_row(results)
+    if row is None or not columns:
         return []
-    model = results.models[0]
-    defense = "none" if "none" in results.defenses else results.defenses[0]
-    store = BenchStore(out)
+    store, (model, defense) = BenchStore(out), row
+    column = "area" if family == "patch" else "eps"
     images = []
-    for attack in results.threats.get("patch", []):
-        cell = results.family_cell(model, defense, attack, "patch", areas[-1])
+    for attack in results.threats.get(family, []):
+        cell = results.family_cell(model, defense, attack, family, columns[-1])
         if cell is None:
             continue
-        what = f"{attack}, area {areas[-1]:g}, {model} / {defense}"
-        for path, alt, css in (
-            (store.patch_png(cell.cell_hash), f"the patch {what}, as printed", "patch-image"),
-            (store.scenes_png(cell.cell_hash), f"test scenes with the patch {what}", "scenes"),
-        ):
+        what = f"{attack}, {column} {columns[-1]:g}, {model} / {defense}"
+        files = (
+            [
+                (store.patch_png(cell.cell_hash), f"the patch {what}, as printed", "patch-image"),
+                (store.scenes_png(cell.cell_hash), f"test scenes with the patch {what}", "scenes"),
+            ]
+            if family == "patch"
+            else [
+                (
+                    store.universal_png(cell.cell_hash),
+                    f"the perturbation {what}, amplified",
+                    "patch-image",
+                )
+            ]
+        )
+        for path, alt, css in files:
             uri = _uri(path)
             if uri is not None:
                 images.append(PatchImage(uri, alt, css))
@@ -94,8 +115,8 @@ def threat_panels(results: BenchResults, out: Path, *, colours: bool) -> list[Th
             for table in family_tables(results, model, family)
         ]
         panel = ThreatPanel(family, FAMILY_TITLES[family], tables)
-        if family == "patch":
-            panel.images = patch_images(results, out)
+        if family in ("patch", "universal"):
+            panel.images = cached_images(results, out, family)
         if family == "corruption":
             panel.chart = _bars(results)
         panels.append(panel)

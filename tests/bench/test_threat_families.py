@@ -148,6 +148,7 @@ def test_fitted_states_and_patch_images_are_cached_beside_their_cells(
         assert record["family"] == cell.family and record["fitted"] is True
         if cell.family != "patch":
             assert not store.patch_png(cell_hash).exists()
+            assert np.asarray(Image.open(store.universal_png(cell_hash))).shape == (32, 32, 3)
             continue
         assert sidecar["attack"]["area"] == cell.column
         patch = np.asarray(Image.open(store.patch_png(cell_hash)))
@@ -191,6 +192,7 @@ def test_the_report_and_show_have_a_panel_per_family(
         assert f'id="threat-{family}"' in html
     assert 'class="patch-image"' in html and 'class="scenes"' in html
     assert html.count('alt="the patch ') == 2  # both goals, at the largest area
+    assert html.count('alt="the perturbation universal, eps 0.1, segformer / none') == 1
     assert "mIoU per corruption (the mean over the severities)" in html
     markdown = (root / "matrix.md").read_text()
     assert "## Adversarial patches" in markdown and "| none | " in markdown
