@@ -130,12 +130,8 @@ def attack_command(
     """Attack a model on a dataset split; write adversarial images, perturbations, panels
     and a metrics summary. A patch or universal perturbation is fitted on --fit-split first
     (or loaded with --fitted) and saved under OUT/fitted."""
-    from robustseg.attacks.fitted import FittedAttack
-    from robustseg.cli._fitting import applied_summary, ready_fitted
     from robustseg.engine.attack_run import run_attack
     from robustseg.engine.attack_setup import check_attack_name
-    from robustseg.engine.distributed import resolve_device
-    from robustseg.registry import DATASETS
 
     opt.check_count(num_images, "--num-images")
     opt.check_count(batch_size, "--batch-size")
@@ -152,33 +148,46 @@ def attack_command(
         attack, data, fitted, attack_args=attack_args,
         eps=eps, seed=seed, steps=steps, target=target,
     )  # fmt: skip
-    about: dict[str, Any] = {"model": model_info, "dataset": data.describe()}
-    if isinstance(adversary, FittedAttack):
-        fit_data = DATASETS.create(data.name, split=fit_split, **data.kwargs)
-        about["fit"] = ready_fitted(
-            adversary, net, fit_data, fit_images=fit_images, batch_size=batch_size,
-            steps=None, device=resolve_device(device), out=out,
-        )  # fmt: skip
+    fit = _fit_first(adversary, net, data, (fit_split, fit_images, batch_size), device, out)
     run = run_attack(
-        net,
-        data.dataset,
-        adversary,
-        num_images=num_images,
-        batch_size=batch_size,
-        device=device,
-        progress=not no_progress,
-        max_memory=budget,
-    )
-    if isinstance(adversary, FittedAttack):
-        about["fit"].update(applied_summary(adversary))
+        net, data.dataset, adversary, num_images=num_images, batch_size=batch_size,
+        device=device, progress=not no_progress, max_memory=budget,
+    )  # fmt: skip
+    about = {"model": model_info, "dataset": data.describe(), **_fit_record(adversary, fit)}
     summary = run.write(out, about=about)
     _print_table(Console(), *run.scores(), title=f"{attack} on {len(run.per_image)} images")
-    if "fit" in about:
-        _print_fit(Console(), adversary, about["fit"])
+    _print_fit(Console(), adversary, about.get("fit"))
     Console().print(
         f"wrote {len(run.per_image)} images, perturbations and panels to {out} "
         f"({run.seconds:.1f} s); scores: {summary}"
     )
+
+
+def _fit_first(
+    adversary: Any, net: Any, data: Any, fitting: tuple[str, int, int], device: str, out: Path
+) -> dict[str, Any] | None:
+    """For a fitted attack: fit it on ``(split, images, batch size)`` of the data (unless
+    it was loaded) and save it under ``out``; what to record. ``None`` for other attacks."""
+    from robustseg.attacks.fitted import FittedAttack
+    from robustseg.cli._fitting import ready_fitted
+    from robustseg.engine.distributed import resolve_device
+    from robustseg.registry import DATASETS
+
+    if not isinstance(adversary, FittedAttack):
+        return None
+    split, images, batch_size = fitting
+    fit_data = DATASETS.create(data.name, split=split, **data.kwargs)
+    return ready_fitted(
+        adversary, net, fit_data, fit_images=images, batch_size=batch_size,
+        steps=None, device=resolve_device(device), out=out,
+    )  # fmt: skip
+
+
+def _fit_record(adversary: Any, fit: dict[str, Any] | None) -> dict[str, Any]:
+    """``{"fit": ...}`` for summary.json after the run (with what a patch covered), or ``{}``."""
+    from robustseg.cli._fitting import applied_summary
+
+    return {} if fit is None else {"fit": {**fit, **applied_summary(adversary)}}
 
 
 def _adversary(
@@ -208,8 +217,10 @@ def _adversary(
     return load_saved(fitted, attack)
 
 
-def _print_fit(console: Console, adversary: Any, fit: dict[str, Any]) -> None:
-    """Where the fitted state went and, for a patch, what its area came to."""
+def _print_fit(console: Console, adversary: Any, fit: dict[str, Any] | None) -> None:
+    """Where the fitted state went and, for a patch, what its area came to (if fitted)."""
+    if fit is None:
+        return
     console.print(
         f"fitted state: {fit['state']}" + (f", image: {fit['image']}" if "image" in fit else "")
     )
