@@ -43,7 +43,7 @@ from torch import Tensor, nn
 
 from robustseg._modes import eval_mode
 from robustseg.bench.config import ComponentSpec
-from robustseg.bench.families import attacks_of
+from robustseg.bench.families import attacks_of, create_attack
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
@@ -51,7 +51,6 @@ from robustseg.bench.store import BenchStore
 from robustseg.bench.units import build_attack, evaluate_attack, load_trained
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import scores_from_confusion
-from robustseg.registry import ATTACKS
 
 __all__ = [
     "GRADIENT_FREE",
@@ -118,7 +117,7 @@ def reference_attack(attacks: Sequence[ComponentSpec]) -> ComponentSpec | None:
 def doubled(spec: ComponentSpec, eps: float, seed: int) -> ComponentSpec | None:
     """``spec`` at twice its iterations (labelled ``<label> x2``), or ``None`` when its
     ``describe()`` counts none."""
-    described = ATTACKS.create(spec.name, **{"seed": seed, **spec.args, "eps": eps}).describe()
+    described = create_attack(spec, seed, {"eps": eps}).describe()
     for key in _ITERATION_KEYS:
         value = described.get(key)
         if isinstance(value, int) and not isinstance(value, bool):

@@ -35,6 +35,7 @@ __all__ = [
     "attack_family",
     "attacks_of",
     "check_threats",
+    "create_attack",
     "create_threat",
     "plan_cells",
 ]
@@ -166,10 +167,24 @@ def check_threats(config: BenchConfig) -> None:
             )
 
 
-def create_threat(cell: PlannedCell, seed: int) -> Any:
+def create_attack(
+    spec: ComponentSpec, seed: int, budget: dict[str, float], data: Any | None = None
+) -> Any:
+    """An attack of the bench: seeded, given the test data's ``ignore_index`` and
+    ``free_class`` where it takes them and its args do not set them
+    (:func:`~robustseg.engine.attack_setup.data_arguments`), and its ``budget`` (eps or
+    area), which wins over its args."""
+    from robustseg.engine.attack_setup import data_arguments
+
+    extra = {} if data is None else data_arguments(spec.name, data, spec.args)
+    return ATTACKS.create(spec.name, **{"seed": seed, **extra, **spec.args, **budget})
+
+
+def create_threat(cell: PlannedCell, seed: int, data: Any | None = None) -> Any:
     """The attack (or corrupted-images callable) of a cell, seeded; ``None`` when clean.
 
-    A fitted attack comes unfitted; a patch is created with ``area`` = the column.
+    A fitted attack comes unfitted; a patch is created with ``area`` = the column. ``data``
+    (the test split) gives its ``ignore_index`` and ``free_class`` (:func:`create_attack`).
     """
     spec = cell.attack
     if spec is None:
@@ -181,4 +196,4 @@ def create_threat(cell: PlannedCell, seed: int) -> Any:
             CORRUPTIONS.create(spec.name), int(cell.column), seed, name=spec.name
         )
     budget = {"area": cell.column} if cell.family == "patch" else {"eps": cell.column}
-    return ATTACKS.create(spec.name, **{"seed": seed, **spec.args, **budget})
+    return create_attack(spec, seed, budget, data)

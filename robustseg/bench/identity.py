@@ -40,7 +40,7 @@ from robustseg._provenance import (
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
-from robustseg.registry import ATTACKS, DEFENSES, MODELS
+from robustseg.registry import DEFENSES, MODELS
 
 __all__ = [
     "UNHASHED_KEYS",
@@ -170,10 +170,14 @@ def defense_identity(spec: ComponentSpec) -> dict[str, Any]:
     }
 
 
-def attack_identity(spec: ComponentSpec, eps: float, seed: int) -> dict[str, Any]:
-    """The resolved attack at ``eps``: ``describe()`` and its source (torchattacks' version
-    for the adapter)."""
-    attack = ATTACKS.create(spec.name, **{"seed": seed, **spec.args, "eps": eps})
+def attack_identity(
+    spec: ComponentSpec, eps: float, seed: int, data: Any | None = None
+) -> dict[str, Any]:
+    """The resolved attack at ``eps`` (for the test split ``data``): ``describe()`` and its
+    source (torchattacks' version for the adapter)."""
+    from robustseg.bench.families import create_attack
+
+    attack = create_attack(spec, seed, {"eps": eps}, data)
     identity: dict[str, Any] = {
         "name": spec.name,
         "describe": attack.describe(),
@@ -184,13 +188,15 @@ def attack_identity(spec: ComponentSpec, eps: float, seed: int) -> dict[str, Any
     return identity
 
 
-def threat_identity(family: str, spec: ComponentSpec, column: float, seed: int) -> dict[str, Any]:
+def threat_identity(
+    family: str, spec: ComponentSpec, column: float, seed: int, data: Any | None = None
+) -> dict[str, Any]:
     """The resolved identity of a cell of a family other than ``lp``: the attack (or
     corruption) as created for the cell, ``describe()`` and source, with its family and
     column."""
     from robustseg.bench.families import PlannedCell, create_threat
 
-    threat = create_threat(PlannedCell(family, spec, column), seed)
+    threat = create_threat(PlannedCell(family, spec, column), seed, data)
     parts = (threat, getattr(threat, "corruption", None))
     return {
         "name": spec.name,
@@ -260,6 +266,8 @@ class CacheKeys:
             "val": val_set.describe() if val_set is not None else None,
         }
         self.test_key = test_set.describe()
+        #: The test split (described, not loaded): its ignore index and free class.
+        self.test_data = test_set
         self.train_settings = _train_settings(config, device=config.device)
         self.num_classes = train_set.num_classes
         self._train: dict[tuple[str, str], str] = {}
@@ -293,7 +301,7 @@ class CacheKeys:
         """The resolved identity of ``attack`` at ``eps`` (:func:`attack_identity`), memoised."""
         memo = (_spec_key(attack), float(eps))
         if memo not in self._attacks:
-            self._attacks[memo] = attack_identity(attack, eps, self.config.seed)
+            self._attacks[memo] = attack_identity(attack, eps, self.config.seed, self.test_data)
         return self._attacks[memo]
 
     def cell_hash(
@@ -315,7 +323,9 @@ class CacheKeys:
             return self.evaluation_hash(train_hash, identity, eps)
         memo = (_spec_key(attack), family, float(eps))
         if memo not in self._threats:
-            self._threats[memo] = threat_identity(family, attack, eps, self.config.seed)
+            self._threats[memo] = threat_identity(
+                family, attack, eps, self.config.seed, self.test_data
+            )
         fit = self.fit_key if family in ("universal", "patch") else None
         return self.evaluation_hash(
             train_hash, self._threats[memo], eps, family=family, column=float(eps), fit=fit

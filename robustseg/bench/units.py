@@ -17,14 +17,14 @@ from rich.console import Console
 from robustseg._modes import eval_mode
 from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
 from robustseg.bench.config import ComponentSpec
-from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_threat
+from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_attack, create_threat
 from robustseg.bench.fitting import fit_or_load, save_patch_images
 from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.store import BenchStore
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import per_image_confusion
-from robustseg.registry import ATTACKS, DEFENSES
+from robustseg.registry import DEFENSES
 
 __all__ = [
     "Cell",
@@ -42,10 +42,12 @@ Cell = tuple[dict[str, Any], np.ndarray]
 
 
 def build_attack(prep: PreparedGrid, spec: ComponentSpec | None, eps: float) -> Any:
-    """The attack of a cell (``None`` for the clean cell), seeded with the bench's seed."""
+    """The attack of a cell (``None`` for the clean cell), seeded with the bench's seed, with
+    the test split's ignore index and free class
+    (:func:`~robustseg.bench.families.create_attack`)."""
     if spec is None:
         return None
-    return ATTACKS.create(spec.name, **{"seed": prep.config.seed, **spec.args, "eps": eps})
+    return create_attack(spec, prep.config.seed, {"eps": eps}, prep.test_split)
 
 
 def train_one(
@@ -143,7 +145,7 @@ def eval_cell(
     """
     console.print(f"  eval {record['model']} / {record['defense']}: {cell.describe()}")
     cell_hash = prep.cell_hash(record["train_hash"], cell)
-    attack = create_threat(cell, prep.config.seed)
+    attack = create_threat(cell, prep.config.seed, prep.test_split)
     fitted = None
     if cell.family in FITTED_FAMILIES:
         t0 = time.perf_counter()

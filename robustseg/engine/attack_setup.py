@@ -21,7 +21,7 @@ from typing import Any
 from robustseg.errors import ConfigError
 from robustseg.registry import ATTACKS
 
-__all__ = ["DEDICATED", "attack_for", "check_attack_name"]
+__all__ = ["DEDICATED", "attack_for", "check_attack_name", "data_arguments"]
 
 #: Attack arguments :func:`attack_for` takes as its own arguments, never inside ``args``.
 DEDICATED = ("eps", "seed", "steps", "target")
@@ -50,6 +50,25 @@ def _accepts(name: str, argument: str) -> bool:
     return any(p.name == argument or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
 
 
+def data_arguments(name: str, dataset: Any, given: Mapping[str, Any]) -> dict[str, Any]:
+    """The dataset's ``ignore_index`` and ``free_class`` for the ATTACKS entry ``name``:
+    those it takes and ``given`` does not set (a patch is placed on the free class; a
+    named goal aims at it; a label of the ignore index is never attacked).
+
+    Example:
+        >>> from robustseg import DATASETS
+        >>> data = DATASETS.create("synthetic-indoor", split="test", image_size=32, num_items=1)
+        >>> data_arguments("pgd", data, {"ignore_index": 0})
+        {'free_class': 1}
+    """
+    found: dict[str, Any] = {}
+    for key in ("ignore_index", "free_class"):
+        value = getattr(dataset, key, None)
+        if value is not None and key not in given and _accepts(name, key):
+            found[key] = value
+    return found
+
+
 def attack_for(
     name: str,
     dataset: Any,
@@ -62,8 +81,8 @@ def attack_for(
 ) -> Any:
     """Create the ATTACKS entry ``name`` for images of ``dataset``.
 
-    ``seed`` and the dataset's ``ignore_index`` are passed when the attack takes them (a
-    plugin attack may not); a named ``target`` goal gets the dataset's ``free_class``. An
+    ``seed`` and the dataset's ``ignore_index`` and ``free_class`` are passed when the
+    attack takes them (a plugin attack may not; :func:`data_arguments`). An
     attack that fixes its radius (``patch``: its budget is an area) is created without
     ``eps``.
 
@@ -89,17 +108,13 @@ def attack_for(
         raise ConfigError(
             f"Expected `{twice[0]}` as its own argument of attack_for, not inside `args`"
         )
-    optional = {"seed": seed, "ignore_index": getattr(dataset, "ignore_index", 255)}
-    for key, value in optional.items():
-        if key not in kwargs and _accepts(name, key):
-            kwargs[key] = value
+    if "seed" not in kwargs and _accepts(name, "seed"):
+        kwargs["seed"] = seed
+    kwargs.update(data_arguments(name, dataset, kwargs))
     if steps is not None:
         kwargs["steps"] = steps
-    free_class = getattr(dataset, "free_class", None)
     if target is not None:
         kwargs["target"] = target
-        if free_class is not None:
-            kwargs.setdefault("free_class", free_class)
     if "eps" in getattr(ATTACKS.get(name), "fixed_parameters", {}):
         return ATTACKS.create(name, **kwargs)
     return ATTACKS.create(name, eps=eps, **kwargs)
