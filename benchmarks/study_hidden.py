@@ -355,16 +355,13 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/results.json, the tables in docs/study-hidden.md, the plots."""
+    from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
+
     summary = collect()
     DOCS.mkdir(parents=True, exist_ok=True)
     (DOCS / "results.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     tables = render_tables(summary)
-    doc = Path("docs/study-hidden.md")
-    if doc.exists() and BEGIN in doc.read_text():
-        text = doc.read_text()
-        head, rest = text.split(BEGIN, 1)
-        tail = rest.split(END, 1)[1]
-        doc.write_text(f"{head}{BEGIN}\n\n{tables}\n{END}{tail}")
+    replace_block(Path("docs/study-hidden.md"), BEGIN, END, tables)
     _plots(_table_from(summary))
     print(tables)
 

@@ -186,15 +186,13 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/sea.json and the tables into docs/study-hidden.md."""
+    from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
+
     summary = collect()
     DOCS.mkdir(parents=True, exist_ok=True)
     (DOCS / "sea.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     tables = render_tables(summary)
-    doc = Path("docs/study-hidden.md")
-    text = doc.read_text()
-    if BEGIN in text:
-        head, rest = text.split(BEGIN, 1)
-        doc.write_text(f"{head}{BEGIN}\n\n{tables}\n{END}{rest.split(END, 1)[1]}")
+    replace_block(Path("docs/study-hidden.md"), BEGIN, END, tables)
     print(tables)
 
 
