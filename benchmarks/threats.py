@@ -181,27 +181,38 @@ def run(setting: str, steps: int) -> None:
     done["patch_steps"] = steps
     train, test = _splits(setting)
     checkpoints = models_of(setting)
-    kept: dict[str, Any] = {}
-    need_transfer = setting == "camvid" and "transfer" not in done
     for defense in DEFENSES:
-        # The undefended model's fitted attacks are needed again for a transfer not yet done.
-        if defense in done["models"] and not (defense == "none" and need_transfer):
+        if defense in done["models"]:
             continue
         print(f"== {setting} / {defense}", flush=True)
         model, _ = load_model(checkpoints[defense])
         done["models"][defense], attacks = measure(model, train, test, steps)
-        if defense == "none":
-            kept = attacks
+        if defense == "none":  # kept for the transfer, and pictured
+            for name, attack in attacks.items():
+                attack.save(_fitted_path(setting, name))
             _save_pictures(setting, attacks, test)
         _save(path, done)
-    if need_transfer:
-        deeplab = _checkpoints(study_hidden_sea.ROOT / "camvid-deeplabv3-seed0")["none"]
+    deeplab_run = study_hidden_sea.ROOT / "camvid-deeplabv3-seed0"
+    if setting == "camvid" and "transfer" not in done:
+        if not (deeplab_run / "results.json").exists():
+            sys.exit(f"no {deeplab_run}: train it (study_hidden_sea.py), then run again")
+        from robustseg.attacks import load_fitted
+
+        kept = {name: load_fitted(_fitted_path(setting, name)) for name in fitted_attacks(train, 1)}
+        deeplab = _checkpoints(deeplab_run)["none"]
         target, _ = load_model(deeplab)
         print("== camvid / deeplabv3 none: own and transferred", flush=True)
         own, _ = measure(target, train, test, steps)
         done["deeplabv3_none"] = own
         done["transfer"] = transfer(kept, target, test)
         _save(path, done)
+
+
+def _fitted_path(setting: str, name: str) -> Path:
+    """Where the undefended model's fitted attack ``name`` is saved."""
+    folder = OUT / f"{setting}-none-fitted"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / f"{name.replace(':', '_')}.safetensors"
 
 
 def _save_pictures(setting: str, attacks: dict[str, Any], test: Any) -> None:
