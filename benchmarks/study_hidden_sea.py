@@ -14,7 +14,11 @@ schedule); the bench's ``worst-case`` row is per image the worst of the two. Set
 - ``multiclass``: the same fine-tuning on CamVid's 11 classes, seed 0.
 
     .venv/bin/python benchmarks/study_hidden_sea.py run camvid-segformer synthetic-segformer
+    .venv/bin/python benchmarks/study_hidden_sea.py budget finetune --defenses none,at
     .venv/bin/python benchmarks/study_hidden_sea.py report
+
+``budget`` attacks the seed-0 models of a setting with ``sea`` at 100 iterations per loss
+at eps 0.01: how much the reduced budget of the grid leaves on the table.
 
 Run from the repository root, after benchmarks/pretrain.py (the fine-tuning settings start
 from its model). Outputs: ``robustseg-runs/study-hidden-sea/<setting>-seed<k>/`` (bench
@@ -102,14 +106,78 @@ def run(settings: list[str], seeds: tuple[int, ...] | None) -> None:
             run_bench(config, overwrite=True, progress=False)
 
 
+#: The budget check: ``sea`` at more iterations per loss on a few models at eps 0.01.
+BUDGET_STEPS = 100
+BUDGET_EPS = 0.01
+BUDGET_FILE = ROOT / "budget.json"
+
+
+def budget(setting: str, defenses: list[str]) -> None:
+    """``sea`` at :data:`BUDGET_STEPS` iterations per loss (vs :data:`SEA_STEPS`) on the
+    seed-0 models of ``setting`` at eps 0.01: how much the reduced budget leaves."""
+    from robustseg import ATTACKS
+    from robustseg._atomic import atomic_write_json
+    from robustseg.bench._data import build_split
+    from robustseg.engine import evaluate, load_model
+
+    config = config_for(setting, 0)
+    run_dir = _run_dir(setting, 0)
+    data = json.loads((run_dir / "results.json").read_text())
+    test = build_split(config, config.test_split, train=False)
+    done = json.loads(BUDGET_FILE.read_text()) if BUDGET_FILE.exists() else {}
+    for record in data["trainings"]:
+        key = f"{setting}/{record['defense']}"
+        if record["defense"] not in defenses or key in done:
+            continue
+        model, _ = load_model(run_dir / record["checkpoint"])
+        attack = ATTACKS.create(
+            SEA, eps=BUDGET_EPS, steps=BUDGET_STEPS, seed=config.seed,
+            ignore_index=test.ignore_index,
+        )  # fmt: skip
+        result = evaluate(model, test, attack=attack, batch_size=config.eval_batch_size)
+        done[key] = {"steps": BUDGET_STEPS, "eps": BUDGET_EPS, "miou": result.miou}
+        print(f"== {key}: sea x{BUDGET_STEPS} at {BUDGET_EPS:g}: {result.miou:.3f}", flush=True)
+        atomic_write_json(BUDGET_FILE, done)
+
+
+def _sea_weaker(run_dir: Path, cells: list[dict[str, Any]]) -> tuple[int, int, float]:
+    """``(images x cells where sea's per-image mIoU is above PGD's, images x cells, the
+    largest excess)`` over the attacked eps of one run, from the cached matrices."""
+    import numpy as np
+    import torch
+
+    from robustseg.metrics import per_image_miou
+
+    by_key = {(c["defense"], c["attack"], c["eps"]): c for c in cells}
+    weaker = total = 0
+    excess = 0.0
+    for (defense, attack, eps), cell in by_key.items():
+        pgd = by_key.get((defense, PGD, eps))
+        if attack != SEA or eps == 0 or pgd is None:
+            continue
+        pair = [
+            per_image_miou(torch.from_numpy(np.load(run_dir / "cache" / "cells" / f"{c}.npy")))
+            for c in (cell["cell_hash"], pgd["cell_hash"])
+        ]
+        diff = (pair[0] - pair[1])[~(pair[0].isnan() | pair[1].isnan())]
+        total += len(diff)
+        weaker += int((diff > 1e-9).sum())
+        excess = max(excess, float(diff.max()) if len(diff) else 0.0)
+    return weaker, total, excess
+
+
 # ---------------------------------------------------------------------------- results
 def collect() -> dict[str, Any]:
     """Every cell of every run, in one JSON-able dict (docs/study-hidden/sea.json)."""
     runs = []
     seconds = 0.0
+    weaker: dict[str, list[float]] = {}
     for path in sorted(ROOT.glob("*/results.json")):
         data = json.loads(path.read_text())
         setting = path.parent.name.rsplit("-seed", 1)[0]
+        counts = weaker.setdefault(setting, [0, 0, 0.0])
+        found = _sea_weaker(path.parent, data["cells"])
+        counts[:] = [counts[0] + found[0], counts[1] + found[1], max(counts[2], found[2])]
         seconds += sum(t["seconds"] for t in data["trainings"])
         seconds += sum(c["seconds"] for c in data["cells"])
         by_defense: dict[str, dict[str, float]] = {}
@@ -125,6 +193,11 @@ def collect() -> dict[str, Any]:
         "robust_eps": list(ROBUST_EPS),
         "sea_steps": SEA_STEPS,
         "runs": runs,
+        "sea_weaker_than_pgd": {
+            k: {"images": int(v[1]), "weaker": int(v[0]), "max_excess": v[2]}
+            for k, v in weaker.items()
+        },
+        "budget": json.loads(BUDGET_FILE.read_text()) if BUDGET_FILE.exists() else {},
     }
 
 
@@ -170,12 +243,46 @@ def render_tables(summary: dict[str, Any]) -> str:
             gap = [p - w for p, w in zip(pgd, worst, strict=True)]
             row += [_fmt(pgd), f"**{_fmt(worst)}**", _fmt(gap)]
             lines.append("| " + " | ".join(row) + " |")
+        share = summary["sea_weaker_than_pgd"].get(setting)
+        if share and share["images"]:
+            lines.append(
+                f"\nPer image, `sea` ({summary['sea_steps']} per loss) left a higher mIoU than "
+                f"PGD-10 on {share['weaker']} of {share['images']} (image, defense, eps) pairs "
+                f"({share['weaker'] / share['images']:.0%}; by at most {share['max_excess']:.3f}): "
+                "the worst case of both is the robust number."
+            )
+    lines += _budget_table(summary)
     minutes = summary["compute_seconds"] / 60
     lines.append(
         f"\nSEA ran {summary['sea_steps']} iterations per loss. Total measured compute "
         f"(training + evaluation): {minutes:.0f} min."
     )
     return "\n".join(lines).strip() + "\n"
+
+
+def _budget_table(summary: dict[str, Any]) -> list[str]:
+    """SEA at the study's budget against more iterations per loss (seed 0, eps 0.01)."""
+    checks = summary.get("budget") or {}
+    if not checks:
+        return []
+    steps = next(iter(checks.values()))["steps"]
+    title = f"`sea` at {summary['sea_steps']} and {steps} iterations per loss"
+    lines = [f"\n#### The budget: {title}, seed 0\n"]
+    lines += [f"| setting / defense | PGD-10 | sea x{summary['sea_steps']} | sea x{steps} |"]
+    lines += ["|---|---:|---:|---:|"]
+    for key, check in checks.items():
+        setting, defense = key.split("/", 1)
+        run = next(
+            r["miou"]
+            for r in summary["runs"]
+            if r["setting"] == setting and r["seed"] == 0 and r["defense"] == defense
+        )
+        eps = f"{check['eps']:g}"
+        lines.append(
+            f"| {setting} / `{defense}` | {run[f'{PGD}@{eps}']:.3f} | {run[f'{SEA}@{eps}']:.3f} "
+            f"| {check['miou']:.3f} |"
+        )
+    return lines
 
 
 BEGIN, END = (
@@ -198,12 +305,17 @@ def report() -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("stage", choices=["run", "report"])
+    parser.add_argument("stage", choices=["run", "budget", "report"])
+    parser.add_argument("--defenses", default="none,at", help="budget: the defenses checked")
     parser.add_argument("settings", nargs="*", help=f"run: any of {', '.join(SETTINGS)}")
     parser.add_argument("--seeds", default=None, help="run: only these seeds (e.g. 0,1)")
     args = parser.parse_args()
     if args.stage == "report":
         report()
+        return
+    if args.stage == "budget":
+        for setting in args.settings:
+            budget(setting, args.defenses.split(","))
         return
     unknown = [s for s in args.settings if s not in SETTINGS]
     if unknown or not args.settings:
