@@ -330,7 +330,7 @@ def render_tables(summary: dict[str, Any]) -> str:
     """The Markdown tables of docs/results.md's threat section, from :func:`collect` only."""
     lines: list[str] = []
     for setting, data in summary.items():
-        models = data["models"]
+        models = {d: data["models"][d] for d in DEFENSES if d in data["models"]}
         title = TITLES[setting]
         lines += [f"\n#### {title}: floor patches (fitted on train, {data['patch_steps']} steps)\n"]
         lines += _patch_table(models)
