@@ -329,7 +329,8 @@ def _transfer_table(data: dict[str, Any]) -> list[str]:
 def render_tables(summary: dict[str, Any]) -> str:
     """The Markdown tables of docs/results.md's threat section, from :func:`collect` only."""
     lines: list[str] = []
-    for setting, data in summary.items():
+    for setting in (s for s in SETTINGS if s in summary):
+        data = summary[setting]
         models = {d: data["models"][d] for d in DEFENSES if d in data["models"]}
         title = TITLES[setting]
         lines += [f"\n#### {title}: floor patches (fitted on train, {data['patch_steps']} steps)\n"]

@@ -75,7 +75,7 @@ def save_patch_images(prep: PreparedGrid, store: BenchStore, attack: Any, cell_h
     """Write the patch PNG and the first :data:`SCENES` test scenes with it placed."""
     from PIL import Image
 
-    atomic_write(store.patch_png(cell_hash), attack.save_patch)
+    attack.save_patch(store.patch_png(cell_hash))  # written atomically
     test_set = prep.test_set
     sizes = test_set.item_sizes()
     indices = [i for i in range(min(SCENES, len(test_set))) if sizes[i] == sizes[0]]
