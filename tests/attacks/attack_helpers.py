@@ -115,3 +115,14 @@ def create_attack(name: str, **kwargs: Any) -> Any:
     if isinstance(attack, FittedAttack):
         attack.fit(make_tiny(), [make_batch(2, seed=99)])
     return attack
+
+
+def cli_exit_code(argv: list[str]) -> int:
+    """The CLI's exit status (``main`` returns on success and exits otherwise)."""
+    from robustseg.cli.app import main
+
+    try:
+        main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0

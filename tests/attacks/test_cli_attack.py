@@ -6,9 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
+from attack_helpers import cli_exit_code
 from PIL import Image
-
-from robustseg.cli.app import main
 
 FRESH = [
     "attack",
@@ -25,11 +24,7 @@ FRESH = [
 
 
 def run(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
+    return cli_exit_code(args)
 
 
 def test_fresh_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from attack_helpers import cli_exit_code
 from PIL import Image
 
 from robustseg.attacks.fitted import load_fitted
-from robustseg.cli.app import main
 
 pytest.importorskip("kornia")
 
@@ -30,11 +30,7 @@ BASE = [
 
 
 def run(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
+    return cli_exit_code(args)
 
 
 def _summary(out: Path) -> dict:

@@ -1,0 +1,80 @@
+"""The measured tables of docs/study-hidden.md ("Under SEA") and docs/results.md (threats)
+must be what their benchmark scripts derive from the committed results files (no
+hand-edited numbers), and those files must cover the protocols the docs describe."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script(name: str) -> ModuleType:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return module
+
+
+def _block(doc: str, begin: str, end: str) -> str:
+    text = (ROOT / "docs" / doc).read_text(encoding="utf-8")
+    assert begin in text and end in text, f"docs/{doc} lost its generated block"
+    return text.split(begin, 1)[1].split(end, 1)[0].strip()
+
+
+@pytest.mark.parametrize(
+    ("script", "results", "doc"),
+    [
+        ("study_hidden_sea", "study-hidden/sea.json", "study-hidden.md"),
+        ("threats", "threats/results.json", "results.md"),
+    ],
+)
+def test_doc_tables_are_derived_from_the_results_file(script: str, results: str, doc: str) -> None:
+    module = _script(script)
+    summary = json.loads((ROOT / "docs" / results).read_text())
+    assert _block(doc, module.BEGIN, module.END) == module.render_tables(summary).strip(), (
+        f"docs/{doc} is stale: run .venv/bin/python benchmarks/{script}.py report"
+    )
+
+
+def test_sea_results_cover_the_protocol() -> None:
+    study = _script("study_hidden_sea")
+    summary = json.loads((ROOT / "docs" / "study-hidden" / "sea.json").read_text())
+    for setting in ("camvid-segformer", "synthetic-segformer", "finetune", "multiclass"):
+        runs = [r for r in summary["runs"] if r["setting"] == setting]
+        assert {r["defense"] for r in runs} == set(study.DEFENSES), setting
+        for run in runs:
+            for eps in study.ROBUST_EPS:
+                for attack in (study.PGD, study.SEA, study.WORST):
+                    assert f"{attack}@{eps:g}" in run["miou"], (setting, run["defense"], attack)
+    for setting in ("camvid-segformer", "synthetic-segformer"):
+        seeds = {r["seed"] for r in summary["runs"] if r["setting"] == setting}
+        assert seeds == {0, 1, 2}, (setting, seeds)
+
+
+def test_threat_results_cover_the_protocol() -> None:
+    threats = _script("threats")
+    summary = json.loads((ROOT / "docs" / "threats" / "results.json").read_text())
+    assert set(summary) == set(threats.SETTINGS)
+    for setting, data in summary.items():
+        assert set(data["models"]) == set(threats.DEFENSES), setting
+        for row in data["models"].values():
+            for area in threats.AREAS:
+                for goal in threats.GOALS:
+                    assert (
+                        0 < row[f"patch@{area:g}:{goal}"]["coverage"] <= 1.25 * area
+                    )  # scale <= 1.1
+            assert len(row["corruptions"]) == 21
+            assert all(len(s) == 5 for s in row["corruptions"].values())
+    assert "transfer" in summary["camvid"]
