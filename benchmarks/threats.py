@@ -315,7 +315,9 @@ def _transfer_table(data: dict[str, Any]) -> list[str]:
     header = ["attack", "DeepLabV3 white-box", "transferred from SegFormer `none`"]
     lines = ["| " + " | ".join(header) + " |", "|---|---:|---:|"]
     lines.append(f"| clean | {_f(own['clean']['miou'])} | {_f(own['clean']['miou'])} |")
-    for name in moved:
+    names = [f"patch@{a:g}:{g}" for a in AREAS for g in GOALS]
+    names += [f"universal@{e:g}" for e in UNIVERSAL_EPS]
+    for name in (n for n in names if n in moved):  # protocol order, whatever the file's
         rate = "free_as_obstacle" if name.endswith("free-to-obstacle") else "obstacle_as_free"
         shown = (
             (lambda r: f"{_f(r['miou'])}")
