@@ -295,6 +295,8 @@ def report() -> None:
     """Write docs/study-hidden/sea.json and the tables into docs/study-hidden.md."""
     from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
 
+    if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
+        sys.exit(f"no runs under {ROOT}: run the study first (the committed results stay)")
     summary = collect()
     DOCS.mkdir(parents=True, exist_ok=True)
     (DOCS / "sea.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")

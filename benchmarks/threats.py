@@ -360,6 +360,8 @@ def report() -> None:
     from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
 
     summary = collect()
+    if not summary:  # never overwrite the committed results with none
+        sys.exit(f"no results under {OUT}: run the measurements first")
     DOCS.mkdir(parents=True, exist_ok=True)
     (DOCS / "results.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     tables = render_tables(summary)
