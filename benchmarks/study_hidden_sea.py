@@ -6,8 +6,9 @@ The final comparison of the hidden-loss study (``none``, ``at``, ``mixed-at`` an
 ensemble: APGD with balanced-masked-CE, masked-CE and JS over the 2 / 1.5 / 1 eps
 schedule); the bench's ``worst-case`` row is per image the worst of the two. Settings:
 
-- ``camvid-segformer``, ``synthetic-segformer``, ``camvid-deeplabv3`` (ResNet18): the
-  study's from-scratch protocol (benchmarks/study_hidden/*.toml), seeds 0, 1, 2;
+- ``camvid-segformer``, ``synthetic-segformer``: the study's from-scratch protocol
+  (benchmarks/study_hidden/*.toml), seeds 0, 1, 2; ``camvid-deeplabv3`` (ResNet18, the first
+  24 test images): the same on CamVid, seeds 0, 1;
 - ``finetune``: benchmarks/camvid_finetune.toml (SegFormer-B0 fine-tuned from the CamVid
   pretrained model, binary free space: the setting where the undefended model loses more
   than 10 mIoU points at eps 0.01 under PGD), seed 0;
@@ -53,7 +54,7 @@ SETTINGS: dict[str, tuple[str, dict[str, Any], tuple[int, ...]]] = {
             "models": [{"name": "deeplabv3", "args": {"encoder_name": "resnet18"}}],
             "max_test_items": 24,
         },
-        (0, 1, 2),
+        (0, 1),  # two seeds: DeepLabV3 is ~3x SegFormer-B0's cost on a CPU
     ),
     "finetune": ("camvid_finetune.toml", {"max_test_items": 32}, (0,)),
     "multiclass": (

@@ -51,16 +51,26 @@ def test_doc_tables_are_derived_from_the_results_file(script: str, results: str,
 def test_sea_results_cover_the_protocol() -> None:
     study = _script("study_hidden_sea")
     summary = json.loads((ROOT / "docs" / "study-hidden" / "sea.json").read_text())
-    for setting in ("camvid-segformer", "synthetic-segformer", "finetune", "multiclass"):
+    for setting in (
+        "camvid-segformer",
+        "synthetic-segformer",
+        "camvid-deeplabv3",
+        "finetune",
+        "multiclass",
+    ):
         runs = [r for r in summary["runs"] if r["setting"] == setting]
         assert {r["defense"] for r in runs} == set(study.DEFENSES), setting
         for run in runs:
             for eps in study.ROBUST_EPS:
                 for attack in (study.PGD, study.SEA, study.WORST):
                     assert f"{attack}@{eps:g}" in run["miou"], (setting, run["defense"], attack)
-    for setting in ("camvid-segformer", "synthetic-segformer"):
+    for setting, wanted in (
+        ("camvid-segformer", {0, 1, 2}),
+        ("synthetic-segformer", {0, 1, 2}),
+        ("camvid-deeplabv3", {0, 1}),
+    ):
         seeds = {r["seed"] for r in summary["runs"] if r["setting"] == setting}
-        assert seeds == {0, 1, 2}, (setting, seeds)
+        assert seeds == wanted, (setting, seeds)
 
 
 def test_threat_results_cover_the_protocol() -> None:
