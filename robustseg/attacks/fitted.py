@@ -72,7 +72,7 @@ from robustseg.errors import ConfigError
 from robustseg.seeding import RandomSource
 from robustseg.validation import check_int
 
-__all__ = ["FittedAttack", "load_fitted", "sidecar_path"]
+__all__ = ["FittedAttack", "is_fitted_attack", "load_fitted", "sidecar_path"]
 
 #: The key of the main learnt tensor in :attr:`FittedAttack.state`.
 PERTURBATION = "perturbation"
@@ -220,6 +220,30 @@ class FittedAttack(Attack):
             self.state, self.fit_info = previous  # a failed fit leaves the earlier state
             raise
         return self
+
+    def fit_on(
+        self,
+        model: nn.Module,
+        dataset: Any,
+        *,
+        batch_size: int,
+        limit: int | None = None,
+        steps: int | None = None,
+    ) -> Self:
+        """:meth:`fit` on the first ``limit`` items of ``dataset`` (all when ``None``), in
+        order, in batches of ``batch_size``, with ``model`` in eval mode as it is evaluated
+        (in train mode the fit's forwards would update its BatchNorm statistics).
+
+        Returns:
+            The attack itself, fitted.
+        """
+        from torch.utils.data import DataLoader, Subset
+
+        from robustseg._modes import eval_mode
+
+        items = dataset if limit is None else Subset(dataset, range(min(limit, len(dataset))))
+        with eval_mode(model):
+            return self.fit(model, DataLoader(items, batch_size=batch_size), steps=steps)
 
     def _fit_loop(self, model: nn.Module, batches: Iterable[Any], total: int) -> dict[str, Any]:
         """The ``total`` steps of :meth:`fit` (model guarded); returns :attr:`fit_info`."""
@@ -406,6 +430,18 @@ def read_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
             f"but got {str(content)[:80]}"
         )
     return content
+
+
+def is_fitted_attack(name: str) -> bool:
+    """Whether the ATTACKS entry ``name`` is a fitted attack (a FittedAttack subclass).
+
+    Raises:
+        UnknownNameError: an unknown attack name.
+    """
+    from robustseg.registry import ATTACKS
+
+    entry = ATTACKS.get(name)
+    return isinstance(entry, type) and issubclass(entry, FittedAttack)
 
 
 def load_fitted(path: str | os.PathLike[str]) -> FittedAttack:

@@ -67,12 +67,11 @@ def attack_family(name: str) -> str:
     Raises:
         UnknownNameError: an unknown attack name.
     """
-    from robustseg.attacks.fitted import FittedAttack
+    from robustseg.attacks.fitted import is_fitted_attack
 
-    entry = ATTACKS.get(name)
-    if not (isinstance(entry, type) and issubclass(entry, FittedAttack)):
+    if not is_fitted_attack(name):
         return "lp"
-    parameters = inspect.signature(entry).parameters
+    parameters = inspect.signature(ATTACKS.get(name)).parameters
     return "patch" if "area" in parameters else "universal"
 
 

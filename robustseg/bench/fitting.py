@@ -19,10 +19,8 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.data import DataLoader
 
 from robustseg._atomic import atomic_write
-from robustseg._modes import eval_mode
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.store import BenchStore
 
@@ -62,9 +60,7 @@ def fit_or_load(
     # The augmentation (if any) of the first epoch, whatever epoch a training left it at:
     # the fit is the same in the process that trained and in one that loaded the model.
     prep.train_set.set_epoch(0)
-    batches = DataLoader(prep.train_set, batch_size=prep.config.eval_batch_size, shuffle=False)
-    with eval_mode(model):
-        attack.fit(model, batches)
+    attack.fit_on(model, prep.train_set, batch_size=prep.config.eval_batch_size)
     if save:
         path.parent.mkdir(parents=True, exist_ok=True)
         attack.save(path)

@@ -18,24 +18,15 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Subset
 
 from robustseg._atomic import make_dirs
-from robustseg._modes import eval_mode
 from robustseg.attacks.fitted import FittedAttack, load_fitted
 from robustseg.errors import ConfigError
-from robustseg.registry import ATTACKS
 
-__all__ = ["FITTED_DIR", "applied_summary", "is_fitted_attack", "load_saved", "ready_fitted"]
+__all__ = ["FITTED_DIR", "applied_summary", "load_saved", "ready_fitted"]
 
 #: The folder under ``--out`` that holds the fitted state and its image.
 FITTED_DIR = "fitted"
-
-
-def is_fitted_attack(name: str) -> bool:
-    """Whether the ATTACKS entry ``name`` is a fitted attack (a FittedAttack subclass)."""
-    factory = ATTACKS.get(name)
-    return isinstance(factory, type) and issubclass(factory, FittedAttack)
 
 
 def load_saved(path: Path, attack: str) -> FittedAttack:
@@ -61,7 +52,6 @@ def ready_fitted(
     *,
     fit_images: int,
     batch_size: int,
-    steps: int | None,
     device: torch.device,
     out: Path,
 ) -> dict[str, Any]:
@@ -73,8 +63,7 @@ def ready_fitted(
         model: the model attacked, moved to ``device`` for the fit.
         fit_data: the split it is fitted on (a SegDataset).
         fit_images: how many of its first items.
-        batch_size: images per fit step.
-        steps: optimisation steps (``None``: the attack's ``steps``).
+        batch_size: images per fit step (the attack's ``steps`` steps).
         device: where the fit runs.
         out: the ``--out`` folder.
 
@@ -83,10 +72,8 @@ def ready_fitted(
     """
     info: dict[str, Any] = {}
     if not adversary.is_fitted:
+        adversary.fit_on(model.to(device), fit_data, batch_size=batch_size, limit=fit_images)
         count = min(fit_images, len(fit_data))
-        loader = DataLoader(Subset(fit_data, range(count)), batch_size=batch_size, shuffle=False)
-        with eval_mode(model.to(device)):  # as evaluated: no BatchNorm statistics updated
-            adversary.fit(model, loader, steps=steps)
         info["fitted_on"] = {"split": getattr(fit_data, "split", None), "images": count}
     folder = make_dirs(Path(out) / FITTED_DIR)
     state = adversary.save(folder / f"{adversary.name}.safetensors")

@@ -179,7 +179,7 @@ def _fit_first(
     fit_data = DATASETS.create(data.name, split=split, **data.kwargs)
     return ready_fitted(
         adversary, net, fit_data, fit_images=images, batch_size=batch_size,
-        steps=None, device=resolve_device(device), out=out,
+        device=resolve_device(device), out=out,
     )  # fmt: skip
 
 
@@ -199,7 +199,8 @@ def _adversary(
     **settings: Any,
 ) -> Any:
     """The attack to run: created for the data, or a fitted one loaded from ``fitted``."""
-    from robustseg.cli._fitting import is_fitted_attack, load_saved
+    from robustseg.attacks.fitted import is_fitted_attack
+    from robustseg.cli._fitting import load_saved
     from robustseg.engine.attack_setup import attack_for
 
     if fitted is None:
