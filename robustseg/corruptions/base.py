@@ -8,7 +8,9 @@ It returns corrupted images of the same shape, dtype and device, in [0, 1]. The 
 (noise, drop positions, the blur direction ...) comes from the seed: with ``sample_ids`` image
 ``i`` draws from ``derive_seed(seed, sample_ids[i])``, so its corruption does not depend on its
 batch-mates or the batch order (as an attack's random start); without them image ``i`` of the
-batch uses ``derive_seed(seed, i)``.
+batch uses ``derive_seed(seed, i)``. Each image is corrupted on its own (a batch of one), so
+its result is the same bits whatever its batch: batched float kernels (the DCT of a JPEG
+codec, a convolution) round differently at different batch sizes on some processors.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ class Corruption(ABC):
     """Base class of robustseg's corruptions (pixel space [0, 1], severities 1-5).
 
     Subclasses implement :meth:`_corrupt`; :meth:`__call__` checks the arguments, derives one
-    seed per image and checks the result.
+    seed per image, calls :meth:`_corrupt` on each image alone and checks the result.
 
     Attributes:
         name: the registry name.
@@ -63,7 +65,11 @@ class Corruption(ABC):
 
     @abstractmethod
     def _corrupt(self, images: Tensor, severity: int, seeds: list[int]) -> Tensor:
-        """The corrupted images (any float dtype, in [0, 1]); ``seeds`` has one int per image."""
+        """The corrupted images (any float dtype, in [0, 1]); ``seeds`` has one int per image.
+
+        :meth:`__call__` passes one image at a time (``[1, 3, H, W]`` with one seed); the
+        batch dimension stays so that batched implementations work unchanged.
+        """
 
     def __call__(
         self,
@@ -96,7 +102,12 @@ class Corruption(ABC):
             return images.detach().clone()
         seeds = [derive_seed(seed, sid) for sid in ids]
         with torch.no_grad():
-            out = self._corrupt(images.detach(), severity, seeds)
+            out = torch.cat(
+                [
+                    self._corrupt(image[None], severity, [image_seed])
+                    for image, image_seed in zip(images.detach(), seeds, strict=True)
+                ]
+            )
         return out.to(images.dtype).clamp_(0.0, 1.0)
 
     def describe(self) -> dict[str, Any]:

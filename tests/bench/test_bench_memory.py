@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
+import torch
+from batch_rounding import assert_confusions_match
 from bench_helpers import tiny_config
 from rich.console import Console
 
@@ -85,4 +86,4 @@ def test_eval_cell_runs_micro_batches_under_the_budget(tmp_path: Path) -> None:
         )
         # Under the budget every forward is one image (the cost of one is measured first).
         assert set(batches) == ({4} if max_memory is None else {1})
-    assert np.array_equal(matrices[None], matrices[1])
+    assert_confusions_match(torch.from_numpy(matrices[1]), torch.from_numpy(matrices[None]))

@@ -150,15 +150,59 @@ def test_describe_is_json_and_changes_with_options() -> None:
 
 
 # The renderer's output for a few items, pinned: a change to it must bump
-# SyntheticIndoor.GENERATOR_VERSION (part of every cache key) and update this digest.
-RENDER_DIGEST = "84119ea0b21e494aaa67c5cc6e061f80b74f6e508d401f3fffbafb530aa0a232"
+# SyntheticIndoor.GENERATOR_VERSION (part of every cache key) and update these. The scene
+# draws come from seeded generators and are pinned exactly; the rendered pixels go through
+# float kernels (numpy's vectorised exp/sin/sqrt) whose last bits differ between processors,
+# so they are pinned as each item's mask class counts (to a few boundary pixels) and image
+# channel means (to 1e-4): far tighter than any change of the renderer, looser than rounding.
+SCENES_DIGEST = "edee1179b3f9eb7e2be7a21dd85d65d3eb5a9be664655a6aa2faf7d6a683c611"
 RENDER_VERSION = 1
+#: Per item, in split / size / index order: (obstacle, free) pixels, RGB means, ignored pixels.
+RENDERED = [
+    ((1676, 2420), (0.38436, 0.42415, 0.43762), 0),
+    ((2305, 1791), (0.5444, 0.5256, 0.43923), 0),
+    ((2163, 1933), (0.56478, 0.48251, 0.45496), 0),
+    ((2822, 1274), (0.54995, 0.48643, 0.53329), 0),
+    ((2223, 1873), (0.41781, 0.40472, 0.4161), 0),
+    ((2164, 1932), (0.43115, 0.42366, 0.41457), 0),
+    ((1373, 2467), (0.38116, 0.41838, 0.4316), 0),
+    ((2250, 1590), (0.50865, 0.49499, 0.41789), 0),
+    ((2116, 1724), (0.55905, 0.47428, 0.44735), 0),
+    ((2953, 887), (0.55864, 0.47558, 0.54002), 0),
+    ((2220, 1620), (0.43841, 0.41238, 0.42262), 0),
+    ((2061, 1779), (0.41604, 0.40873, 0.39629), 0),
+    ((2031, 2065), (0.47005, 0.54562, 0.45657), 0),
+    ((2376, 1720), (0.50957, 0.45866, 0.3705), 0),
+    ((2286, 1810), (0.55935, 0.54495, 0.47392), 0),
+    ((2355, 1741), (0.55008, 0.48879, 0.58253), 0),
+    ((2135, 1961), (0.52526, 0.49616, 0.49133), 0),
+    ((2472, 1624), (0.37791, 0.4064, 0.39225), 0),
+    ((1923, 1917), (0.45803, 0.53362, 0.44486), 0),
+    ((2417, 1423), (0.4995, 0.46016, 0.36675), 0),
+    ((2227, 1613), (0.55656, 0.54015, 0.46993), 0),
+    ((2370, 1470), (0.55223, 0.48949, 0.58565), 0),
+    ((2087, 1753), (0.52306, 0.4951, 0.49208), 0),
+    ((2519, 1321), (0.36885, 0.38364, 0.37835), 0),
+    ((2236, 1860), (0.52706, 0.53982, 0.50674), 0),
+    ((1811, 2285), (0.42729, 0.48827, 0.50675), 0),
+    ((1871, 2225), (0.35775, 0.41535, 0.50489), 0),
+    ((2399, 1697), (0.5482, 0.5386, 0.49863), 0),
+    ((2430, 1666), (0.43457, 0.45289, 0.40346), 0),
+    ((2262, 1834), (0.46355, 0.45652, 0.49946), 0),
+    ((2181, 1659), (0.52194, 0.53752, 0.50378), 0),
+    ((1570, 2270), (0.44368, 0.5025, 0.53112), 0),
+    ((1662, 2178), (0.39155, 0.42739, 0.56008), 0),
+    ((2441, 1399), (0.54084, 0.53896, 0.50726), 0),
+    ((2496, 1344), (0.43065, 0.4437, 0.39974), 0),
+    ((2187, 1653), (0.47099, 0.4618, 0.50418), 0),
+]
 
 
 def test_rendered_scenes_are_pinned() -> None:
     import hashlib
 
     digest = hashlib.sha256()
+    rendered = []
     for split in ("train", "val", "test"):
         for size in (64, (48, 80)):
             data = DATASETS.create(
@@ -166,11 +210,21 @@ def test_rendered_scenes_are_pinned() -> None:
             )
             for i in range(len(data)):
                 image, mask = data[i]
-                digest.update(image.numpy().tobytes())
-                digest.update(mask.numpy().tobytes())
+                labelled = mask[mask != 255]
+                counts = tuple(torch.bincount(labelled, minlength=2).tolist())
+                means = tuple(image.double().mean(dim=(1, 2)).tolist())
+                rendered.append((counts, means, int((mask == 255).sum())))
                 digest.update(repr(data.scene_info(i)).encode())
-    assert SyntheticIndoor.GENERATOR_VERSION == RENDER_VERSION, "update RENDER_DIGEST too"
-    assert digest.hexdigest() == RENDER_DIGEST, "the renderer changed: bump GENERATOR_VERSION"
+    assert SyntheticIndoor.GENERATOR_VERSION == RENDER_VERSION, "update the pinned values too"
+    assert digest.hexdigest() == SCENES_DIGEST, "the scene draws changed: bump GENERATOR_VERSION"
+    assert len(rendered) == len(RENDERED)
+    for k, ((counts, means, ignored), (want_counts, want_means, want_ignored)) in enumerate(
+        zip(rendered, RENDERED, strict=True)
+    ):
+        message = f"item {k}: the renderer changed: bump GENERATOR_VERSION"
+        assert all(abs(a - b) <= 3 for a, b in zip(counts, want_counts, strict=True)), message
+        assert abs(ignored - want_ignored) <= 3, message
+        assert means == pytest.approx(want_means, abs=1e-4), message
 
 
 def test_renderer_lives_in_datasets_synthetic() -> None:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from batch_rounding import assert_confusions_match
 from PIL import Image
 
 from robustseg import ATTACKS, DATASETS
@@ -39,8 +40,8 @@ def test_scores_are_the_evaluation_scores(data: Any, model: Any) -> None:
     # The same numbers as evaluate on the first three images, at another batch size.
     clean = evaluate(model, data, batch_size=3, limit=3)
     attacked = evaluate(model, data, attack=attack, batch_size=3, limit=3)
-    assert torch.equal(run.clean.per_image_confusion, clean.per_image_confusion)
-    assert torch.equal(run.adversarial.per_image_confusion, attacked.per_image_confusion)
+    assert_confusions_match(run.clean.per_image_confusion, clean.per_image_confusion)
+    assert_confusions_match(run.adversarial.per_image_confusion, attacked.per_image_confusion)
     clean_scores, adv_scores = run.scores()
     assert clean_scores.miou == pytest.approx(clean.miou)
     assert adv_scores.miou == pytest.approx(attacked.miou) and adv_scores.miou < clean_scores.miou

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from batch_rounding import assert_confusions_match
 
 from robustseg import ATTACKS, DATASETS
 from robustseg.datasets import SegDataset
@@ -73,7 +74,7 @@ def test_attack_lowers_scores_and_is_batch_independent(data: Any, model: Any) ->
     assert attacked.attack == attack.describe()
     assert attacked.pixel_accuracy < clean.pixel_accuracy
     # Sample ids are the dataset indices: the batch an image lands in does not matter.
-    assert torch.equal(attacked.per_image_confusion, rebatched.per_image_confusion)
+    assert_confusions_match(attacked.per_image_confusion, rebatched.per_image_confusion)
     assert not model.training
 
 
@@ -131,7 +132,7 @@ def test_limit_evaluates_the_first_items(data: Any, model: Any) -> None:
     first = evaluate(model, data, attack=attack, batch_size=2, limit=3)
     assert first.n_images == 3
     # The sample ids stay the dataset indices: the first three images are attacked alike.
-    assert torch.equal(first.per_image_confusion, full.per_image_confusion[:3])
+    assert_confusions_match(first.per_image_confusion, full.per_image_confusion[:3])
     assert evaluate(model, data, batch_size=2, limit=50).n_images == 5
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ConfigError, match="`limit` to be an int >= 1"):

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from batch_rounding import assert_confusions_match
 from PIL import Image
 from torch.utils.data import Dataset, Subset
 
@@ -189,7 +190,7 @@ def test_evaluate_scores_each_image_at_its_own_size(mixed_root: Path) -> None:
     assert result.n_images == len(SIZES)
     for i in (0, 2, 8):  # each image alone gives the same per-image matrix, in dataset order
         alone = evaluate(model, Subset(data, [i]), batch_size=1, device="cpu", progress=False)
-        assert torch.equal(result.per_image_confusion[i], alone.per_image_confusion[0])
+        assert_confusions_match(result.per_image_confusion[i : i + 1], alone.per_image_confusion)
     pixels = result.per_image_confusion.sum(dim=(1, 2)).tolist()
     assert pixels == [h * w for h, w in SIZES]
 

@@ -6,6 +6,7 @@ from typing import Any
 
 import pytest
 import torch
+from batch_rounding import assert_confusions_match, assert_predictions_match
 
 from robustseg import ATTACKS, DATASETS
 from robustseg.engine import build_model, evaluate
@@ -80,9 +81,9 @@ def test_budget_splits_batches_and_keeps_every_score(
     )
     assert set(whole_model.seen) == {6}
     assert split_model.seen[0] == 1 and set(split_model.seen[1:]) == {2}  # the probe, then 2s
-    assert torch.equal(split.per_image_confusion, whole.per_image_confusion)
+    assert_confusions_match(split.per_image_confusion, whole.per_image_confusion)
     assert split.predictions is not None and whole.predictions is not None
-    assert torch.equal(split.predictions, whole.predictions)
+    assert_predictions_match(split.predictions, whole.predictions)
     assert split.attack == whole.attack
 
 
@@ -94,7 +95,7 @@ def test_out_of_memory_halves_the_micro_batch(data: Any, inner: SegModel, attack
     small = Limited(inner, limit=2)  # a batch of 6 fails, so does 3; 1 works (6 -> 3 -> 1)
     result = evaluate(small, data, attack=_pgd() if attacked else None, batch_size=6, device="cpu")
     assert set(small.seen) == {1}
-    assert torch.equal(result.per_image_confusion, reference.per_image_confusion)
+    assert_confusions_match(result.per_image_confusion, reference.per_image_confusion)
 
 
 def test_a_single_image_that_does_not_fit_raises(data: Any, inner: SegModel) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from batch_rounding import assert_confusions_match
 from test_distributed import bn_model, run_ranks
 from torch.utils.data import Dataset
 
@@ -55,4 +56,4 @@ def test_sharded_evaluation_of_mixed_sizes_is_exact() -> None:
     assert all(len({SIZES[i] for i in batch}) == 1 for shard in shards for batch in shard)
     assert [i for shard in shards for batch in shard for i in batch] == list(range(len(SIZES)))
     for result in ranks:
-        assert torch.equal(result["per_image"], whole.per_image_confusion)
+        assert_confusions_match(result["per_image"], whole.per_image_confusion)

@@ -9,6 +9,7 @@ import sys
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from robustseg import ATTACKS, DATASETS, DEFENSES, MODELS
 from robustseg.attacks.losses import LOSSES
@@ -133,40 +134,89 @@ def test_bad_arguments() -> None:
         )
 
 
-# Recorded from the plugin's previous, self-contained implementation (robustseg-trades
-# 0.1.0, commit c909231, its own PGD loop and KL), with init_std=0 so that the start does
-# not depend on how the noise is seeded (0.2.0 seeds it with robustseg.seeding): the
-# training-loss logs of a fresh tiny SegFormer after one adversarial_kl call, and the sum
-# of |adv - x| and of adv - x of that call.
-OLD_IMPLEMENTATION = [
-    (
-        {"beta": 2.0, "eps": 0.02, "steps": 2},
-        {"ce_clean": 0.6932845711708069, "kl": 0.001721553853712976, "total": 0.6967276930809021},
-        (159.7088623046875, -1.4410851001739502),
-    ),
-    (
-        {"beta": 6.0, "eps": 0.03, "steps": 5, "alpha": 0.01},
-        {"ce_clean": 0.6932845711708069, "kl": 0.000577545550186187, "total": 0.6967498660087585},
-        (267.11590576171875, -11.016063690185547),
-    ),
-]
+def _reference_trades(
+    model: torch.nn.Module,
+    images: torch.Tensor,
+    labels: torch.Tensor,
+    start: torch.Tensor,
+    *,
+    beta: float,
+    eps: float,
+    steps: int,
+    alpha: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """TRADES written out in plain torch, independently of the plugin and of robustseg's step
+    loop (as robustseg-trades 0.1.0 had it): L-inf PGD on the per-pixel KL to the clean
+    prediction in eval mode from ``start``, then CE(clean) + beta * KL in train mode."""
+    valid = (labels != 255).float()
 
+    def kl(clean: torch.Tensor, adv: torch.Tensor) -> torch.Tensor:
+        p = F.softmax(clean.float(), dim=1)
+        per_pixel = F.kl_div(F.log_softmax(adv.float(), dim=1), p, reduction="none").sum(dim=1)
+        return (per_pixel * valid).sum() / valid.sum().clamp_min(1)
 
-@pytest.mark.parametrize(("kwargs", "logs", "sums"), OLD_IMPLEMENTATION)
-def test_same_numbers_as_the_old_implementation(
-    batch: tuple[torch.Tensor, torch.Tensor],
-    kwargs: dict[str, float],
-    logs: dict[str, float],
-    sums: tuple[float, float],
-) -> None:
-    images, labels = batch
-    defense = DEFENSES.create("trades", init_std=0.0, **kwargs)
-    model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
-    delta = defense.adversarial_kl(model, images, labels) - images
+    model.eval()
+    with torch.no_grad():
+        clean = model(images)
+    adv = start.clone()
+    for _ in range(steps):
+        adv.requires_grad_(True)
+        (grad,) = torch.autograd.grad(kl(clean, model(adv)), adv)
+        stepped = adv.detach() + alpha * grad.sign()
+        adv = torch.minimum(torch.maximum(stepped, images - eps), images + eps).clamp(0.0, 1.0)
+    model.train()
     torch.manual_seed(0)  # the train-mode forwards (dropout) draw from the global RNG
+    logits_clean, logits_adv = model(images), model(adv)
+    ce = F.cross_entropy(logits_clean, labels, ignore_index=255)
+    divergence = kl(logits_clean, logits_adv)
+    total = ce + beta * divergence
+    logs = {"ce_clean": ce, "kl": divergence, "total": total}
+    return adv, {key: float(value.detach()) for key, value in logs.items()}
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"beta": 2.0, "eps": 0.02, "steps": 2}, {"beta": 6.0, "eps": 0.03, "steps": 5, "alpha": 0.01}],
+)
+def test_same_numbers_as_an_independent_implementation(
+    batch: tuple[torch.Tensor, torch.Tensor], kwargs: dict[str, float]
+) -> None:
+    """The plugin against TRADES written out in the test, from the same seeded start.
+
+    Computed side by side in this process rather than against stored numbers: how float
+    kernels round differs between processors, and ``sign()`` turns a 1e-7 difference of a
+    near-zero gradient into another step. The default ``init_std`` keeps the first KL
+    gradient away from zero; a pixel whose gradient is zero up to rounding may still step
+    the other way, so the steps must agree on almost every pixel, not on all of them.
+    """
+    images, labels = batch
+    defense = DEFENSES.create("trades", **kwargs)
+    # Two copies of one initialisation: the train-mode forwards update BatchNorm statistics.
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    reference = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    adv = defense.adversarial_kl(model, images, labels)
+    torch.manual_seed(0)
     _, got = defense.loss(model, images, labels)
-    assert got == pytest.approx(logs, rel=1e-5, abs=1e-7)
-    assert (float(delta.abs().sum()), float(delta.sum())) == pytest.approx(sums, rel=1e-4)
+    noise = RandomSource(0, None, "cpu").normal_(torch.empty_like(images))
+    start = (images + defense.init_std * noise).clamp(0.0, 1.0)
+    ref_adv, expected = _reference_trades(
+        reference,
+        images,
+        labels,
+        start,
+        beta=defense.beta,
+        eps=defense.eps,
+        steps=defense.steps,
+        alpha=defense.alpha,
+    )
+    assert (adv - images).abs().max() <= defense.eps + 1e-6
+    agree = ((adv - images).sign() == (ref_adv - images).sign()).float().mean()
+    assert agree >= 0.99, f"only {float(agree):.4f} of the perturbation agrees in sign"
+    assert float((adv - ref_adv).abs().mean()) <= 0.02 * defense.eps
+    assert got["ce_clean"] == pytest.approx(expected["ce_clean"], rel=1e-5)
+    assert got["kl"] == pytest.approx(expected["kl"], rel=0.02)
+    assert got["total"] == pytest.approx(expected["total"], rel=1e-3)
+    assert got["kl"] > 0
 
 
 def test_start_comes_from_the_random_source(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
