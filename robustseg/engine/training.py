@@ -58,6 +58,7 @@ from robustseg.engine._run_folder import BEST, LAST, METRICS, PREVIOUS_STATE, ST
 from robustseg.engine.checkpoint import save_model
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.trainer import Trainer, TrainResult
+from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES
 
 __all__ = [
@@ -155,6 +156,10 @@ def prepare_as_is(
     Returns:
         A :class:`TrainResult` of 0 epochs whose ``best_checkpoint`` is the saved model.
 
+    Raises:
+        ConfigError: the model's head was replaced when it was built (its weights have
+            another number of classes than the data): that random head is not the model.
+
     Example:
         >>> import tempfile
         >>> from robustseg.engine import build_model, load_model, prepare_as_is
@@ -164,6 +169,15 @@ def prepare_as_is(
         >>> result.epochs_completed, meta["defense"]["name"], meta["kind"]
         (0, 'as-is', 'as-is')
     """
+    replaced = tuple(getattr(model, "replaced_head", ()))
+    if replaced:
+        raise ConfigError(
+            f"Defense 'as-is' evaluates the given model as it is, but its weights have another "
+            f"number of classes than the data's {getattr(model, 'num_classes', '?')}: its head "
+            f"({', '.join(replaced)}) would be a random one",
+            hint="give the model entry class_map= to map its classes onto the data's, or "
+            "fine-tune it with a training defense (none, at, ...)",
+        )
     folder = Path(out_dir)
     make_dirs(folder)
     meta = {

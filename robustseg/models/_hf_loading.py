@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import os
 import pickle
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +14,7 @@ from torch import nn
 
 from robustseg.errors import CheckpointError
 
-__all__ = ["load_pretrained", "read_preprocessor"]
+__all__ = ["LoadedNetwork", "load_pretrained", "read_preprocessor"]
 
 #: Files of which a ``save_pretrained`` directory holds at least one.
 WEIGHT_FILES = (
@@ -40,10 +41,10 @@ def _unpickler_reason(exc: Exception) -> str:
     return type(exc).__name__
 
 
-def _check_directory(local: Path, pretrained: str, what: str) -> None:
+def _check_directory(local: Path, pretrained: str, what: str, argument: str) -> None:
     if not (local / "config.json").is_file():
         raise CheckpointError(
-            f"Expected the {what} checkpoint directory `pretrained`='{pretrained}' to "
+            f"Expected the {what} checkpoint directory `{argument}`='{pretrained}' to "
             "contain config.json, but it does not",
             hint="save checkpoints with model.save_pretrained(directory)",
         )
@@ -56,23 +57,73 @@ def _check_directory(local: Path, pretrained: str, what: str) -> None:
         )
 
 
-def _source(pretrained: str, what: str) -> tuple[str, bool]:
+def _source(pretrained: str, what: str, argument: str) -> tuple[str, bool]:
     local = Path(pretrained).expanduser()
     if local.is_dir():
-        _check_directory(local, pretrained, what)
+        _check_directory(local, pretrained, what, argument)
         return str(local), True
     if local.exists():
         raise CheckpointError(
-            f"Expected argument `pretrained` to be a checkpoint directory, but '{pretrained}' "
+            f"Expected argument `{argument}` to be a checkpoint directory, but '{pretrained}' "
             "is a file",
             hint="pass the directory that holds config.json and the weights",
         )
     if _is_pathlike(pretrained):
         raise CheckpointError(
-            f"Expected argument `pretrained` to be a checkpoint directory or a Hugging Face hub "
-            f"id, but the directory '{pretrained}' does not exist"
+            f"Expected argument `{argument}` to be a checkpoint directory or a Hugging Face "
+            f"hub id, but the directory '{pretrained}' does not exist"
         )
     return pretrained, False
+
+
+@dataclass(frozen=True)
+class LoadedNetwork:
+    """A transformers network and what loading it changed.
+
+    Attributes:
+        net: the network, in float32.
+        replaced_head: the names of the tensors re-initialised because the checkpoint's
+            head has another number of classes than asked for (empty when the head is
+            the checkpoint's own).
+    """
+
+    net: nn.Module
+    replaced_head: tuple[str, ...]
+
+
+def _replaced_head(
+    mismatched: Iterable[tuple[str, Any, Any]],
+    num_classes: int | None,
+    where: str,
+) -> tuple[str, ...]:
+    """The head tensors of ``mismatched`` (checkpoint shape -> model shape differing only in
+    the class dimension, the first, set to ``num_classes``).
+
+    Raises:
+        CheckpointError: any other shape mismatch: the config does not fit its weights, and
+            transformers would re-initialise those tensors at random.
+    """
+    head, other = [], []
+    for key, ckpt, model in sorted(mismatched, key=lambda entry: entry[0]):
+        ckpt, model = tuple(ckpt), tuple(model)
+        is_head = (
+            num_classes is not None
+            and len(ckpt) == len(model) >= 1
+            and model[0] == num_classes
+            and ckpt[1:] == model[1:]
+        )
+        (head if is_head else other).append((key, ckpt, model))
+    if other:
+        shown = "; ".join(
+            f"{k} {list(c)} in the weights, {list(m)} in the config" for k, c, m in other[:3]
+        )
+        more = f" and {len(other) - 3} more" if len(other) > 3 else ""
+        raise CheckpointError(
+            f"The config of {where} does not fit its weights: {len(other)} tensors have other "
+            f"shapes ({shown}{more}), so they would be re-initialised at random",
+            hint="use the config.json saved with these weights (save_pretrained writes both)",
+        )
+    return tuple(key for key, _, _ in head)
 
 
 def load_pretrained(
@@ -81,42 +132,59 @@ def load_pretrained(
     num_classes: int | None,
     overrides: Mapping[str, Any] | None = None,
     auto: bool = False,
-) -> nn.Module:
+    argument: str = "pretrained",
+) -> LoadedNetwork:
     """A transformers segmentation network from a directory or hub id, loaded safely.
 
     Args:
         pretrained: a ``save_pretrained`` directory or a hub id.
         num_classes: the head's classes (a head of another size is replaced by a freshly
-            initialised one); ``None`` keeps the checkpoint's head.
+            initialised one, named in the result's ``replaced_head``); ``None`` keeps the
+            checkpoint's head.
         overrides: config fields passed to ``from_pretrained``.
         auto: load with ``AutoModelForSemanticSegmentation`` (any architecture) rather than
             ``SegformerForSemanticSegmentation``.
+        argument: the name of the model entry's argument that gave ``pretrained`` (errors
+            name it).
 
     Returns:
-        The network, in float32.
+        The network (in float32) and the head tensors replaced.
 
     Raises:
-        CheckpointError: a missing directory, one without config or weights, a pickle weights
-            file that needs code to load, or a hub id that cannot be loaded (e.g. offline).
+        CheckpointError: a missing directory, one without config or weights, an unreadable
+            or truncated weights file, a pickle weights file that needs code to load, a
+            config that does not fit its weights (tensors of other shapes outside the
+            head), or a hub id that cannot be loaded (e.g. offline).
     """
+    from safetensors import SafetensorError
     from transformers import AutoModelForSemanticSegmentation, SegformerForSemanticSegmentation
 
     what = "transformers" if auto else "SegFormer"
-    source, is_dir = _source(pretrained, what)
+    source, is_dir = _source(pretrained, what, argument)
     cls: Any = AutoModelForSemanticSegmentation if auto else SegformerForSemanticSegmentation
     head = {} if num_classes is None else {"num_labels": num_classes}
     try:
-        net = cls.from_pretrained(
-            source, ignore_mismatched_sizes=True, **head, **dict(overrides or {})
+        net, info = cls.from_pretrained(
+            source,
+            ignore_mismatched_sizes=True,
+            output_loading_info=True,
+            **head,
+            **dict(overrides or {}),
         )
     except pickle.UnpicklingError as exc:
         # torch.load(weights_only=True) refused a pickle that needs arbitrary code to load.
         raise CheckpointError(
-            f"Refusing to load {what} weights from `pretrained`='{pretrained}': a pickle "
+            f"Refusing to load {what} weights from `{argument}`='{pretrained}': a pickle "
             "weights file (.bin) there needs code execution to load "
             f"({_unpickler_reason(exc)})",
             hint="only load checkpoints you trust; prefer model.safetensors "
             "(save_pretrained writes it)",
+        ) from None
+    except SafetensorError as exc:
+        raise CheckpointError(
+            f"Cannot read the {what} weights of `{argument}`='{pretrained}': the safetensors "
+            f"file is damaged or truncated ({exc})",
+            hint="save the model again with save_pretrained, or copy the weights file again",
         ) from None
     except (OSError, ValueError, KeyError, RuntimeError) as exc:
         where = "directory" if is_dir else "hub id"
@@ -128,11 +196,13 @@ def load_pretrained(
             else "pass a directory saved with save_pretrained, or a hub id such as 'nvidia/mit-b0'"
         )
         raise CheckpointError(
-            f"Could not load {what} weights from {where} `pretrained`='{pretrained}': "
+            f"Could not load {what} weights from {where} `{argument}`='{pretrained}': "
             f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
             hint=hint,
         ) from exc
-    return net.float()
+    where = f"the {what} model `{argument}`='{pretrained}'"
+    replaced = _replaced_head(info.get("mismatched_keys", ()), num_classes, where)
+    return LoadedNetwork(net.float(), replaced)
 
 
 def read_preprocessor(pretrained: str) -> dict[str, Any] | None:

@@ -107,6 +107,11 @@ class SegModel(nn.Module):
     Subclasses implement :meth:`predict` (normalised input -> logits at any resolution)
     and :meth:`layer_aliases`.
 
+    Attributes:
+        replaced_head: the tensors that building the model re-initialised because the
+            given weights have another number of classes than ``num_classes`` (empty when
+            the model is the given weights as they are); ``as-is`` refuses such a model.
+
     Args:
         num_classes: number of output classes.
         mean: per-channel mean used for normalisation.
@@ -132,6 +137,7 @@ class SegModel(nn.Module):
                 f"Expected `mean` and `std` of 3 values with std > 0, but got {mean}, {std}"
             )
         self.num_classes = num_classes
+        self.replaced_head: tuple[str, ...] = ()
         self.check_inputs = parse_bool("check_inputs", check_inputs)
         self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1))

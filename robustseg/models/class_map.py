@@ -62,7 +62,8 @@ class ClassMap(nn.Module):
 
     Raises:
         ConfigError: a malformed map, a name or index the model lacks (the message lists the
-            model's classes), a model class given to two dataset classes, or an empty group.
+            model's classes), a name the model gives to several classes, a model class given
+            to two dataset classes, or an empty group.
 
     Example:
         >>> import torch
@@ -112,7 +113,14 @@ class ClassMap(nn.Module):
                 f"{item}"
             )
         if isinstance(item, str) and item in self.model_classes:
-            return self.model_classes.index(item)
+            indices = [i for i, name in enumerate(self.model_classes) if name == item]
+            if len(indices) > 1:
+                raise ConfigError(
+                    f"`class_map` names the model class {item!r}, but the model's id2label "
+                    f"gives that name to classes {indices}: ambiguous",
+                    hint=f"name those classes by index in class_map (e.g. {indices})",
+                )
+            return indices[0]
         close = close_names(str(item), self.model_classes, n=3)
         more = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
         shown = ", ".join(self.model_classes[:40]) + (" ..." if count > 40 else "")

@@ -243,9 +243,10 @@ class SegFormer(SegModel):
                     "Expected argument `pretrained` to be None, a hub id or a directory, "
                     f"but got {pretrained!r}"
                 )
-            self.net = load_pretrained(
+            loaded = load_pretrained(
                 os.fspath(pretrained), num_classes=num_classes, overrides=overrides
             )
+            self.net, self.replaced_head = loaded.net, loaded.replaced_head
             if self.variant is not None:
                 self._check_variant(os.fspath(pretrained))
             # from_pretrained returns eval mode; keep the nn.Module convention (train mode)

@@ -214,13 +214,16 @@ class TransformersModel(SegModel):
             )
         source = os.fspath(source) if source is not None else None
         head = None if class_map is not None else check_positive_int(num_classes, "num_classes")
+        replaced: tuple[str, ...] = ()
         if source is not None:
-            net = load_pretrained(source, num_classes=head, auto=True)
+            loaded = load_pretrained(source, num_classes=head, auto=True, argument="source")
+            net, replaced = loaded.net, loaded.replaced_head
         else:
             net = _from_config(config or {}, head)
         norm = _normalization(source, mean, std)
         super().__init__(num_classes, mean=norm[0], std=norm[1])
         self.net = net.train(self.training)
+        self.replaced_head = replaced
         self.source = source
         self.class_map = class_map
         self.classes = (
