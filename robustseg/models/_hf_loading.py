@@ -103,7 +103,8 @@ def _replaced_head(
         CheckpointError: any other shape mismatch: the config does not fit its weights, and
             transformers would re-initialise those tensors at random.
     """
-    head, other = [], []
+    head: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = []
+    other: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = []
     for key, ckpt, model in sorted(mismatched, key=lambda entry: entry[0]):
         ckpt, model = tuple(ckpt), tuple(model)
         is_head = (
