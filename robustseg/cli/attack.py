@@ -143,7 +143,7 @@ def attack_command(
     net, model_info, data = _model_and_data(
         checkpoint, (model, model_arg, seed), split=split, dataset=dataset, overrides=overrides
     )
-    net = windowed(net, window)
+    net = windowed(net, window, data.dataset)
     adversary = _adversary(
         attack, data, fitted, attack_args=attack_args,
         eps=eps, seed=seed, steps=steps, target=target,

@@ -50,11 +50,16 @@ def inference_settings(
     return budget, parse_window(sliding_window) if sliding_window else None
 
 
-def windowed(model: Any, window: Any) -> Any:
-    """``model`` itself, or wrapped in a sliding window ``(crop, stride)``."""
+def windowed(model: Any, window: Any, data: Any) -> Any:
+    """``model`` itself, or wrapped in a sliding window ``(crop, stride)`` checked against
+    the first image of ``data``."""
     from robustseg.models.sliding_window import SlidingWindow
 
-    return model if window is None else SlidingWindow(model, *window)
+    if window is None:
+        return model
+    slide = SlidingWindow(model, *window)
+    slide.check_fits(data[0][0].shape[-2:], option="--sliding-window")
+    return slide
 
 
 def _fmt(value: Any) -> str:
@@ -108,7 +113,8 @@ def eval_command(
     dev = resolve_device(device)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     checkpoint = _checkpoint_file(checkpoint)
-    model, data = _load(checkpoint, dev, window, split=split, dataset=dataset, overrides=overrides)
+    model, data = _load(checkpoint, dev, split=split, dataset=dataset, overrides=overrides)
+    model = windowed(model, window, data.dataset)
     spec = {"seed": seed, "steps": steps, "target": target}
     results = [
         _evaluate_at(
@@ -137,13 +143,12 @@ def _checkpoint_file(checkpoint: Path) -> Path:
 def _load(
     checkpoint: Path,
     device: Any,
-    window: Any,
     *,
     split: str,
     dataset: str | None,
     overrides: dict[str, Any],
 ) -> tuple[Any, Any]:
-    """The checkpoint's model on ``device`` (in a sliding window if given) and its data."""
+    """The checkpoint's model on ``device`` and its data."""
     from robustseg.engine import load_model
     from robustseg.engine.checkpoint_data import checkpoint_data
 
@@ -156,7 +161,7 @@ def _load(
         source=f"Checkpoint '{checkpoint}'",
     )
     data.check_model(model)
-    return windowed(model, window), data
+    return model, data
 
 
 def _evaluate_at(

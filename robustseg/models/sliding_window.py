@@ -24,6 +24,7 @@ Example:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Sequence
 
 import torch
@@ -33,6 +34,21 @@ from robustseg.errors import ConfigError
 from robustseg.models.base import LayerTap, SegModel
 
 __all__ = ["SlidingWindow", "parse_window", "window_starts"]
+
+
+#: Bytes per pixel and channel (input and logits) a window's forward needs at the very
+#: least: float32, times a factor for the network's own activations.
+_WINDOW_BYTES_PER_VALUE = 4 * 4
+
+
+def _device_memory(device: torch.device) -> int | None:
+    """The memory of ``device`` in bytes (a GPU's, else this machine's), where it is known."""
+    if device.type == "cuda":
+        return int(torch.cuda.get_device_properties(device).total_memory)
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
@@ -47,9 +63,9 @@ def _pair(value: int | Sequence[int], name: str) -> tuple[int, int]:
 
 
 def _side(text: str, option: str, whole: str) -> tuple[int, int]:
-    height, _, width = text.strip().lower().partition("x")
+    height, times, width = text.strip().lower().partition("x")
     try:
-        pair = (int(height), int(width or height))
+        pair = (int(height), int(width if times else height))
     except ValueError:
         pair = (0, 0)
     if min(pair) < 1:
@@ -144,6 +160,45 @@ class SlidingWindow(SegModel):
                 f"Expected argument `stride` {self.stride} no larger than `crop` {self.crop}, "
                 "or some pixels are in no window"
             )
+
+    def check_fits(self, image_size: Sequence[int], *, option: str = "crop") -> None:
+        """Check before any work that windows of ``crop`` can predict images of ``image_size``.
+
+        A window larger than the image is padded to the crop, so its cost grows with the
+        crop, not the image: its input and logits alone must fit the memory of the model's
+        device. Then one window of zeros is predicted: a crop smaller than the network can
+        take (its strided convolutions) fails here, once, not in the middle of a run.
+
+        Args:
+            image_size: ``(height, width)`` of the images to predict.
+            option: how the crop was given, for the errors (e.g. ``--sliding-window``).
+
+        Raises:
+            ConfigError: a crop whose window cannot fit the device's memory, or that the
+                network cannot predict.
+        """
+        crop = f"{self.crop[0]}x{self.crop[1]}"
+        reference = next(self.model.parameters(), self.mean)
+        window = _WINDOW_BYTES_PER_VALUE * (3 + self.num_classes) * self.crop[0] * self.crop[1]
+        memory = _device_memory(reference.device)
+        if memory is not None and window > memory:
+            raise ConfigError(
+                f"Expected `{option}` windows that fit in memory, but one {crop} window needs "
+                f"at least {window / 2**30:.1f} GiB, more than the "
+                f"{memory / 2**30:.1f} GiB of {reference.device.type}; the images are "
+                f"{int(image_size[0])}x{int(image_size[1])}",
+                hint="give the crop the model was trained at (no larger than the images)",
+            )
+        probe = torch.zeros((1, 3, *self.crop), device=reference.device, dtype=reference.dtype)
+        try:
+            with torch.no_grad():
+                self.model.predict(probe)
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(
+                f"The model cannot predict a {crop} window of `{option}`: {first}",
+                hint="give the crop the model was trained at",
+            ) from None
 
     def _window(self, x: torch.Tensor, top: int, left: int) -> torch.Tensor:
         """The logits of the window at ``(top, left)``, at the window's size in the image."""

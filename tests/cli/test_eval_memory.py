@@ -73,6 +73,11 @@ def test_attack_with_a_sliding_window(checkpoint: Path, tmp_path: Path) -> None:
         (["--sliding-window", "32,16,8"], "`--sliding-window` as CROP or CROP,STRIDE"),
         (["--sliding-window", "abc"], "`--sliding-window` as CROP or CROP,STRIDE"),
         (["--sliding-window", "16,32"], "no larger than `crop`"),
+        # A crop smaller than the network takes, and one whose padded window fills no memory.
+        (["--sliding-window", "16"], "The model cannot predict a 16x16 window of `--sliding-"),
+        (["--sliding-window", "16x"], "`--sliding-window` as CROP or CROP,STRIDE"),
+        (["--sliding-window", "x16"], "`--sliding-window` as CROP or CROP,STRIDE"),
+        (["--sliding-window", "100000"], "one 100000x100000 window needs at least"),
     ],
 )
 def test_bad_values_are_one_error_line(

@@ -55,7 +55,7 @@ def test_as_is_refuses_a_replaced_head(hf_dir: Path, tmp_path: Path) -> None:
     """4 model classes on 2-class data without class_map: the head would be random."""
     model = MODELS.create("transformers", num_classes=2, source=str(hf_dir))
     assert model.replaced_head == ("decode_head.classifier.bias", "decode_head.classifier.weight")
-    with pytest.raises(ConfigError, match="as-is.*random") as caught:
+    with pytest.raises(ConfigError, match=r"as-is.*random") as caught:
         prepare_as_is(model, tmp_path / "as-is")
     assert "class_map" in str(caught.value.hint)
     assert not (tmp_path / "as-is").exists()
