@@ -76,10 +76,12 @@ def test_attack_stays_in_ball_and_range_and_is_deterministic(case, steps: int) -
         assert float(delta.norm(dim=1).max()) <= eps * (1 + 1e-5) + 1e-6
     again = ATTACKS.create(name, **kwargs)(model, images.clone(), labels.clone(), sample_ids=ids)
     assert torch.equal(adv, again)
-    # Per-image seeding: image i's result does not depend on the batch it is in.
+    # Per-image seeding: image i's result does not depend on the batch it is in. Up to
+    # rounding: a forward in another batch size rounds differently (by processor), and a sign
+    # step can turn that into another step at a pixel; another start would move them all.
     if images.shape[0] == 2:
         alone = ATTACKS.create(name, **kwargs)(model, images[1:], labels[1:], sample_ids=ids[1:])
-        assert torch.allclose(alone, adv[1:], atol=1e-6)
+        assert float((alone - adv[1:]).abs().mean()) <= 0.05 * eps + 1e-7
 
 
 def _reference_miou(pred: np.ndarray, target: np.ndarray, classes: int) -> float:
