@@ -35,7 +35,7 @@ from pathlib import Path
 import torch
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
-from robustseg.bench._data import InMemoryDataset, build_split
+from robustseg.bench.splits import InMemoryDataset, build_split
 from robustseg.engine import build_model, evaluate
 from robustseg.metrics import ConfusionMatrix
 

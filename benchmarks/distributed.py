@@ -55,7 +55,7 @@ def _workload(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     data = DATASETS.create(
         "synthetic-indoor", split="test", image_size=args.size, num_items=args.images, seed=0
     )
-    from robustseg.bench._data import InMemoryDataset
+    from robustseg.bench.splits import InMemoryDataset
 
     data = InMemoryDataset.from_dataset(data)
     model = build_model("segformer", variant=args.variant, num_classes=data.num_classes, seed=0)

@@ -43,7 +43,7 @@ from typing import Any
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from robustseg import DATASETS, DEFENSES
-from robustseg.bench._data import SubsetDataset
+from robustseg.bench.splits import SubsetDataset
 from robustseg.datasets.camvid import CAMVID_CLASSES
 from robustseg.engine import TrainConfig, build_model, load_state, train
 

@@ -62,7 +62,8 @@ def _bench(config: Any) -> None:
 
 
 def _stage1_config(dataset: str) -> Any:
-    from robustseg.bench.config import ComponentSpec, load_config
+    from robustseg.bench.components import ComponentSpec
+    from robustseg.bench.config_file import load_config
 
     config = load_config(CONFIGS / f"{dataset}.toml")
     if dataset != "synthetic":

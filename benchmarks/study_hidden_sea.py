@@ -78,7 +78,7 @@ def _run_dir(setting: str, seed: int) -> Path:
 
 def config_for(setting: str, seed: int) -> Any:
     """The bench config of one setting and seed."""
-    from robustseg.bench.config import load_config
+    from robustseg.bench.config_file import load_config
 
     base, overrides, _ = SETTINGS[setting]
     return load_config(BENCHMARKS / base).with_overrides(
@@ -118,7 +118,7 @@ def budget(setting: str, defenses: list[str]) -> None:
     seed-0 models of ``setting`` at eps 0.01: how much the reduced budget leaves."""
     from robustseg import ATTACKS
     from robustseg._atomic import atomic_write_json
-    from robustseg.bench._data import build_split
+    from robustseg.bench.splits import build_split
     from robustseg.engine import evaluate, load_model
 
     config = config_for(setting, 0)

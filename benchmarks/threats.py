@@ -81,7 +81,7 @@ def models_of(setting: str) -> dict[str, Path]:
 
 
 def _splits(setting: str) -> tuple[Any, Any]:
-    from robustseg.bench._data import build_split
+    from robustseg.bench.splits import build_split
 
     config = study_hidden_sea.config_for(SETTINGS[setting], 0)
     return build_split(config, "train", train=False), build_split(config, "test", train=False)

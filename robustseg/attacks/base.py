@@ -76,7 +76,7 @@ class Attack(ABC):
         amp: mixed precision for the model's passes: ``"bf16"`` (CPU or CUDA),
             ``"fp16"`` (CUDA only) or ``None`` (the model's own dtype). The iterate,
             the steps and the projection stay in the images' dtype, so the result is
-            inside the eps ball exactly; described (and so cached) only when set.
+            inside the eps ball exactly.
 
     Raises:
         ConfigError: an invalid argument, naming it.
@@ -247,14 +247,13 @@ class Attack(ABC):
     def describe(self) -> dict[str, Any]:
         """A JSON-serialisable description: the name and every parameter (cache hashes).
 
-        A mask ``target`` is described by its shape and SHA-1; ``amp`` only when set
-        (full-precision descriptions, and so their cache keys, are unchanged).
+        A mask ``target`` is described by its shape and SHA-1.
         """
         target: Any = self.target
         if isinstance(target, torch.Tensor):
             digest = hashlib.sha1(target.detach().cpu().long().numpy().tobytes()).hexdigest()
             target = {"mask_shape": list(target.shape), "sha1": digest}
-        description = {
+        return {
             "name": self.name,
             "eps": self.eps,
             "norm": self.norm,
@@ -264,10 +263,8 @@ class Attack(ABC):
             "free_class": self.free_class,
             "ignore_index": self.ignore_index,
             "seed": self.seed,
+            "amp": self.amp,
         }
-        if self.amp is not None:
-            description["amp"] = self.amp
-        return description
 
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self.describe().items() if k != "name")

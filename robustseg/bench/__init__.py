@@ -10,7 +10,10 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from robustseg.bench.config import BenchConfig, ComponentSpec, load_config, quick_config
+from robustseg.bench.components import ComponentSpec
+from robustseg.bench.config import BenchConfig
+from robustseg.bench.config_file import load_config
+from robustseg.bench.quick import quick_config
 
 __all__ = [
     "BenchConfig",

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from robustseg._provenance import library_versions, machine_info, stable_hash
-from robustseg.bench.config import ComponentSpec
+from robustseg.bench.components import ComponentSpec
 from robustseg.bench.families import CLEAN, FAMILIES, PlannedCell, attacks_of
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.results import (
@@ -66,7 +66,7 @@ def assemble(
         machine=machine_info(),
         threats=_threats(prep),
     )
-    for model_spec, defense_spec in prep.blocks():
+    for model_spec, defense_spec in prep.trainings():
         train_hash = prep.keys.train_hash(model_spec, defense_spec)
         record = store.training_record(train_hash)
         if record is None:

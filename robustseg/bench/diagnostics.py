@@ -42,7 +42,7 @@ import torch
 from torch import Tensor, nn
 
 from robustseg._modes import eval_mode
-from robustseg.bench.config import ComponentSpec
+from robustseg.bench.components import ComponentSpec
 from robustseg.bench.families import attacks_of, create_attack
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
@@ -140,7 +140,7 @@ def plan(prep: PreparedGrid) -> list[Probe]:
     twice = doubled(reference, eps, config.seed)
     none = next((d for d in config.defenses if d.name == _NONE), None)
     probes: list[Probe] = []
-    for model, defense in prep.blocks():
+    for model, defense in prep.trainings():
         if defense.name == _NONE:
             continue
         train = prep.keys.train_hash(model, defense)

@@ -22,7 +22,8 @@ import inspect
 from dataclasses import dataclass
 from typing import Any
 
-from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.bench.components import ComponentSpec
+from robustseg.bench.config import BenchConfig
 from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.registry import ATTACKS, CORRUPTIONS
 

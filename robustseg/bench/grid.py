@@ -7,11 +7,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-from robustseg.bench._data import InMemoryDataset, build_split, build_train_val
-from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.bench.components import ComponentSpec
+from robustseg.bench.config import BenchConfig
 from robustseg.bench.families import PlannedCell, attacks_of, check_threats, plan_cells
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.identity import CacheKeys, config_hash
+from robustseg.bench.splits import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.strong import with_strong
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import distributed as _dist
@@ -56,8 +57,8 @@ class PreparedGrid:
             self._test_set = InMemoryDataset.from_dataset(self.test_split)
         return self._test_set
 
-    def blocks(self) -> list[tuple[ComponentSpec, ComponentSpec]]:
-        """The (model, defense) trainings in grid order."""
+    def trainings(self) -> list[tuple[ComponentSpec, ComponentSpec]]:
+        """The (model, defense) pairs of the grid, each trained once, in grid order."""
         return [(m, d) for m in self.config.models for d in self.config.defenses]
 
     def cell_plan(self) -> list[PlannedCell]:
@@ -115,7 +116,7 @@ def prepare(config: BenchConfig) -> PreparedGrid:
     config = with_strong(config, test_split.num_classes)  # strong: sea (+ adv-lib) attacks
     keys = CacheKeys(config, train_set, val_set, test_split)
     prep = PreparedGrid(config, train_set, val_set, test_split, keys, given_hash, device)
-    for model_spec, defense_spec in prep.blocks():  # creates (checks) every component
+    for model_spec, defense_spec in prep.trainings():  # creates (checks) every component
         train_hash = keys.train_hash(model_spec, defense_spec)
         for cell in prep.cell_plan():
             prep.cell_hash(train_hash, cell)

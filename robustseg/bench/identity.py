@@ -14,7 +14,9 @@ A training is keyed on the resolved description of each component that determine
 - the library versions and a digest of the shared pipeline's source (engine, metrics,
   datasets).
 
-A cell adds the test split's description and the attack's ``describe()`` and source.
+A cell adds the test split's description, the attack's ``describe()`` and source, its
+threat family and column. Every key, and the config hash, also holds the cache format
+(:mod:`robustseg.bench.cache_format`), so the keys of two formats never collide.
 Source files are read only when robustseg is not a release build (a release's version
 stands for its source); a plugin's files are always read. So a default changed in a source
 checkout invalidates exactly the trainings and cells of the component that changed, and a
@@ -23,7 +25,6 @@ results directory stays valid when it is copied or moved: no key holds the outpu
 
 from __future__ import annotations
 
-import functools
 import inspect
 import os
 from collections.abc import Mapping
@@ -37,7 +38,11 @@ from robustseg._provenance import (
     source_digest,
     stable_hash,
 )
-from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.bench.cache_format import CACHE_FORMAT
+from robustseg.bench.components import ComponentSpec
+from robustseg.bench.config import BenchConfig
+from robustseg.bench.families import FITTED_FAMILIES
+from robustseg.bench.source_files import component_files, pipeline_digest
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES, MODELS
@@ -49,73 +54,15 @@ __all__ = [
     "config_hash",
     "defense_identity",
     "model_identity",
-    "pipeline_digest",
     "threat_identity",
 ]
 
-_ROOT = Path(__file__).resolve().parents[1]
 _PLAIN_HINT = "the bench caches results under their arguments; name components, not objects"
-#: The shared code every training and cell runs through (relative to the package).
-_PIPELINE = ("engine", "datasets", "metrics.py", "seeding.py", "_modes.py", "bench/_data.py")
 
 
 def versions_key() -> dict[str, Any]:
     """The library versions every key holds (torchattacks only where an attack uses it)."""
     return {k: v for k, v in library_versions().items() if k != "torchattacks"}
-
-
-@functools.lru_cache(maxsize=1)
-def _pipeline_files() -> tuple[Path, ...]:
-    files: list[Path] = []
-    for part in _PIPELINE:
-        path = _ROOT / part
-        files += sorted(path.rglob("*.py")) if path.is_dir() else [path]
-    return tuple(files)
-
-
-def pipeline_digest() -> str:
-    """The digest of the shared pipeline's source (see :func:`source_digest`)."""
-    return source_digest(_pipeline_files())
-
-
-def _files_of(*objects: Any) -> list[Path]:
-    """The defining files of ``objects`` and of the robustseg modules they import from their
-    own sub-package (``pgd.py`` -> ``attacks/losses.py``, ``attacks/_steps.py``, ...)."""
-    seen: list[Path] = []
-    pending = [f for obj in objects if obj is not None for f in defining_files(obj)]
-    while pending:
-        file = pending.pop()
-        if file in seen:
-            continue
-        seen.append(file)
-        pending += _sibling_imports(file)
-    return seen
-
-
-@functools.lru_cache(maxsize=512)
-def _sibling_imports(file: Path) -> tuple[Path, ...]:
-    import sys
-
-    if not file.is_relative_to(_ROOT) or file.name == "__init__.py":
-        return ()  # only robustseg's own modules are followed
-    module = sys.modules.get(".".join(file.relative_to(_ROOT.parent).with_suffix("").parts))
-    if module is None or not module.__name__.startswith("robustseg."):
-        return ()
-    package = module.__name__.rsplit(".", 1)[0] + "."
-    found: list[Path] = []
-    for value in vars(module).values():
-        name = value.__name__ if inspect.ismodule(value) else getattr(value, "__module__", None)
-        if not isinstance(name, str) or not name.startswith(package):
-            continue
-        other = _module_file(sys.modules.get(name))
-        if other is not None and other.name != "__init__.py" and other != file:
-            found.append(other)
-    return tuple(found)
-
-
-def _module_file(module: Any) -> Path | None:
-    path = getattr(module, "__file__", None)
-    return Path(path).resolve() if isinstance(path, str) else None
 
 
 def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
@@ -133,11 +80,12 @@ def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
         # A local file or directory stands for its content, wherever it is.
         if isinstance(value, (str, os.PathLike)) and (digest := path_digest(value)) is not None:
             args[key] = {"local_content": digest}
-    identity = {"name": spec.name, "args": args, "source": source_digest(_files_of(entry))}
-    factory = _factory_source(entry, args)
-    if factory is not None:
-        identity["factory_source"] = factory
-    return identity
+    return {
+        "name": spec.name,
+        "args": args,
+        "source": source_digest(component_files(entry)),
+        "factory_source": _factory_source(entry, args),
+    }
 
 
 def _factory_source(entry: Any, args: Mapping[str, Any]) -> str | None:
@@ -166,7 +114,18 @@ def defense_identity(spec: ComponentSpec) -> dict[str, Any]:
     return {
         "name": spec.name,
         "describe": defense.describe(),
-        "source": source_digest(_files_of(*parts)),
+        "source": source_digest(component_files(*parts)),
+    }
+
+
+def _threat_described(threat: Any, *parts: Any) -> dict[str, Any]:
+    """An attack's (or corruption's) ``describe()``, its source and, for the torchattacks
+    adapter, torchattacks' version (``None`` for every other threat)."""
+    adapter = type(threat).__module__.endswith("torchattacks_adapter")
+    return {
+        "describe": threat.describe(),
+        "source": source_digest(component_files(threat, *parts)),
+        "torchattacks": library_versions().get("torchattacks") if adapter else None,
     }
 
 
@@ -178,32 +137,23 @@ def attack_identity(
     from robustseg.bench.families import create_attack
 
     attack = create_attack(spec, seed, {"eps": eps}, data)
-    identity: dict[str, Any] = {
-        "name": spec.name,
-        "describe": attack.describe(),
-        "source": source_digest(_files_of(attack)),
-    }
-    if type(attack).__module__.endswith("torchattacks_adapter"):
-        identity["torchattacks"] = library_versions().get("torchattacks")
-    return identity
+    return {"name": spec.name, **_threat_described(attack)}
 
 
 def threat_identity(
     family: str, spec: ComponentSpec, column: float, seed: int, data: Any | None = None
 ) -> dict[str, Any]:
-    """The resolved identity of a cell of a family other than ``lp``: the attack (or
+    """The resolved identity of a cell of any family but ``clean``: the attack (or
     corruption) as created for the cell, ``describe()`` and source, with its family and
     column."""
     from robustseg.bench.families import PlannedCell, create_threat
 
     threat = create_threat(PlannedCell(family, spec, column), seed, data)
-    parts = (threat, getattr(threat, "corruption", None))
     return {
         "name": spec.name,
         "family": family,
         "column": float(column),
-        "describe": threat.describe(),
-        "source": source_digest(_files_of(*parts)),
+        **_threat_described(threat, getattr(threat, "corruption", None)),
     }
 
 
@@ -213,11 +163,7 @@ def _train_settings(config: BenchConfig, *, device: str) -> dict[str, Any]:
     train = TrainConfig(
         **{"epochs": config.epochs, "seed": config.seed, "device": device, **config.train}
     )
-    hashed = getattr(train, "hashed", None)
-    if callable(hashed):
-        return dict(hashed())
-    dump = train.model_dump() if hasattr(train, "model_dump") else vars(train)
-    return {k: v for k, v in dump.items() if k not in ("device", "progress")}
+    return train.hashed()
 
 
 #: Config keys that do not change any result: where results are written, and the memory
@@ -227,10 +173,17 @@ UNHASHED_KEYS = ("out", "max_memory")
 
 def config_hash(config: BenchConfig) -> str:
     """The hash of a bench config: every key but :data:`UNHASHED_KEYS` (where results are
-    written and the memory budget are no part of what they are), with the library versions."""
+    written and the memory budget are no part of what they are), with the library versions
+    and the cache format.
+
+    Raises:
+        ConfigError: a value that is not plain (an object in a component's arguments).
+    """
     typed = {k: v for k, v in config.to_dict().items() if k not in UNHASHED_KEYS}
     try:
-        return stable_hash({"config": typed, "versions": versions_key()})
+        return stable_hash(
+            {"config": typed, "versions": versions_key(), "cache_format": CACHE_FORMAT}
+        )
     except TypeError as exc:
         raise ConfigError(
             f"Expected plain values (numbers, strings, lists, tables) in a bench config: {exc}",
@@ -293,6 +246,7 @@ class CacheKeys:
                     "seed": self.config.seed,
                     "versions": self.versions,
                     "pipeline": self.pipeline,
+                    "cache_format": CACHE_FORMAT,
                 }
             )
         return self._train[memo]
@@ -309,34 +263,53 @@ class CacheKeys:
     ) -> str:
         """The key of one cell: a training scored clean (``attack=None``) or attacked.
 
+        Every cell's key holds its family and column, and the fit's data (``None`` but for
+        the fitted families ``universal`` and ``patch``).
+
         Args:
             train_hash: the training's key.
             attack: the attack (for a corruption, a spec of its name), or ``None``.
             eps: the cell's column: eps, or for ``family`` ``patch`` the area, for
                 ``corruption`` the severity.
-            family: the threat family (:mod:`robustseg.bench.families`); the keys of
-                ``lp`` and clean cells hold no family (they are what they were before
-                families existed).
+            family: the threat family (:mod:`robustseg.bench.families`); ``clean`` when
+                ``attack`` is ``None``.
+
+        Returns:
+            The cell's key.
         """
-        if attack is None or family in ("lp", "clean"):
-            identity = None if attack is None else self.attack_identity(attack, eps)
-            return self.evaluation_hash(train_hash, identity, eps)
-        memo = (_spec_key(attack), family, float(eps))
+        family = "clean" if attack is None else family
+        identity = None if attack is None else self.threat_identity(family, attack, eps)
+        fit = self.fit_key if family in FITTED_FAMILIES else None
+        return self.evaluation_hash(
+            train_hash, identity, eps, family=family, column=float(eps), fit=fit
+        )
+
+    def threat_identity(self, family: str, attack: ComponentSpec, column: float) -> dict[str, Any]:
+        """The resolved identity of ``attack`` in ``family`` at ``column``
+        (:func:`threat_identity`), memoised."""
+        memo = (_spec_key(attack), family, float(column))
         if memo not in self._threats:
             self._threats[memo] = threat_identity(
-                family, attack, eps, self.config.seed, self.test_data
+                family, attack, column, self.config.seed, self.test_data
             )
-        fit = self.fit_key if family in ("universal", "patch") else None
-        return self.evaluation_hash(
-            train_hash, self._threats[memo], eps, family=family, column=float(eps), fit=fit
-        )
+        return self._threats[memo]
 
     def evaluation_hash(
         self, train_hash: str, identity: dict[str, Any] | None, eps: float, **extra: Any
     ) -> str:
         """The key of an evaluation of a training on the test split under the attack whose
-        resolved identity is ``identity`` (``None``: clean); ``extra`` entries (plain
-        values) tell apart evaluations that are no cell of the grid (a diagnostic's)."""
+        resolved identity is ``identity`` (``None``: clean).
+
+        Args:
+            train_hash: the training's key.
+            identity: the attack's resolved identity, or ``None``.
+            eps: the evaluation's eps (or column).
+            extra: plain values that tell evaluations apart: a cell's family, column and
+                fit (:meth:`cell_hash`), a diagnostic's source model.
+
+        Returns:
+            The evaluation's key.
+        """
         return stable_hash(
             {
                 "train_hash": train_hash,
@@ -346,6 +319,7 @@ class CacheKeys:
                 "seed": self.config.seed,
                 "versions": self.versions,
                 "pipeline": self.pipeline,
+                "cache_format": CACHE_FORMAT,
                 **extra,
             }
         )

@@ -23,10 +23,11 @@ from robustseg._atomic import atomic_write_json
 from robustseg._provenance import source_digest, stable_hash
 from robustseg.bench import diagnostics
 from robustseg.bench.assemble import assemble
+from robustseg.bench.cache_format import open_cache
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.grid import PreparedGrid, prepare
 from robustseg.bench.results import BenchResults
-from robustseg.bench.scheduler import Scheduler, SoleBoard, WalkSummary
+from robustseg.bench.scheduler import ComputedWork, Scheduler, SingleProcessClaims
 from robustseg.bench.store import BenchStore
 from robustseg.engine import distributed as _dist
 
@@ -78,9 +79,10 @@ def run_bench(
     progress = progress and main
     console = console or Console(quiet=not progress)
     store = BenchStore(config.out)
+    _dist.run_on_main(lambda: open_cache(store.root))  # before the cache is read
     _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=overwrite))
     probes = diagnostics.plan(prep)  # checked before any work
-    summary = WalkSummary() if merge else _compute(prep, store, progress, console, started, probes)
+    summary = ComputedWork() if merge else _compute(prep, store, progress, console, started, probes)
     if probes and not merge:
         summary.diagnostics, spent = diagnostics.run_diagnostics(
             prep, store, probes, console=console
@@ -105,9 +107,9 @@ def _compute(
     console: Console,
     started: float,
     probes: list[diagnostics.Probe],
-) -> WalkSummary:
+) -> ComputedWork:
     """Train and evaluate what is not cached (one process: a board that never contends)."""
-    scheduler = Scheduler(prep, store, SoleBoard(), progress=progress, console=console)
+    scheduler = Scheduler(prep, store, SingleProcessClaims(), progress=progress, console=console)
     written = [0]
 
     def snapshot() -> None:  # results.json follows the run, training by training
@@ -118,7 +120,7 @@ def _compute(
             atomic_write_json(store.root / "results.json", partial.to_dict())
             written[0] = done
 
-    scheduler.on_block = snapshot
+    scheduler.on_training_walked = snapshot
     return scheduler.run()
 
 
@@ -135,9 +137,9 @@ def _assemble(
     return diagnostics.attach_diagnostics(prep, store, results, probes) if probes else results
 
 
-def _reuse_line(prep: PreparedGrid, summary: WalkSummary, results: BenchResults) -> str:
+def _reuse_line(prep: PreparedGrid, summary: ComputedWork, results: BenchResults) -> str:
     """What this run computed and what it took from the cache, in one line."""
-    trainings = len(prep.blocks())
+    trainings = len(prep.trainings())
     cells = trainings * len(prep.cell_plan())
     if results.missing:
         return f"{len(results.missing)} cells missing from the cache (see results.json)"
@@ -149,7 +151,7 @@ def _reuse_line(prep: PreparedGrid, summary: WalkSummary, results: BenchResults)
     )
 
 
-def _publish(results: BenchResults, store: BenchStore, summary: WalkSummary) -> None:
+def _publish(results: BenchResults, store: BenchStore, summary: ComputedWork) -> None:
     """Write results.json and the reports, unless the ones there are of these very results.
 
     The reports are keyed on the results (without their timing and machine) and on the

@@ -1,13 +1,13 @@
 """The one walker of a bench grid: every training, then its cells, over one claim board.
 
-:class:`Scheduler` walks ``blocks() x cell_plan()`` and computes whatever is neither cached
+:class:`Scheduler` walks ``trainings() x cell_plan()`` and computes whatever is neither cached
 nor claimed: a training first (its cells wait until it is done, by whichever worker trains
 it), then its cells; the gallery of the gallery cell comes with that cell (and is added to
 a cached cell that lacks it). Every unit is claimed on a board before it is computed and
 its result is in the cache before the claim is released:
 
-- :class:`SoleBoard` for a single process (``run_bench``): every claim succeeds and nothing
-  is written, so one pass computes everything missing;
+- :class:`SingleProcessClaims` for a single process (``run_bench``): every claim succeeds
+  and nothing is written, so one pass computes everything missing;
 - :class:`~robustseg.bench.claims.ClaimBoard` for workers sharing an output directory
   (``--workers``, ``--shard``): claim files, stale claims taken over; a worker walks again
   while units it needs are claimed by others.
@@ -30,18 +30,20 @@ from typing import Any, Protocol
 import torch
 from rich.console import Console
 
-from robustseg.bench.config import ComponentSpec
+from robustseg.bench.components import ComponentSpec
 from robustseg.bench.gallery_data import gallery_path
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.store import BenchStore
 from robustseg.bench.units import capture_gallery, eval_cell, load_trained, train_one
 from robustseg.engine import distributed as _dist
 
-__all__ = ["Board", "Scheduler", "SoleBoard", "WalkSummary"]
+__all__ = ["ComputedWork", "Scheduler", "SingleProcessClaims", "WorkClaims"]
 
 
-class Board(Protocol):
-    """Where units of work are claimed (see :class:`~robustseg.bench.claims.ClaimBoard`)."""
+class WorkClaims(Protocol):
+    """How a walker claims a unit of work (a training, a cell, a gallery) before computing
+    it, so that no two processes compute it: :class:`SingleProcessClaims` or
+    :class:`~robustseg.bench.claims.ClaimBoard`."""
 
     def try_claim(self, key: str) -> bool:
         """Claim ``key``; ``True`` when this process now holds it."""
@@ -53,8 +55,9 @@ class Board(Protocol):
         """Release everything held."""
 
 
-class SoleBoard:
-    """The board of a process that is alone on its output directory: it never contends."""
+class SingleProcessClaims:
+    """The claims of a process alone on its output directory: every claim succeeds and
+    nothing is written."""
 
     def try_claim(self, key: str) -> bool:
         """Always ``True``: nobody else computes."""
@@ -68,8 +71,9 @@ class SoleBoard:
 
 
 @dataclass
-class WalkSummary:
-    """What a walk computed.
+class ComputedWork:
+    """What one walk computed in this process (the rest it found in the cache or left to
+    other workers).
 
     Attributes:
         trained: train hashes trained here.
@@ -88,7 +92,7 @@ class WalkSummary:
 
 
 class Scheduler:
-    """Computes the uncached units of ``blocks`` (default: all) of a prepared grid.
+    """Computes the uncached units of ``trainings`` (default: all) of a prepared grid.
 
     Args:
         prep: the prepared grid.
@@ -96,36 +100,36 @@ class Scheduler:
         board: where units are claimed (the main rank's; ``None`` on other ranks).
         worker: the worker's name, recorded with what it computed and in
             ``OUT/cache/workers/<worker>.jsonl``; ``None`` records nothing.
-        blocks: the (model, defense) trainings to walk (a shard's share).
+        trainings: the (model, defense) trainings to walk (a shard's share).
         progress: progress bars.
         console: where to print.
-        on_block: called on the main rank after each training's cells were walked.
+        on_training_walked: called on the main rank after each training's cells were walked.
     """
 
     def __init__(
         self,
         prep: PreparedGrid,
         store: BenchStore,
-        board: Board | None,
+        board: WorkClaims | None,
         *,
         worker: str | None = None,
-        blocks: Sequence[tuple[ComponentSpec, ComponentSpec]] | None = None,
+        trainings: Sequence[tuple[ComponentSpec, ComponentSpec]] | None = None,
         progress: bool = False,
         console: Console | None = None,
-        on_block: Callable[[], None] | None = None,
+        on_training_walked: Callable[[], None] | None = None,
     ) -> None:
         self.prep, self.store, self.board, self.worker = prep, store, board, worker
-        self.blocks = list(prep.blocks() if blocks is None else blocks)
+        self.trainings = list(prep.trainings() if trainings is None else trainings)
         self.progress = progress
         self.console = console or Console(quiet=not progress)
-        self.on_block = on_block
-        self.summary = WalkSummary()
+        self.on_training_walked = on_training_walked
+        self.summary = ComputedWork()
         self._log: Path | None = None
         if worker is not None:
             self._log = store.root / "cache" / "workers" / f"{worker.replace('/', '_')}.jsonl"
 
-    def run(self, *, poll_s: float = 1.0) -> WalkSummary:
-        """Walk until every unit of the blocks is cached (waiting ``poll_s`` between walks
+    def run(self, *, poll_s: float = 1.0) -> ComputedWork:
+        """Walk until every unit of the trainings is cached (waiting ``poll_s`` between walks
         while others hold what is left), then release the board."""
         try:
             while True:
@@ -139,17 +143,17 @@ class Scheduler:
                 self.board.close()
 
     def walk(self) -> tuple[bool, bool]:
-        """One pass over the blocks: ``(waiting for others, computed something)``."""
+        """One pass over the trainings: ``(waiting for others, computed something)``."""
         done = len(self.summary.trained) + len(self.summary.cells) + len(self.summary.galleries)
         waiting = False
-        for model_spec, defense_spec in self.blocks:
+        for model_spec, defense_spec in self.trainings:
             record = self._training(model_spec, defense_spec)
             if record is None:
                 waiting = True  # another worker trains it: its cells wait
                 continue
             waiting = self._cells(record) or waiting
-            if self.on_block is not None and _dist.is_main():
-                self.on_block()
+            if self.on_training_walked is not None and _dist.is_main():
+                self.on_training_walked()
         worked = len(self.summary.trained) + len(self.summary.cells) + len(self.summary.galleries)
         return waiting, worked > done
 

@@ -14,7 +14,8 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 
-from robustseg.bench.config import BenchConfig, ComponentSpec
+from robustseg.bench.components import ComponentSpec
+from robustseg.bench.config import BenchConfig
 from robustseg.registry import ATTACKS
 
 __all__ = ["ADVLIB_PREFIX", "STRONG_ATTACK", "advlib_entries", "strong_attacks", "with_strong"]

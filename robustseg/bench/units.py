@@ -16,7 +16,7 @@ from rich.console import Console
 
 from robustseg._modes import eval_mode
 from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
-from robustseg.bench.config import ComponentSpec
+from robustseg.bench.components import ComponentSpec
 from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_attack, create_threat
 from robustseg.bench.fitting import fit_or_load, save_patch_images
 from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst

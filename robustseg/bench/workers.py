@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import torch
 from rich.console import Console
 
+from robustseg.bench.cache_format import open_cache
 from robustseg.bench.claims import ClaimBoard
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.grid import prepare
@@ -143,14 +144,15 @@ def run_worker(
     name = worker or _default_name()
     prep = prepare(config)
     store = BenchStore(config.out)
+    _dist.run_on_main(lambda: open_cache(store.root))  # before the cache is read
     _dist.run_on_main(lambda: store.claim(config.to_dict(), prep.config_hash, overwrite=False))
     board = None  # only the main rank claims; the others follow its decisions
     if _dist.is_main():
         board = ClaimBoard(store.claims, worker=name, lease_s=lease_s, heartbeat_s=heartbeat_s)
-    mine = [b for k, b in enumerate(prep.blocks()) if shard is None or k % shard[1] == shard[0]]
+    mine = [b for k, b in enumerate(prep.trainings()) if shard is None or k % shard[1] == shard[0]]
     progress = progress and _dist.is_main()
     scheduler = Scheduler(
-        prep, store, board, worker=name, blocks=mine, progress=progress, console=console
+        prep, store, board, worker=name, trainings=mine, progress=progress, console=console
     )
     walked = scheduler.run(poll_s=poll_s)
     seconds = time.perf_counter() - started

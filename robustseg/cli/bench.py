@@ -7,13 +7,9 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from robustseg.bench.config import (
-    BenchConfig,
-    from_mapping,
-    load_config,
-    quick_config,
-    quick_keeps,
-)
+from robustseg.bench.config import BenchConfig, from_mapping
+from robustseg.bench.config_file import load_config
+from robustseg.bench.quick import quick_config, quick_keeps
 from robustseg.cli._options import (
     DataRootOption,
     ImageSizeOption,
@@ -169,7 +165,7 @@ def bench_settings(config: Path | None, flags: dict[str, Any], *, quick: bool) -
     """The run's config: the file (or the defaults), ``--quick``, then the flags on top.
 
     ``--quick`` keeps the attacks and eps a file names (and says so), see
-    :func:`~robustseg.bench.config.quick_config`.
+    :func:`~robustseg.bench.quick.quick_config`.
 
     Raises:
         ConfigError: a bad file, key or value.

@@ -69,12 +69,14 @@ def test_amp_runs_the_model_in_bf16_and_keeps_the_contract() -> None:
     assert set(seen) == {torch.float32}  # no autocast left behind, none by default
 
 
-def test_amp_is_described_only_when_set() -> None:
+def test_amp_is_always_described() -> None:
     plain = ATTACKS.create("pgd", eps=0.01)
-    assert "amp" not in plain.describe()
+    assert plain.describe()["amp"] is None
     described = ATTACKS.create("pgd", eps=0.01, amp="BF16").describe()
     assert described["amp"] == "bf16"
-    assert {k: v for k, v in described.items() if k != "amp"} == plain.describe()
+    assert {k: v for k, v in described.items() if k != "amp"} == {
+        k: v for k, v in plain.describe().items() if k != "amp"
+    }
     assert ATTACKS.create("pgd", eps=0.01, amp="none").describe() == plain.describe()
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from robustseg import DATASETS
-from robustseg.bench.config import ComponentSpec
+from robustseg.bench.components import ComponentSpec
 from robustseg.bench.families import create_attack
 from robustseg.engine.attack_setup import attack_for, data_arguments
 

@@ -9,15 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from robustseg.bench.config import (
-    LATER_KEYS,
-    BenchConfig,
-    ComponentSpec,
-    from_mapping,
-    load_config,
-    quick_config,
-    quick_keeps,
-)
+from robustseg.bench.components import ComponentSpec
+from robustseg.bench.config import BenchConfig, from_mapping
+from robustseg.bench.config_file import load_config
+from robustseg.bench.quick import quick_config, quick_keeps
 from robustseg.cli import main
 from robustseg.cli._options import parse_image_size
 from robustseg.cli.bench import bench_settings
@@ -187,7 +182,7 @@ def test_replace_and_construction_check_every_field() -> None:
 
 
 # --------------------------------------------------------------------------- round trip
-def test_to_dict_of_the_default_run_is_unchanged() -> None:
+def test_to_dict_of_the_default_run_holds_every_key() -> None:
     """The exact form that results.json and the bench config hash are built from."""
     spec = {"args": {}, "label": ""}
     assert BenchConfig().to_dict() == {
@@ -214,24 +209,21 @@ def test_to_dict_of_the_default_run_is_unchanged() -> None:
         "max_memory": None,
         "device": "auto",
         "seed": 0,
+        "strong": False,
+        "strong_steps": None,
+        "diagnostics": None,
+        "patch_areas": [],
+        "corruptions": [],
+        "severities": [1, 2, 3, 4, 5],
     }
-    # Every field, but the keys added later while they are at their defaults (so the hash
-    # of a config that does not set them, and its results.json config, stay as they were).
+    # Every field, at its default or not: no key is left out.
     names = [f.name for f in dataclasses.fields(BenchConfig)]
-    assert list(BenchConfig().to_dict()) == [n for n in names if n not in LATER_KEYS]
-    assert set(LATER_KEYS) == {
-        "strong",
-        "strong_steps",
-        "diagnostics",
-        "patch_areas",
-        "corruptions",
-        "severities",
-    }
+    assert list(BenchConfig().to_dict()) == names
     strong = BenchConfig(strong=True, strong_steps=30, diagnostics=False)
-    assert list(strong.to_dict()) == names[: names.index("diagnostics") + 1]
+    assert list(strong.to_dict()) == names
     assert from_mapping(json.loads(strong.to_json())) == strong
     threats = BenchConfig(patch_areas=[0.05], corruptions=["fog"], severities=[2])
-    assert list(threats.to_dict())[-3:] == ["patch_areas", "corruptions", "severities"]
+    assert list(threats.to_dict()) == names
     assert from_mapping(json.loads(threats.to_json())) == threats
 
 

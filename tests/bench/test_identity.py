@@ -47,7 +47,7 @@ def keys_config(out: Path, **changes: object) -> BenchConfig:
 def grid_keys(prep: PreparedGrid) -> dict[str, dict[str, str]]:
     """Per defense label: its train hash and every cell hash (``train`` + ``attack@eps``)."""
     out: dict[str, dict[str, str]] = {}
-    for model, defense in prep.blocks():
+    for model, defense in prep.trainings():
         train_hash = prep.keys.train_hash(model, defense)
         keys = {"train": train_hash}
         for cell in prep.cell_plan():

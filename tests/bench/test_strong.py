@@ -119,7 +119,7 @@ def test_sea_cell_holds_both_worst_cases_from_one_attack(
     prep = prepare(config)
     store = BenchStore(config.out)
     sea_spec = prep.config.attacks[1]
-    for model_spec, defense_spec in prep.blocks():
+    for model_spec, defense_spec in prep.trainings():
         record = store.training_record(prep.keys.train_hash(model_spec, defense_spec))
         cached = store.cell(prep.keys.cell_hash(record["train_hash"], sea_spec, 0.03))
         assert cached is not None

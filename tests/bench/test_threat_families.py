@@ -134,7 +134,7 @@ def test_fitted_states_and_patch_images_are_cached_beside_their_cells(
     bench: dict[str, Any],
 ) -> None:
     prep, store = prepare(bench["config"]), bench["store"]
-    train_hash = prep.keys.train_hash(*prep.blocks()[0])
+    train_hash = prep.keys.train_hash(*prep.trainings()[0])
     fitted = [c for c in prep.cell_plan() if c.family in ("universal", "patch")]
     assert len(fitted) == 6  # universal at 2 eps, 2 patch goals at 2 areas
     low, high = (round(v * 255) for v in PRINTABLE_RANGE)
@@ -169,7 +169,7 @@ def test_a_rerun_is_fully_cached_and_a_resume_loads_the_fitted_state(
     assert _mtimes(store) == bench["mtimes"]  # nothing fitted, evaluated or written again
     # A run interrupted after the fit: the cell is gone, its fitted state is there.
     prep = prepare(config)
-    train_hash = prep.keys.train_hash(*prep.blocks()[0])
+    train_hash = prep.keys.train_hash(*prep.trainings()[0])
     cell = next(c for c in prep.cell_plan() if c.family == "patch")
     cell_hash = prep.cell_hash(train_hash, cell)
     fitted_time = store.fitted_path(cell_hash).stat().st_mtime_ns
@@ -225,12 +225,12 @@ def test_family_cell_keys_hold_family_column_and_attack_and_keep_the_lp_keys(
 ) -> None:
     plain = prepare(tiny_config(tmp_path))
     mixed = prepare(family_config(tmp_path, defenses=plain.config.defenses))
-    for model, defense in plain.blocks():
+    for model, defense in plain.trainings():
         train = plain.keys.train_hash(model, defense)
         assert mixed.keys.train_hash(model, defense) == train
         lp = [c for c in plain.cell_plan()]
         assert [plain.cell_hash(train, c) for c in lp] == [mixed.cell_hash(train, c) for c in lp]
-    train = mixed.keys.train_hash(*mixed.blocks()[0])
+    train = mixed.keys.train_hash(*mixed.trainings()[0])
     keys = {(c.family, c.label, c.column): mixed.cell_hash(train, c) for c in mixed.cell_plan()}
     assert len(set(keys.values())) == len(keys)
     more_steps = replace(

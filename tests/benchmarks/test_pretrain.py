@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 import torch
 
-from robustseg.bench.config import load_config
+from robustseg.bench.config_file import load_config
 from robustseg.bench.runner import run_bench
 from robustseg.engine import build_model, load_model
 

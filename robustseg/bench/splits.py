@@ -1,4 +1,5 @@
-"""Dataset plumbing of the bench: building splits, subsets, and the in-memory test set."""
+"""The bench's dataset splits: each split built from the config, its first N items, and the
+in-memory copy of the test split that every cell shares."""
 
 from __future__ import annotations
 
