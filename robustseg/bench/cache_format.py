@@ -32,6 +32,9 @@ __all__ = ["CACHE_FORMAT", "UNVERSIONED", "cache_format_path", "found_format", "
 CACHE_FORMAT = 1
 #: The format of a cache without ``format.json`` (written before formats were versioned).
 UNVERSIONED = 0
+_POLICY_HINT = (
+    "before 1.0 the bench reads one cache format (docs/bench.md, 'Compatibility before 1.0')"
+)
 
 
 def cache_format_path(root: Path) -> Path:
@@ -56,12 +59,14 @@ def found_format(root: Path) -> int | None:
     except (OSError, ValueError, AttributeError) as exc:
         raise ConfigError(
             f"Cannot read the cache format of {Path(root)} from {path}: {exc}; "
-            f"choose another --out, or delete {path.parent} to recompute"
+            f"choose another --out, or delete {path.parent} to recompute",
+            hint=_POLICY_HINT,
         ) from None
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(
             f"Expected an integer `cache_format` in {path}, but got {value!r}; "
-            f"choose another --out, or delete {path.parent} to recompute"
+            f"choose another --out, or delete {path.parent} to recompute",
+            hint=_POLICY_HINT,
         )
     return value
 
@@ -89,6 +94,7 @@ def open_cache(root: Path) -> int:
         raise ConfigError(
             f"Output directory {Path(root)} holds a bench cache of format {found}, but this "
             f"robustseg reads cache format {CACHE_FORMAT} only: choose another --out, or "
-            f"delete {cache} to recompute (and pass --overwrite to replace its reports)"
+            f"delete {cache} to recompute (and pass --overwrite to replace its reports)",
+            hint=_POLICY_HINT,
         )
     return CACHE_FORMAT
