@@ -16,7 +16,6 @@ from robustseg.errors import ConfigError
 from robustseg.validation import check_eps, check_positive_int, check_str, close_names
 
 __all__ = [
-    "CORRUPTION_GROUPS",
     "parse_components",
     "parse_corruptions",
     "parse_eps",
@@ -29,9 +28,6 @@ __all__ = [
     "parse_train",
     "parse_val_fraction",
 ]
-
-#: The corruption groups ``corruptions`` accepts besides single names.
-CORRUPTION_GROUPS = ("common", "robot")
 
 
 def parse_eps(name: str, value: Any) -> tuple[float, ...]:

@@ -52,8 +52,9 @@ def found_format(root: Path) -> int | None:
     path = cache_format_path(root)
     if not path.is_file():
         cache = path.parent
-        has_files = cache.is_dir() and any(p.name != path.name for p in cache.iterdir())
-        return UNVERSIONED if has_files else None
+        # A temporary file (".format.json.*.tmp") is another worker recording the format.
+        cached = cache.is_dir() and any(not p.name.startswith(".") for p in cache.iterdir())
+        return UNVERSIONED if cached else None
     try:
         value = json.loads(path.read_text(encoding="utf-8")).get("cache_format")
     except (OSError, ValueError, AttributeError) as exc:

@@ -11,7 +11,7 @@ Every attack of a bench config belongs to one family, read from its registry ent
 - ``corruption``: each name of ``corruptions`` at every ``severities`` value.
 
 A cell is a :class:`PlannedCell`: its family, its attack (a corruption as a
-:class:`~robustseg.bench.config.ComponentSpec` of its name) and its column (eps, area or
+:class:`~robustseg.bench.components.ComponentSpec` of its name) and its column (eps, area or
 severity). The clean cell is family ``clean``, column 0.
 """
 

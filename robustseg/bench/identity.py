@@ -41,7 +41,7 @@ from robustseg._provenance import (
 from robustseg.bench.cache_format import CACHE_FORMAT
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.config import BenchConfig
-from robustseg.bench.families import FITTED_FAMILIES
+from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_attack, create_threat
 from robustseg.bench.source_files import component_files, pipeline_digest
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
@@ -134,8 +134,6 @@ def attack_identity(
 ) -> dict[str, Any]:
     """The resolved attack at ``eps`` (for the test split ``data``): ``describe()`` and its
     source (torchattacks' version for the adapter)."""
-    from robustseg.bench.families import create_attack
-
     attack = create_attack(spec, seed, {"eps": eps}, data)
     return {"name": spec.name, **_threat_described(attack)}
 
@@ -146,8 +144,6 @@ def threat_identity(
     """The resolved identity of a cell of any family but ``clean``: the attack (or
     corruption) as created for the cell, ``describe()`` and source, with its family and
     column."""
-    from robustseg.bench.families import PlannedCell, create_threat
-
     threat = create_threat(PlannedCell(family, spec, column), seed, data)
     return {
         "name": spec.name,

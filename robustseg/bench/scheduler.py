@@ -221,7 +221,8 @@ class Scheduler:
         eps: float,
         cell_hash: str,
     ) -> None:
-        """Capture the gallery of a cell cached without one (a cache of an older run)."""
+        """Capture the gallery of a cell cached without one (cached before it became the
+        gallery cell, e.g. by a run with other eps or attacks)."""
         key = f"gallery-{cell_hash}"
         with self._released_on_error(key):
             cached = self.store.cell(cell_hash) if _dist.is_main() else None

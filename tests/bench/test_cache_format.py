@@ -27,6 +27,9 @@ def old_cache(out: Path) -> Path:
 
 def test_a_new_cache_records_its_format(tmp_path: Path) -> None:
     assert found_format(tmp_path) is None
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / ".format.json.x1.tmp").write_text("{}")  # another worker's write
+    assert found_format(tmp_path) is None
     assert open_cache(tmp_path) == CACHE_FORMAT
     assert json.loads(cache_format_path(tmp_path).read_text()) == {"cache_format": CACHE_FORMAT}
     assert found_format(tmp_path) == CACHE_FORMAT

@@ -62,7 +62,7 @@ def test_default_run_adds_nothing(tmp_path: Path) -> None:
     config = tiny_config(tmp_path / "o")
     prep = prepare(config)
     assert prep.config == config
-    assert "strong" not in config.to_dict() and "diagnostics" not in config.to_dict()
+    assert config.to_dict()["strong"] is False and config.to_dict()["diagnostics"] is None
 
 
 def test_strong_keys_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
