@@ -62,7 +62,7 @@ def test_default_run_adds_nothing(tmp_path: Path) -> None:
     config = tiny_config(tmp_path / "o")
     prep = prepare(config)
     assert prep.config == config
-    assert "strong" not in config.to_dict() and "diagnostics" not in config.to_dict()
+    assert config.to_dict()["strong"] is False and config.to_dict()["diagnostics"] is None
 
 
 def test_strong_keys_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -119,7 +119,7 @@ def test_sea_cell_holds_both_worst_cases_from_one_attack(
     prep = prepare(config)
     store = BenchStore(config.out)
     sea_spec = prep.config.attacks[1]
-    for model_spec, defense_spec in prep.blocks():
+    for model_spec, defense_spec in prep.trainings():
         record = store.training_record(prep.keys.train_hash(model_spec, defense_spec))
         cached = store.cell(prep.keys.cell_hash(record["train_hash"], sea_spec, 0.03))
         assert cached is not None
