@@ -7,7 +7,10 @@ training images with ``fit`` before they are applied, the torchattacks adapter's
 ``ta:<ClassName>`` (for
 example ``ta:PGD``) and the adv-lib adapter's minimal-norm ``advlib:<attack>`` (for
 example ``advlib:alma_prox``); torchattacks and adv-lib are imported only when such an
-entry is created. Every attack is an :class:`Attack`::
+entry is created. Every attack is an :class:`Attack`, created by name with
+``ATTACKS.create`` or from a spec with the data's arguments by :func:`create_attack`; what
+the bench reads about an attack (its threat family, iterations, strength rank ...) is
+declared on its class and read by :mod:`robustseg.attacks.traits`::
 
     >>> import torch
     >>> from robustseg import ATTACKS
@@ -30,8 +33,10 @@ from robustseg.attacks.apgd import APGD
 from robustseg.attacks.base import Attack
 from robustseg.attacks.bim import BIM
 from robustseg.attacks.cospgd import CosPGD
+from robustseg.attacks.creation import create_attack
 from robustseg.attacks.fgsm import FGSM
-from robustseg.attacks.fitted import FittedAttack, load_fitted
+from robustseg.attacks.fitted import FittedAttack
+from robustseg.attacks.fitted_files import load_fitted
 from robustseg.attacks.losses import LOSSES
 from robustseg.attacks.pgd import PGD
 from robustseg.attacks.random_search import RandomSearch
@@ -58,6 +63,7 @@ __all__ = [
     "SegPGD",
     "TorchAttack",
     "Universal",
+    "create_attack",
     "dataset_level_worst",
     "load_fitted",
     "make_target",

@@ -59,7 +59,15 @@ from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource, derive_seed
 from robustseg.validation import check_bool, check_float, check_int, check_norm
 
-__all__ = ["ENTRIES", "INSTALL_HINT", "AdvLibAttack", "AdvLibEntry", "import_advlib"]
+__all__ = [
+    "ENTRIES",
+    "INSTALL_HINT",
+    "STRONG_MIN_CLASSES",
+    "AdvLibAttack",
+    "AdvLibEntry",
+    "import_advlib",
+    "strong_min_classes",
+]
 
 INSTALL_HINT = (
     "pip install 'robustseg[advlib]' (its dependency visdom builds only with "
@@ -98,6 +106,10 @@ class AdvLibEntry:
     couples_batch: bool = False
     targeted_only: bool = False
 
+
+#: The fewest test classes on which ``strong`` adds adv-lib entries: on 2 classes the
+#: minimal-norm attacks were measured to fool nothing (and ALMA prox cannot run).
+STRONG_MIN_CLASSES = 3
 
 #: The registered entries by name.
 ENTRIES: dict[str, AdvLibEntry] = {
@@ -379,10 +391,26 @@ class AdvLibAttack(Attack):
         return torch.where(failed, tracked.last.clamp(0.0, 1.0), adv)
 
 
+def strong_min_classes(entry: AdvLibEntry) -> int | None:
+    """From how many test classes ``strong`` adds the entry (``None``: never).
+
+    The untargeted entries whose default norm is L-inf (the bench's threat model), on at
+    least :data:`STRONG_MIN_CLASSES` classes and as many as the entry needs.
+    """
+    if entry.norms[0] != "linf" or entry.targeted_only:
+        return None
+    return max(STRONG_MIN_CLASSES, entry.min_classes)
+
+
 def _factory(name: str, entry: AdvLibEntry) -> Callable[..., AdvLibAttack]:
     def create(**kwargs: Any) -> AdvLibAttack:
         return AdvLibAttack(entry.function, **kwargs)
 
+    # What the bench reads (the attributes of Attack).
+    create.iteration_argument = "steps"  # type: ignore[attr-defined]
+    create.min_classes = entry.min_classes  # type: ignore[attr-defined]
+    create.strong_min_classes = strong_min_classes(entry)  # type: ignore[attr-defined]
+    create.requires = "adv_lib"  # type: ignore[attr-defined]
     create.__name__ = create.__qualname__ = name.replace(":", "_")
     create.__doc__ = (
         f"adv_lib.attacks.segmentation.{entry.function}: {entry.description}, projected "

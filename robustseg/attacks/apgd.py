@@ -427,6 +427,8 @@ class APGD(Attack):
     """
 
     name = "apgd"
+    iteration_argument = "steps"
+    strength_rank = 5
 
     def __init__(
         self,

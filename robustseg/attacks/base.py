@@ -30,6 +30,7 @@ of a batch: defenses that attack during training choose the mode they want (for 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import logging
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
@@ -47,9 +48,38 @@ from robustseg.errors import AttackError, ConfigError
 from robustseg.seeding import RandomSource
 from robustseg.validation import NORMS, check_bool, check_eps, check_int, check_norm
 
-__all__ = ["Attack"]
+__all__ = ["Attack", "declared_iterations"]
 
 logger = logging.getLogger(__name__)
+
+
+def declared_iterations(entry: Any, args: Mapping[str, Any]) -> int | None:
+    """The iterations an ATTACKS entry (a class, or a factory carrying the attributes of
+    :class:`Attack`) runs with ``args``: its :attr:`~Attack.iteration_argument` as given,
+    else :attr:`~Attack.default_iterations`, else that argument's default in the entry's
+    signature; ``None`` when none of them says.
+
+    Example:
+        >>> from robustseg import ATTACKS
+        >>> pgd = ATTACKS.get("pgd")
+        >>> declared_iterations(pgd, {}), declared_iterations(pgd, {"steps": 3})
+        (10, 3)
+    """
+    argument = getattr(entry, "iteration_argument", None)
+    fixed = getattr(entry, "default_iterations", None)
+    if argument is None:
+        return fixed
+    value = args.get(argument)
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if fixed is not None:
+        return int(fixed)
+    try:
+        parameter = inspect.signature(entry).parameters.get(argument)
+    except (TypeError, ValueError):
+        return None
+    default = None if parameter is None else parameter.default
+    return default if isinstance(default, int) and not isinstance(default, bool) else None
 
 
 class Attack(ABC):
@@ -90,6 +120,35 @@ class Attack(ABC):
     #: given): BIM fixes ``random_start=False, restarts=1``, SegPGD ``loss="segpgd"``.
     fixed_parameters: ClassVar[Mapping[str, Any]] = {}
 
+    # What the bench reads about the attack (robustseg.attacks.traits): declared here,
+    # so that no module outside ``attacks`` knows an attack by its name.
+    #: The threat family: ``"lp"`` (an eps ball, per image), ``"universal"`` or
+    #: ``"patch"`` (a :class:`~robustseg.attacks.fitted.FittedAttack`, fitted on the
+    #: training split; a patch's column is its ``area``).
+    threat_family: ClassVar[str] = "lp"
+    #: The argument that counts the attack's iterations (``"steps"``), ``None`` when none
+    #: does; the diagnostics' ``more-iterations`` check doubles it.
+    iteration_argument: ClassVar[str | None] = None
+    #: The iterations an image costs when :attr:`iteration_argument` is not given:
+    #: ``None`` reads the default of that argument in the signature (or, without an
+    #: iteration argument, says the count is unknown); FGSM declares 1.
+    default_iterations: ClassVar[int | None] = None
+    #: Rank as the diagnostics' reference attack: the ranked attack of highest rank in a
+    #: grid is the reference; 0: never preferred (the first listed serves without one).
+    strength_rank: ClassVar[int] = 0
+    #: Whether the attack uses no gradient: the diagnostics' ``gradient-free`` check.
+    gradient_free: ClassVar[bool] = False
+    #: The fewest classes the model must predict for the attack to run.
+    min_classes: ClassVar[int] = 2
+    #: ``strong`` adds the attack on test splits of at least this many classes
+    #: (``None``: never).
+    strong_min_classes: ClassVar[int | None] = None
+    #: Whether ``strong_steps`` sets :attr:`iteration_argument` when ``strong`` adds it.
+    takes_strong_steps: ClassVar[bool] = False
+    #: An importable module the attack needs beyond robustseg's own dependencies
+    #: (``None``: none); ``strong`` leaves it out when the module is not installed.
+    requires: ClassVar[str | None] = None
+
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
         parent = cls.__mro__[1]
@@ -117,6 +176,23 @@ class Attack(ABC):
         self.targeted = check_bool("targeted", targeted) or self.target is not None
         self.free_class = check_int("free_class", free_class, minimum=0)
         self.amp = check_amp(amp)
+
+    @classmethod
+    def iterations_per_image(cls, args: Mapping[str, Any]) -> int | None:
+        """The gradient iterations an image costs when created with ``args``.
+
+        What the sanity checks compare (an attack with more iterations should not leave a
+        higher mIoU). The default reads :attr:`iteration_argument` (given, or its default)
+        and :attr:`default_iterations`; a gradient-free attack counts none (``None``).
+        Override it where one argument does not say it (``sea``: per loss).
+
+        Args:
+            args: the arguments the attack is created with (a bench spec's ``args``).
+
+        Returns:
+            The count, or ``None`` when the attack does not say.
+        """
+        return None if cls.gradient_free else declared_iterations(cls, args)
 
     # ------------------------------------------------------------------ to implement
     @abstractmethod

@@ -32,6 +32,7 @@ class BIM(PGD):
     """
 
     name = "bim"
+    strength_rank = 1
     fixed_parameters: ClassVar[Mapping[str, Any]] = {"random_start": False, "restarts": 1}
 
     def _default_alpha(self) -> float:

@@ -27,4 +27,5 @@ class CosPGD(PGD):
     """
 
     name = "cospgd"
+    strength_rank = 2
     fixed_parameters: ClassVar[Mapping[str, Any]] = {"loss": "cospgd"}

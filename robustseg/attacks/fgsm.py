@@ -40,6 +40,7 @@ class FGSM(Attack):
     """
 
     name = "fgsm"
+    default_iterations = 1
     norms: ClassVar[tuple[str, ...]] = ("linf",)
 
     def __init__(self, *, loss: str | Callable[..., Tensor] = "ce", **common: Any) -> None:

@@ -47,81 +47,36 @@ The protocol, for subclasses (``universal``, ``patch``):
 it does not change when fitting, so a cache keys the fit on it and keys applied results
 on it plus :meth:`~FittedAttack.fit_digest`. :attr:`~FittedAttack.fit_info` records how
 the state was fitted (steps, batches, images); both go into the JSON sidecar of
-:meth:`~FittedAttack.save`, and :func:`load_fitted` rebuilds an attack from the files.
+:meth:`~FittedAttack.save`, and :func:`~robustseg.attacks.fitted_files.load_fitted`
+rebuilds an attack from the files (:mod:`robustseg.attacks.fitted_files`).
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from abc import abstractmethod
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Self
 
 import torch
 from torch import Tensor, nn
 
-from robustseg._atomic import atomic_write, atomic_write_json
 from robustseg._precision import amp_context
+from robustseg.attacks._fit_batches import cycle_batches, model_device, unpack_batch
 from robustseg.attacks._forward import CheckedForward, attack_guard
 from robustseg.attacks.base import Attack
 from robustseg.attacks.checks import check_attack_images, check_labels
+from robustseg.attacks.fitted_files import load_state, save_state
 from robustseg.errors import ConfigError
 from robustseg.seeding import RandomSource
 from robustseg.validation import check_int
 
-__all__ = ["FittedAttack", "is_fitted_attack", "load_fitted", "sidecar_path"]
+__all__ = ["PERTURBATION", "FittedAttack"]
 
 #: The key of the main learnt tensor in :attr:`FittedAttack.state`.
 PERTURBATION = "perturbation"
-#: The version of the sidecar's layout.
-SIDECAR_FORMAT = 1
-
-
-def sidecar_path(path: str | os.PathLike[str]) -> Path:
-    """The JSON sidecar of a saved fitted state: ``path`` with the suffix ``.json``.
-
-    Example:
-        >>> sidecar_path("runs/universal.safetensors").as_posix()
-        'runs/universal.json'
-    """
-    return Path(path).with_suffix(".json")
-
-
-def _model_device(model: nn.Module, images: Tensor) -> torch.device:
-    for tensor in model.parameters():
-        return tensor.device
-    return images.device
-
-
-def _cycle(batches: Iterable[Any]) -> Iterator[tuple[int, Any]]:
-    """``(pass, batch)``: the batches again and again; a ConfigError when there are none."""
-    passes = 0
-    while True:
-        count = 0
-        for batch in batches:
-            count += 1
-            yield passes, batch
-        if count == 0:
-            raise ConfigError(
-                "Expected argument `batches` to hold at least one (images, labels) batch, "
-                + ("but it is empty" if passes == 0 else "but a second pass over it is empty"),
-                hint="pass a list of batches or a DataLoader (a one-shot iterator serves one "
-                "pass only: ask for at most that many steps)",
-            )
-        passes += 1
-
-
-def _unpack(batch: Any, step: int) -> tuple[Tensor, Tensor]:
-    if not isinstance(batch, (tuple, list)) or len(batch) < 2:
-        raise ConfigError(
-            f"Expected each training batch to be a pair (images, labels), but batch {step} "
-            f"is a {type(batch).__name__}",
-            hint="iterate a DataLoader over a robustseg dataset, or pass [(images, labels)]",
-        )
-    return batch[0], batch[1]
 
 
 class FittedAttack(Attack):
@@ -138,6 +93,16 @@ class FittedAttack(Attack):
     Raises:
         ConfigError: an invalid argument, naming it.
     """
+
+    #: A fitted attack is fitted on the training split; Patch declares ``"patch"``.
+    threat_family = "universal"
+    #: ``steps`` counts the fit's optimisation steps (not iterations per image).
+    iteration_argument = "steps"
+
+    @classmethod
+    def iterations_per_image(cls, args: Mapping[str, Any]) -> int | None:
+        """``None``: the fit's steps are not spent per image (not compared to others)."""
+        return None
 
     def __init__(self, *, steps: int = 100, **common: Any) -> None:
         super().__init__(**common)
@@ -249,7 +214,7 @@ class FittedAttack(Attack):
         """The ``total`` steps of :meth:`fit` (model guarded); returns :attr:`fit_info`."""
         rng: RandomSource | None = None
         first_pass = [0, 0]  # batches, images
-        for step, (passes, batch) in zip(range(1, total + 1), _cycle(batches), strict=False):
+        for step, (passes, batch) in zip(range(1, total + 1), cycle_batches(batches), strict=False):
             images, labels = self._fit_batch(model, batch, step)
             if rng is None:
                 rng = RandomSource(self.seed, None, images.device)
@@ -263,10 +228,10 @@ class FittedAttack(Attack):
 
     def _fit_batch(self, model: nn.Module, batch: Any, step: int) -> tuple[Tensor, Tensor]:
         """A training batch checked, on the model's device, with its loss labels."""
-        images, labels = _unpack(batch, step)
+        images, labels = unpack_batch(batch, step)
         check_attack_images(images)
         labels = check_labels(labels, images)
-        device = _model_device(model, images)
+        device = model_device(model, images)
         images, labels = images.detach().to(device), labels.to(device)
         goal = self._resolve_target(labels, None, images)
         return images, labels if goal is None else goal
@@ -321,7 +286,7 @@ class FittedAttack(Attack):
         Raises:
             ConfigError: not fitted.
         """
-        state = self._require_state("fit_digest")
+        state = self.require_state("fit_digest")
         digest = hashlib.sha256()
         for key in sorted(state):
             tensor = state[key].detach().cpu().contiguous()
@@ -329,7 +294,12 @@ class FittedAttack(Attack):
             digest.update(tensor.view(torch.uint8).numpy().tobytes())
         return digest.hexdigest()
 
-    def _require_state(self, what: str) -> dict[str, Tensor]:
+    def require_state(self, what: str) -> dict[str, Tensor]:
+        """The learnt state, for ``what`` (words for the error: ``"apply"``, ...).
+
+        Raises:
+            ConfigError: not fitted nor loaded.
+        """
         if self.state is None:
             raise ConfigError(
                 f"Cannot {what}: the fitted attack '{self.name}' has no learnt state: fit "
@@ -341,8 +311,9 @@ class FittedAttack(Attack):
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the learnt state to ``path`` (safetensors) and its JSON sidecar.
 
-        The sidecar (:func:`sidecar_path`) holds ``describe()``, :attr:`fit_info` and
-        :meth:`fit_digest`; both files are written atomically.
+        The sidecar (:func:`~robustseg.attacks.fitted_files.sidecar_path`) holds
+        ``describe()``, :attr:`fit_info` and :meth:`fit_digest`; both files are written
+        atomically (:func:`~robustseg.attacks.fitted_files.save_state`).
 
         Returns:
             ``path``.
@@ -351,25 +322,7 @@ class FittedAttack(Attack):
             ConfigError: not fitted, or ``path`` ends in ``.json`` (the sidecar's name).
             RobustSegError: the files cannot be written.
         """
-        from safetensors.torch import save_file
-
-        state = self._require_state(f"save to {path}")
-        target = Path(path)
-        if target.suffix == ".json":
-            raise ConfigError(
-                f"Expected `path` not to end in .json (the sidecar's suffix), but got {target}",
-                hint="save to e.g. universal.safetensors",
-            )
-        tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
-        atomic_write(target, lambda tmp: save_file(tensors, str(tmp)))
-        sidecar = {
-            "format": SIDECAR_FORMAT,
-            "attack": self.describe(),
-            "fit": self.fit_info,
-            "fit_digest": self.fit_digest(),
-        }
-        atomic_write_json(sidecar_path(target), sidecar)
-        return target
+        return save_state(self, path)
 
     def load(self, path: str | os.PathLike[str]) -> Self:
         """Read a state written by :meth:`save` (of an attack described the same way).
@@ -379,88 +332,5 @@ class FittedAttack(Attack):
                 from this attack's (naming the parameters), or tensors whose digest is not
                 the sidecar's.
         """
-        sidecar = read_sidecar(path)
-        mine, theirs = self.describe(), sidecar.get("attack", {})
-        differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-        if differ:
-            shown = ", ".join(f"{k}={theirs.get(k)!r} (here {mine.get(k)!r})" for k in differ)
-            raise ConfigError(
-                f"The fitted state in {path} was learnt by another attack: {shown}",
-                hint="create the attack with the parameters in the sidecar, or use load_fitted",
-            )
-        self._load_tensors(path, sidecar)
+        load_state(self, path)
         return self
-
-    def _load_tensors(self, path: str | os.PathLike[str], sidecar: dict[str, Any]) -> None:
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        try:
-            tensors = load_file(str(path))
-        except (OSError, SafetensorError) as exc:
-            raise ConfigError(f"Cannot read the fitted state {path}: {exc}") from exc
-        previous, self.state = self.state, tensors
-        if PERTURBATION not in tensors or self.fit_digest() != sidecar.get("fit_digest"):
-            self.state = previous
-            raise ConfigError(
-                f"The fitted state {path} does not match its sidecar {sidecar_path(path)} "
-                "(fit_digest differs)",
-                hint="the files were changed or come from different saves; save again",
-            )
-        self.fit_info = sidecar.get("fit")
-
-
-def read_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The JSON sidecar of the fitted state saved at ``path``.
-
-    Raises:
-        ConfigError: missing, unreadable or not a sidecar, naming the file.
-    """
-    sidecar = sidecar_path(path)
-    try:
-        content = json.loads(sidecar.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ConfigError(
-            f"Cannot read the sidecar {sidecar} of the fitted state {path}: {exc}",
-            hint="a fitted state is saved as two files: NAME.safetensors and NAME.json",
-        ) from exc
-    if not isinstance(content, dict) or content.get("format") != SIDECAR_FORMAT:
-        raise ConfigError(
-            f"Expected {sidecar} to be a fitted-attack sidecar of format {SIDECAR_FORMAT}, "
-            f"but got {str(content)[:80]}"
-        )
-    return content
-
-
-def is_fitted_attack(name: str) -> bool:
-    """Whether the ATTACKS entry ``name`` is a fitted attack (a FittedAttack subclass).
-
-    Raises:
-        UnknownNameError: an unknown attack name.
-    """
-    from robustseg.registry import ATTACKS
-
-    entry = ATTACKS.get(name)
-    return isinstance(entry, type) and issubclass(entry, FittedAttack)
-
-
-def load_fitted(path: str | os.PathLike[str]) -> FittedAttack:
-    """The fitted attack saved at ``path``: created from its sidecar, its state loaded.
-
-    Raises:
-        ConfigError: as :meth:`FittedAttack.load`; the saved attack is not a fitted one or
-            was targeted at a mask (which the sidecar describes but does not hold).
-    """
-    from robustseg.registry import ATTACKS
-
-    described = dict(read_sidecar(path).get("attack", {}))
-    name = described.pop("name", None)
-    if isinstance(described.get("target"), dict):
-        raise ConfigError(
-            f"Cannot rebuild the attack of {path}: it was targeted at a mask",
-            hint="create the attack with its mask and call attack.load(path)",
-        )
-    attack = ATTACKS.create(str(name), **described)
-    if not isinstance(attack, FittedAttack):
-        raise ConfigError(f"Expected {path} to hold a fitted attack, but '{name}' is not one")
-    return attack.load(path)

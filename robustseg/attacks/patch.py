@@ -170,6 +170,7 @@ class Patch(FittedAttack):
     """
 
     name = "patch"
+    threat_family = "patch"
     fixed_parameters: ClassVar[dict[str, Any]] = {"eps": 1.0, "norm": "linf"}
 
     def __init__(
@@ -371,7 +372,7 @@ class Patch(FittedAttack):
 
     # ------------------------------------------------------------------ applying
     def _apply(self, images: Tensor, labels: Tensor, rng: RandomSource) -> Tensor:
-        patch = self._require_state("apply")[PERTURBATION].to(images)
+        patch = self.require_state("apply")[PERTURBATION].to(images)
         scenes, coverage, _, draws = self._scene(images, labels, patch, rng)
         self.skipped += int((~draws.valid).sum())
         self._seen[0] += float(coverage.sum()) / (images.shape[-2] * images.shape[-1])
@@ -400,7 +401,7 @@ class Patch(FittedAttack):
         Raises:
             ConfigError: not fitted, or bad images or labels.
         """
-        self._require_state("place the patch")
+        self.require_state("place the patch")
         check_attack_images(images)
         labels = check_labels(labels, images)
         rng = RandomSource(self.seed if seed is None else seed, None, images.device)
@@ -418,7 +419,7 @@ class Patch(FittedAttack):
         """
         from PIL import Image
 
-        patch = self._require_state(f"save the patch to {path}")[PERTURBATION]
+        patch = self.require_state(f"save the patch to {path}")[PERTURBATION]
         pixels = (patch.detach().cpu().float().clamp(0, 1) * 255).round().to(torch.uint8)
         picture = Image.fromarray(pixels.permute(1, 2, 0).numpy(), mode="RGB")
         return atomic_write(path, lambda tmp: picture.save(tmp, format="PNG"))

@@ -87,6 +87,8 @@ class PGD(Attack):
     """
 
     name = "pgd"
+    iteration_argument = "steps"
+    strength_rank = 4
 
     def __init__(
         self,

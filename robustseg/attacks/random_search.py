@@ -93,6 +93,8 @@ class RandomSearch(Attack):
     """
 
     name = "random-search"
+    iteration_argument = "queries"
+    gradient_free = True
     norms: ClassVar[tuple[str, ...]] = ("linf",)
 
     def __init__(self, *, queries: int = 100, p_init: float = 0.1, **common: Any) -> None:

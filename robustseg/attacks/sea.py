@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -146,6 +146,10 @@ class SEA(Attack):
     """
 
     name = "sea"
+    iteration_argument = "steps"
+    strength_rank = 6
+    strong_min_classes = 1
+    takes_strong_steps = True
 
     def __init__(
         self,
@@ -171,6 +175,21 @@ class SEA(Attack):
         self.track_fn, self.track_loss = resolve_track_loss(track_loss)
         self.class_weights = check_class_weights(class_weights, list(self.loss_fns.values()))
         self._last_runs: dict[str, Tensor] | None = None
+
+    @classmethod
+    def iterations_per_image(cls, args: Mapping[str, Any]) -> int | None:
+        """``steps`` per loss times the number of ``losses`` (900 by default).
+
+        Example:
+            >>> SEA.iterations_per_image({})
+            900
+            >>> SEA.iterations_per_image({"steps": 3, "losses": ["js"]})
+            3
+        """
+        steps = super().iterations_per_image(args)
+        losses = args.get("losses", SEA_LOSSES)
+        count = len(losses) if isinstance(losses, (list, tuple)) else 1
+        return None if steps is None else steps * count
 
     def _parameters(self) -> dict[str, Any]:
         return {

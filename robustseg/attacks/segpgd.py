@@ -26,4 +26,5 @@ class SegPGD(PGD):
     """
 
     name = "segpgd"
+    strength_rank = 3
     fixed_parameters: ClassVar[Mapping[str, Any]] = {"loss": "segpgd"}

@@ -49,9 +49,21 @@ from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource, derive_seed
 from robustseg.validation import check_int, check_positive_float
 
-__all__ = ["STOCHASTIC", "SUPPORTED", "UNSUPPORTED", "TorchAttack", "import_torchattacks"]
+__all__ = [
+    "PREFIX",
+    "SINGLE_STEP",
+    "STOCHASTIC",
+    "SUPPORTED",
+    "TA_DEFAULT_STEPS",
+    "UNSUPPORTED",
+    "TorchAttack",
+    "check_entry_name",
+    "import_torchattacks",
+]
 
 INSTALL_HINT = "pip install --no-deps torchattacks scipy tqdm"
+#: The prefix of the adapter's ATTACKS entries.
+PREFIX = "ta:"
 TA_IGNORE_INDEX = -100
 
 #: torchattacks classes that run on dense logits, with their norm and description.
@@ -73,6 +85,11 @@ SUPPORTED: dict[str, tuple[str, str]] = {
     "PIFGSM": ("linf", "patch-wise I-FGSM (Gao et al. 2020)"),
     "PIFGSMPP": ("linf", "patch-wise++ I-FGSM (Gao et al. 2021)"),
 }
+
+#: Supported classes that take one step (no ``steps`` argument).
+SINGLE_STEP = frozenset({"FGSM", "FFGSM"})
+#: torchattacks' default ``steps`` (``num_iter_set`` for PIFGSM / PIFGSMPP) of the others.
+TA_DEFAULT_STEPS = 10
 
 #: Supported classes that draw random numbers (run per image when ``sample_ids`` is given).
 STOCHASTIC = frozenset(
@@ -198,7 +215,7 @@ class TorchAttack(Attack):
         common = {key: kwargs.pop(key) for key in _COMMON if key in kwargs}
         super().__init__(norm=SUPPORTED[attack_class][0], **common)
         self.attack_class = attack_class
-        self.name = f"ta:{attack_class}"
+        self.name = f"{PREFIX}{attack_class}"
         if "steps" in kwargs:
             check_int("steps", kwargs["steps"], minimum=1)
         if "alpha" in kwargs:
@@ -259,12 +276,27 @@ class TorchAttack(Attack):
         return out
 
 
+def check_entry_name(name: str) -> None:
+    """Raise the reason when ``name`` is ``ta:<Class>`` of a class the adapter refuses.
+
+    Raises:
+        ConfigError: a torchattacks class that does not work on dense logits (why not).
+    """
+    if name.startswith(PREFIX) and name[len(PREFIX) :] in UNSUPPORTED:
+        _check_class(name[len(PREFIX) :])
+
+
 def _factory(class_name: str) -> Callable[..., TorchAttack]:
     norm, what = SUPPORTED[class_name]
 
     def create(**kwargs: Any) -> TorchAttack:
         return TorchAttack(class_name, **kwargs)
 
+    # What the bench reads (the attributes of Attack): torchattacks' iterations.
+    single_step = class_name in SINGLE_STEP
+    create.iteration_argument = None if single_step else "steps"  # type: ignore[attr-defined]
+    create.default_iterations = 1 if single_step else TA_DEFAULT_STEPS  # type: ignore[attr-defined]
+    create.requires = "torchattacks"  # type: ignore[attr-defined]
     create.__name__ = create.__qualname__ = f"ta_{class_name}"
     create.__doc__ = (
         f"torchattacks.{class_name} on dense logits: {what}, {norm} (see TorchAttack).\n\n"
@@ -276,7 +308,7 @@ def _factory(class_name: str) -> Callable[..., TorchAttack]:
 
 for _name, (_norm, _what) in SUPPORTED.items():
     ATTACKS.register(
-        f"ta:{_name}",
+        f"{PREFIX}{_name}",
         description=f"torchattacks.{_name}: {_what}, {_norm}.",
         obj=_factory(_name),
     )

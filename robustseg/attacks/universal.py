@@ -100,6 +100,7 @@ class Universal(FittedAttack):
     """
 
     name = "universal"
+    threat_family = "universal"
 
     def __init__(
         self,
@@ -148,7 +149,7 @@ class Universal(FittedAttack):
     ) -> None:
         if self.eps == 0:
             return
-        delta = self._require_state("fit")[PERTURBATION]
+        delta = self.require_state("fit")[PERTURBATION]
 
         def perturbed(d: Tensor) -> Tensor:
             return forward((images + _resized(d, images)).clamp(0.0, 1.0))
@@ -170,7 +171,7 @@ class Universal(FittedAttack):
 
     # ------------------------------------------------------------------ applying
     def _apply(self, images: Tensor, labels: Tensor, rng: RandomSource) -> Tensor:
-        delta = self._require_state("apply")[PERTURBATION].to(images.device, images.dtype)
+        delta = self.require_state("apply")[PERTURBATION].to(images.device, images.dtype)
         adv = images + _resized(delta, images)
         return project_(adv, images, self.eps, self.norm)
 
@@ -191,7 +192,7 @@ class Universal(FittedAttack):
 
         from robustseg.visualize import amplified_perturbation
 
-        delta = self._require_state(f"write {path}")[PERTURBATION].detach().cpu()
+        delta = self.require_state(f"write {path}")[PERTURBATION].detach().cpu()
         rgb, _ = amplified_perturbation(torch.zeros_like(delta), delta)
         return atomic_write(path, lambda tmp: Image.fromarray(rgb).save(tmp, format="PNG"))
 

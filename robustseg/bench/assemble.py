@@ -34,7 +34,7 @@ from robustseg.bench.results import (
 )
 from robustseg.bench.sanity import run_sanity_checks
 from robustseg.bench.store import BenchStore
-from robustseg.bench.units import Cell
+from robustseg.bench.train_and_evaluate import Cell
 from robustseg.datasets.base import SegDataset
 from robustseg.metrics import mean_image_miou, per_image_miou, scores_from_confusion
 

@@ -2,11 +2,15 @@
 
 They run with ``strong`` (or ``diagnostics = true``) on every defended training (every
 defense but ``none``) at the grid's main eps (the eps closest to 0.01, where the report's
-headline is), with the *reference attack*: the strongest iterative attack of the grid
-(``sea``, else ``apgd``, ``pgd``, ``segpgd``, ``cospgd``, ``bim``; else the first listed):
+headline is), with the *reference attack*: the L-p attack of the grid with the highest
+:attr:`~robustseg.attacks.Attack.strength_rank` (``sea`` 6, ``apgd`` 5, ``pgd`` 4,
+``segpgd`` 3, ``cospgd`` 2, ``bim`` 1), else the first listed
+(:func:`~robustseg.attacks.traits.reference_attack`):
 
 ``more-iterations``
-    The reference attack at twice its iterations leaves the same mIoU as at its own
+    The reference attack at twice its iterations (its
+    :attr:`~robustseg.attacks.Attack.iteration_argument` doubled; skipped when it declares
+    none) leaves the same mIoU as at its own
     iterations: passed when ``|mIoU(2x) - mIoU(1x)| <= 0.005``. More iterations must never
     help the model (``mIoU(2x) > mIoU(1x) + 0.005``: an erratic attack, a sign of gradient
     masking), and when they still lower the mIoU (``mIoU(2x) < mIoU(1x) - 0.005``) the 1x
@@ -21,7 +25,8 @@ headline is), with the *reference attack*: the strongest iterative attack of the
     stronger than the white-box attacks: passed when ``mIoU(transfer) >= robust mIoU -
     0.01`` (the robust mIoU is the ``worst-case`` row, or the one attack's row).
 ``gradient-free``
-    The gradient-free ``random-search`` (its defaults, the bench's seed) is not stronger
+    The gradient-free attack :data:`~robustseg.attacks.traits.GRADIENT_FREE`
+    (``random-search``: its defaults, the bench's seed) is not stronger
     than the white-box attacks: passed when ``mIoU(random-search) >= robust mIoU - 0.01``.
 
 Each diagnostic evaluation is cached like a cell (under its own key: the attack's identity,
@@ -42,18 +47,19 @@ import torch
 from torch import Tensor, nn
 
 from robustseg._modes import eval_mode
+from robustseg.attacks.creation import create_attack
+from robustseg.attacks.traits import GRADIENT_FREE, declared, reference_attack
 from robustseg.bench.config import ComponentSpec
-from robustseg.bench.families import attacks_of, create_attack
+from robustseg.bench.families import attacks_of
 from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
 from robustseg.bench.store import BenchStore
-from robustseg.bench.units import build_attack, evaluate_attack, load_trained
+from robustseg.bench.train_and_evaluate import bench_attack, evaluate_attack, load_trained
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import scores_from_confusion
 
 __all__ = [
-    "GRADIENT_FREE",
     "ITERATION_TOLERANCE",
     "LARGE_EPS",
     "STRENGTH_TOLERANCE",
@@ -61,7 +67,6 @@ __all__ = [
     "attach_diagnostics",
     "constant_floor",
     "plan",
-    "reference_attack",
     "run_diagnostics",
 ]
 
@@ -73,12 +78,6 @@ STRENGTH_TOLERANCE = 0.01
 LARGE_EPS = 0.25
 #: ``large-eps``: the lowest floor (the best constant prediction's mIoU may be lower).
 MIN_FLOOR = 0.1
-#: The gradient-free attack (:class:`~robustseg.attacks.random_search.RandomSearch`).
-GRADIENT_FREE = "random-search"
-#: Iterative attacks, strongest first: the first one the grid has is the reference.
-_STRENGTH = ("sea", "apgd", "pgd", "segpgd", "cospgd", "bim")
-#: The arguments that count an attack's iterations (first match in ``describe()``).
-_ITERATION_KEYS = ("steps", "iterations", "n_iter", "max_iter")
 _GRADIENT_FREE = ComponentSpec(GRADIENT_FREE)
 _NONE = "none"
 
@@ -105,24 +104,17 @@ class Probe:
     source: ComponentSpec | None = None
 
 
-def reference_attack(attacks: Sequence[ComponentSpec]) -> ComponentSpec | None:
-    """The strongest iterative attack of ``attacks`` (see the module docs), else the first."""
-    for name in _STRENGTH:
-        for spec in attacks:
-            if spec.name == name:
-                return spec
-    return attacks[0] if attacks else None
-
-
 def doubled(spec: ComponentSpec, eps: float, seed: int) -> ComponentSpec | None:
-    """``spec`` at twice its iterations (labelled ``<label> x2``), or ``None`` when its
-    ``describe()`` counts none."""
-    described = create_attack(spec, seed, {"eps": eps}).describe()
-    for key in _ITERATION_KEYS:
-        value = described.get(key)
-        if isinstance(value, int) and not isinstance(value, bool):
-            return ComponentSpec(spec.name, {**spec.args, key: 2 * value}, f"{spec.display} x2")
-    return None
+    """``spec`` at twice its iterations (labelled ``<label> x2``): its
+    :attr:`~robustseg.attacks.Attack.iteration_argument` doubled from the value its
+    ``describe()`` reports; ``None`` when it declares none or reports no count."""
+    key = declared(spec.name, "iteration_argument")
+    if key is None:
+        return None
+    value = create_attack(spec, eps=eps, seed=seed).describe().get(key)
+    if not isinstance(value, int) or isinstance(value, bool):
+        return None
+    return ComponentSpec(spec.name, {**spec.args, key: 2 * value}, f"{spec.display} x2")
 
 
 def plan(prep: PreparedGrid) -> list[Probe]:
@@ -186,7 +178,7 @@ class TransferAttack:
 
 
 def _probe_attack(prep: PreparedGrid, probe: Probe, source: nn.Module | None) -> Any:
-    attack = build_attack(prep, probe.attack, probe.eps)
+    attack = bench_attack(prep, probe.attack, probe.eps)
     return attack if source is None else TransferAttack(attack, source)
 
 

@@ -1,13 +1,15 @@
 """The bench's threat families and the cells each one adds to a training's row.
 
-Every attack of a bench config belongs to one family, read from its registry entry:
+Every attack of a bench config belongs to the family its registry entry declares
+(:attr:`~robustseg.attacks.Attack.threat_family`, read by
+:func:`~robustseg.attacks.traits.threat_family`):
 
-- ``lp``: an attack of an eps ball (``pgd``, ``apgd``, ``sea``, ...), evaluated at every
-  ``eps > 0``; its ``worst-case`` row is the per-image worst over the L-p attacks;
+- ``lp``: an attack of an eps ball (the default), evaluated at every ``eps > 0``; its
+  ``worst-case`` row is the per-image worst over the L-p attacks;
 - ``universal``: a fitted attack (:class:`~robustseg.attacks.fitted.FittedAttack`) with an
   eps ball, fitted on the training split at every ``eps > 0`` and applied to the test split;
-- ``patch``: a fitted attack that takes ``area`` (``patch``), fitted and evaluated once per
-  area of ``patch_areas``; its ``eps`` is the attack's own (1: a patch replaces pixels);
+- ``patch``: a fitted attack that takes ``area``, fitted and evaluated once per area of
+  ``patch_areas``; its ``eps`` is the attack's own (1: a patch replaces pixels);
 - ``corruption``: each name of ``corruptions`` at every ``severities`` value.
 
 A cell is a :class:`PlannedCell`: its family, its attack (a corruption as a
@@ -18,10 +20,11 @@ severity). The clean cell is family ``clean``, column 0.
 from __future__ import annotations
 
 import functools
-import inspect
 from dataclasses import dataclass
 from typing import Any
 
+from robustseg.attacks.creation import create_attack
+from robustseg.attacks.traits import threat_family
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.registry import ATTACKS, CORRUPTIONS
@@ -30,20 +33,16 @@ __all__ = [
     "CLEAN",
     "COLUMN_NAMES",
     "FAMILIES",
-    "FITTED_FAMILIES",
     "PlannedCell",
     "attack_family",
     "attacks_of",
     "check_threats",
-    "create_attack",
     "create_threat",
     "plan_cells",
 ]
 
 #: The threat families, in report order.
 FAMILIES = ("lp", "universal", "patch", "corruption")
-#: The families whose attack is fitted on the training split before it is applied.
-FITTED_FAMILIES = ("universal", "patch")
 #: The family of the clean cell.
 CLEAN = "clean"
 #: What the column of a family's cells holds.
@@ -62,17 +61,14 @@ _AREA_ARGS = ("area", "patch_size")
 
 @functools.lru_cache(maxsize=128)
 def attack_family(name: str) -> str:
-    """The family of the ATTACKS entry ``name``: ``patch``, ``universal`` or ``lp``.
+    """The family of the ATTACKS entry ``name``: ``patch``, ``universal`` or ``lp``
+    (:func:`~robustseg.attacks.traits.threat_family`, cached per name).
 
     Raises:
+        ConfigError: the entry declares another family.
         UnknownNameError: an unknown attack name.
     """
-    from robustseg.attacks.fitted import is_fitted_attack
-
-    if not is_fitted_attack(name):
-        return "lp"
-    parameters = inspect.signature(ATTACKS.get(name)).parameters
-    return "patch" if "area" in parameters else "universal"
+    return threat_family(name)
 
 
 def attacks_of(config: BenchConfig, family: str) -> tuple[ComponentSpec, ...]:
@@ -166,24 +162,13 @@ def check_threats(config: BenchConfig) -> None:
             )
 
 
-def create_attack(
-    spec: ComponentSpec, seed: int, budget: dict[str, float], data: Any | None = None
-) -> Any:
-    """An attack of the bench: seeded, given the test data's ``ignore_index`` and
-    ``free_class`` where it takes them and its args do not set them
-    (:func:`~robustseg.engine.attack_setup.data_arguments`), and its ``budget`` (eps or
-    area), which wins over its args."""
-    from robustseg.engine.attack_setup import data_arguments
-
-    extra = {} if data is None else data_arguments(spec.name, data, spec.args)
-    return ATTACKS.create(spec.name, **{"seed": seed, **extra, **spec.args, **budget})
-
-
 def create_threat(cell: PlannedCell, seed: int, data: Any | None = None) -> Any:
     """The attack (or corrupted-images callable) of a cell, seeded; ``None`` when clean.
 
-    A fitted attack comes unfitted; a patch is created with ``area`` = the column. ``data``
-    (the test split) gives its ``ignore_index`` and ``free_class`` (:func:`create_attack`).
+    A fitted attack comes unfitted; a patch is created with ``area`` = the column, the
+    others with ``eps`` = the column, which wins over their args. ``data`` (the test split)
+    gives its ``ignore_index`` and ``free_class``
+    (:func:`~robustseg.attacks.creation.create_attack`).
     """
     spec = cell.attack
     if spec is None:
@@ -194,5 +179,6 @@ def create_threat(cell: PlannedCell, seed: int, data: Any | None = None) -> Any:
         return CorruptedImages(
             CORRUPTIONS.create(spec.name), int(cell.column), seed, name=spec.name
         )
-    budget = {"area": cell.column} if cell.family == "patch" else {"eps": cell.column}
-    return create_attack(spec, seed, budget, data)
+    if cell.family == "patch":
+        return create_attack(spec, data=data, seed=seed, area=cell.column)
+    return create_attack(spec, eps=cell.column, data=data, seed=seed)

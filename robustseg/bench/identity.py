@@ -175,9 +175,9 @@ def attack_identity(
 ) -> dict[str, Any]:
     """The resolved attack at ``eps`` (for the test split ``data``): ``describe()`` and its
     source (torchattacks' version for the adapter)."""
-    from robustseg.bench.families import create_attack
+    from robustseg.attacks.creation import create_attack
 
-    attack = create_attack(spec, seed, {"eps": eps}, data)
+    attack = create_attack(spec, eps=eps, data=data, seed=seed)
     identity: dict[str, Any] = {
         "name": spec.name,
         "describe": attack.describe(),

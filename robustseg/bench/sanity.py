@@ -2,7 +2,9 @@
 
 1. mIoU should not rise with eps (a larger ball contains the smaller one, so a working attack
    can only do better): a rise beyond ``tolerance`` is flagged.
-2. An iterative attack (PGD, SegPGD, ...) should not be weaker than FGSM at the same eps.
+2. An iterative attack (PGD, SegPGD, ...) should not be weaker than a single-step one
+   (FGSM) at the same eps. The iterations of an attack are what its entry declares
+   (:meth:`~robustseg.attacks.Attack.iterations_per_image`).
 3. Possible gradient masking: a defense whose mIoU under the strongest attack is far above
    its mIoU under a weaker one, or whose mIoU hardly moves at the largest eps while the
    undefended model collapses.
@@ -13,7 +15,9 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
+from robustseg.attacks.traits import iterations_per_image
 from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
+from robustseg.errors import UnknownNameError
 
 __all__ = ["run_sanity_checks"]
 
@@ -21,22 +25,14 @@ TOLERANCE = 0.01  # mIoU points treated as noise
 MASKING_GAP = 0.05  # a weaker attack beating a stronger one by more than this is flagged
 
 
-#: Default iterations of the attacks whose default is not 10 (sea: per loss).
-_DEFAULT_STEPS = {"apgd": 100, "sea": 300}
-_SEA_LOSSES = 3
-
-
-def _steps(spec: dict[str, Any]) -> int:
-    """The iterations an attack spends per image (``sea``: over all of its losses)."""
-    if spec["name"] in ("fgsm", "ta:FGSM", "ta:FFGSM"):
-        return 1
-    args = spec.get("args", {})
-    steps = args.get("steps")
-    steps = int(steps) if isinstance(steps, int) else _DEFAULT_STEPS.get(spec["name"], 10)
-    if spec["name"] == "sea":
-        losses = args.get("losses")
-        steps *= len(losses) if isinstance(losses, list) else _SEA_LOSSES
-    return steps
+def iterations(spec: dict[str, Any]) -> int | None:
+    """The iterations an attack of results.json's config spends per image, as its entry
+    declares (:func:`~robustseg.attacks.traits.iterations_per_image`); ``None`` when it
+    does not say or is no longer registered (it is then left out of the comparisons)."""
+    try:
+        return iterations_per_image(spec["name"], spec.get("args", {}))
+    except UnknownNameError:
+        return None
 
 
 def run_sanity_checks(results: BenchResults) -> list[SanityFinding]:
@@ -82,14 +78,15 @@ def _weaker_than_weak(
     eps: float,
     attack_specs: dict[str, dict[str, Any]],
 ) -> list[SanityFinding]:
-    """Flag an attack with more steps that leaves a higher mIoU than one with fewer."""
+    """Flag an attack with more iterations that leaves a higher mIoU than one with fewer
+    (attacks that do not declare their iterations are left out)."""
     findings: list[SanityFinding] = []
-    cells = {
-        a: cell for a in attack_specs if (cell := results.cell(model, defense, a, eps)) is not None
-    }
+    counts = {a: n for a, spec in attack_specs.items() if (n := iterations(spec)) is not None}
+    cells = {a: cell for a in counts if (cell := results.cell(model, defense, a, eps)) is not None}
     for weak, weak_cell in cells.items():
         for strong, strong_cell in cells.items():
-            if _steps(attack_specs[weak]) >= _steps(attack_specs[strong]):
+            steps = counts[strong]
+            if counts[weak] >= steps:
                 continue
             gap = strong_cell.miou - weak_cell.miou
             if gap > MASKING_GAP:
@@ -98,18 +95,18 @@ def _weaker_than_weak(
                         "warning",
                         "gradient-masking",
                         f"{model}/{defense} at eps {eps:g}: {strong} "
-                        f"({_steps(attack_specs[strong])} steps) leaves mIoU "
+                        f"({steps} steps) leaves mIoU "
                         f"{strong_cell.miou:.3f}, far above {weak_cell.miou:.3f} "
                         f"under the weaker {weak}; possible gradient masking",
                     )
                 )
-            elif gap > TOLERANCE and attack_specs[weak]["name"] == "fgsm":
+            elif gap > TOLERANCE and counts[weak] == 1:
                 findings.append(
                     SanityFinding(
                         "warning",
                         "pgd-vs-fgsm",
-                        f"{model}/{defense} at eps {eps:g}: {strong} is weaker than "
-                        f"FGSM ({strong_cell.miou:.3f} > {weak_cell.miou:.3f})",
+                        f"{model}/{defense} at eps {eps:g}: {strong} is weaker than the "
+                        f"single-step {weak} ({strong_cell.miou:.3f} > {weak_cell.miou:.3f})",
                     )
                 )
     return findings

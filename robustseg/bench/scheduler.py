@@ -34,7 +34,7 @@ from robustseg.bench.config import ComponentSpec
 from robustseg.bench.gallery_data import gallery_path
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.store import BenchStore
-from robustseg.bench.units import capture_gallery, eval_cell, load_trained, train_one
+from robustseg.bench.train_and_evaluate import capture_gallery, eval_cell, load_trained, train_one
 from robustseg.engine import distributed as _dist
 
 __all__ = ["Board", "Scheduler", "SoleBoard", "WalkSummary"]

@@ -4,7 +4,7 @@ For the first ``--num-images`` items of the split it writes adversarial images, 
 perturbations, panels and ``summary.json`` under ``--out`` (see
 :mod:`robustseg.engine.attack_run`) and prints the scores as a table. A fitted attack
 (``patch``, ``universal``) is first fitted on ``--fit-images`` items of ``--fit-split``, or
-loaded with ``--fitted`` (see :mod:`robustseg.cli._fitting`).
+loaded with ``--fitted`` (see :mod:`robustseg.cli._attack_fitted`).
 """
 
 from __future__ import annotations
@@ -169,7 +169,7 @@ def _fit_first(
     """For a fitted attack: fit it on ``(split, images, batch size)`` of the data (unless
     it was loaded) and save it under ``out``; what to record. ``None`` for other attacks."""
     from robustseg.attacks.fitted import FittedAttack
-    from robustseg.cli._fitting import ready_fitted
+    from robustseg.cli._attack_fitted import ready_fitted
     from robustseg.engine.distributed import resolve_device
     from robustseg.registry import DATASETS
 
@@ -185,7 +185,7 @@ def _fit_first(
 
 def _fit_record(adversary: Any, fit: dict[str, Any] | None) -> dict[str, Any]:
     """``{"fit": ...}`` for summary.json after the run (with what a patch covered), or ``{}``."""
-    from robustseg.cli._fitting import applied_summary
+    from robustseg.cli._attack_fitted import applied_summary
 
     return {} if fit is None else {"fit": {**fit, **applied_summary(adversary)}}
 
@@ -199,16 +199,16 @@ def _adversary(
     **settings: Any,
 ) -> Any:
     """The attack to run: created for the data, or a fitted one loaded from ``fitted``."""
-    from robustseg.attacks.fitted import is_fitted_attack
-    from robustseg.cli._fitting import load_saved
+    from robustseg.attacks.traits import is_fitted, threat_family
+    from robustseg.cli._attack_fitted import load_saved
     from robustseg.engine.attack_setup import attack_for
 
     if fitted is None:
         return attack_for(attack, data.dataset, args=attack_args, **settings)
-    if not is_fitted_attack(attack):
+    if not is_fitted(attack):
         raise ConfigError(
-            f"Expected --fitted only with a fitted attack (patch, universal), but --attack is "
-            f"'{attack}'"
+            f"Expected --fitted only with a fitted attack (threat family universal or patch), "
+            f"but --attack is '{attack}' (family {threat_family(attack)})"
         )
     if attack_args or settings.get("target") is not None:
         raise ConfigError(

@@ -185,6 +185,7 @@ def _objective(
     defense: str, defense_arg: list[str] | None, attack: str | None, attack_arg: list[str] | None
 ) -> Any:
     """The defense, with the training attack of ``--attack`` / ``--attack-arg`` if given."""
+    from robustseg.defenses.base import DEFAULT_TRAINING_ATTACK
     from robustseg.registry import DEFENSES
 
     defense_kwargs = opt.parse_assignments(defense_arg, option="--defense-arg")
@@ -192,7 +193,8 @@ def _objective(
     if attack is not None or attack_kwargs:
         if "attack" in defense_kwargs:
             raise ConfigError("Give the training attack either with --attack or --defense-arg")
-        defense_kwargs["attack"] = {"name": attack or "pgd", **attack_kwargs}
+        name = attack or DEFAULT_TRAINING_ATTACK["name"]
+        defense_kwargs["attack"] = {"name": name, **attack_kwargs}
     return DEFENSES.create(defense, **defense_kwargs)
 
 

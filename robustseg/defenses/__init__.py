@@ -18,7 +18,6 @@ from robustseg.defenses.at import AdversarialTraining
 from robustseg.defenses.base import (
     DEFAULT_TRAINING_ATTACK,
     Defense,
-    build_attack,
     check_batch,
     segmentation_ce,
 )
@@ -38,7 +37,6 @@ __all__ = [
     "MixedAdversarialTraining",
     "NoDefense",
     "PatchAdversarialTraining",
-    "build_attack",
     "check_batch",
     "distances",
     "segmentation_ce",

@@ -28,8 +28,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from robustseg import _modes
+from robustseg.attacks.creation import create_attack
 from robustseg.errors import ConfigError
-from robustseg.registry import ATTACKS
 from robustseg.validation import check_int
 
 if TYPE_CHECKING:
@@ -38,7 +38,6 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_TRAINING_ATTACK",
     "Defense",
-    "build_attack",
     "check_batch",
     "segmentation_ce",
 ]
@@ -53,41 +52,15 @@ DEFAULT_TRAINING_ATTACK: dict[str, Any] = {
 }
 
 
-def build_attack(attack: Attack | Mapping[str, Any] | str | None) -> Attack:
-    """Turn an attack specification into an attack object.
-
-    Args:
-        attack: an attack object (anything callable as ``attack(model, images, labels)``
-            with a ``describe()`` method), a registry name, a dict with ``"name"`` and the
-            attack's parameters, or ``None`` for :data:`DEFAULT_TRAINING_ATTACK`.
-
-    Returns:
-        The attack.
+def training_attack(attack: Attack | Mapping[str, Any] | str | None) -> Attack:
+    """The training attack of ``attack`` (:func:`robustseg.attacks.create_attack`), or
+    :data:`DEFAULT_TRAINING_ATTACK` for ``None``.
 
     Raises:
         ConfigError: a dict without ``"name"``, or something that is not an attack.
         UnknownNameError: an unknown attack name (with suggestions).
     """
-    if attack is None:
-        spec = dict(DEFAULT_TRAINING_ATTACK)
-        return ATTACKS.create(spec.pop("name"), **spec)
-    if isinstance(attack, str):
-        return ATTACKS.create(attack)
-    if isinstance(attack, Mapping):
-        spec = dict(attack)
-        if "name" not in spec:
-            raise ConfigError(
-                f"Expected argument `attack` as a dict to contain 'name', but got keys "
-                f"{sorted(spec)}",
-                hint='e.g. {"name": "pgd", "eps": 0.01, "steps": 3}',
-            )
-        return ATTACKS.create(spec.pop("name"), **spec)
-    if callable(attack) and hasattr(attack, "describe"):
-        return attack
-    raise ConfigError(
-        f"Expected argument `attack` to be an attack, a name, a dict or None, but got "
-        f"{type(attack).__name__}"
-    )
+    return create_attack(DEFAULT_TRAINING_ATTACK if attack is None else attack)
 
 
 def check_batch(images: Any, labels: Any) -> None:
@@ -170,7 +143,7 @@ class Defense:
         ignore_index: int = 255,
     ) -> None:
         self.ignore_index = check_int("ignore_index", ignore_index)
-        self.attack: Attack | None = build_attack(attack) if self.uses_attack else None
+        self.attack: Attack | None = training_attack(attack) if self.uses_attack else None
 
     # ------------------------------------------------------------------ the contract
     def loss(

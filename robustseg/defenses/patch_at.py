@@ -21,11 +21,12 @@ from torch import Tensor, nn
 
 from robustseg._precision import amp_context
 from robustseg.attacks._forward import CheckedForward, attack_guard
+from robustseg.attacks.creation import create_attack
 from robustseg.attacks.fitted import PERTURBATION
 from robustseg.attacks.patch import Patch
 from robustseg.defenses.base import Defense
 from robustseg.errors import ConfigError
-from robustseg.registry import ATTACKS, DEFENSES
+from robustseg.registry import DEFENSES
 from robustseg.seeding import RandomSource, derive_seed
 from robustseg.validation import check_float, check_int, unknown_choice
 
@@ -83,7 +84,7 @@ def _patch_attack(
     if goal != "untargeted":
         spec["target"] = goal
     spec.setdefault("ignore_index", ignore_index)
-    created = ATTACKS.create(spec.pop("name"), **spec)
+    created = create_attack(spec)
     if not isinstance(created, Patch):  # a plugin registered over the name
         raise ConfigError(f"Expected 'patch' to create a Patch, but got {type(created).__name__}")
     return created
@@ -241,7 +242,7 @@ class PatchAdversarialTraining(Defense):
         attack = self.patch_attack
         with self.eval_mode(model):
             self._update(model, images.detach(), labels, ids)
-        patch = attack._require_state("place the patch")[PERTURBATION].to(images)
+        patch = attack.require_state("place the patch")[PERTURBATION].to(images)
         with torch.no_grad():
             rng = self._rng(_PLACE_STREAM, ids, images.device)
             scenes, coverage, _, _ = attack._scene(images.detach(), labels, patch, rng)

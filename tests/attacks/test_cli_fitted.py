@@ -11,7 +11,7 @@ import torch
 from attack_helpers import cli_exit_code
 from PIL import Image
 
-from robustseg.attacks.fitted import load_fitted
+from robustseg.attacks.fitted_files import load_fitted
 
 pytest.importorskip("kornia")
 

@@ -15,7 +15,7 @@ from attack_helpers import create_attack, make_batch, make_tiny
 
 from robustseg import ATTACKS
 from robustseg.attacks import FittedAttack, load_fitted
-from robustseg.attacks.fitted import sidecar_path
+from robustseg.attacks.fitted_files import sidecar_path
 from robustseg.errors import ConfigError
 
 FITTED = [
@@ -173,7 +173,9 @@ def test_targeted_fit_uses_the_goal() -> None:
     assert attack.fit_digest() != untargeted.fit_digest()
 
 
-@pytest.mark.parametrize("module", ["robustseg.attacks.fitted", "robustseg.attacks.universal"])
+@pytest.mark.parametrize(
+    "module", ["robustseg.attacks.fitted_files", "robustseg.attacks.universal"]
+)
 def test_docstring_examples(module: str) -> None:
     import doctest
     import importlib

@@ -203,7 +203,7 @@ def test_save_load_and_describe(tmp_path: Path) -> None:
     assert described["area"] == 0.1 and "eps" not in described and attack.eps == 1.0
     assert described["target"] == "free-to-obstacle"
     attack.save(tmp_path / "patch.safetensors")
-    from robustseg.attacks.fitted import load_fitted
+    from robustseg.attacks.fitted_files import load_fitted
 
     loaded = load_fitted(tmp_path / "patch.safetensors")
     assert loaded.fit_digest() == attack.fit_digest()

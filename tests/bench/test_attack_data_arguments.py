@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from robustseg import DATASETS
+from robustseg.attacks.creation import create_attack, data_arguments
 from robustseg.bench.config import ComponentSpec
-from robustseg.bench.families import create_attack
-from robustseg.engine.attack_setup import attack_for, data_arguments
+from robustseg.engine.attack_setup import attack_for
 
 CAMVID = Path(__file__).resolve().parents[3] / "shared" / "data" / "camvid"
 
@@ -32,10 +32,10 @@ def test_the_multiclass_free_class_reaches_bench_and_cli_attacks(multiclass) -> 
     road = multiclass.free_class
     assert road not in (None, 1)  # the case that was wrong: class 1 is not the road
     patch = create_attack(
-        ComponentSpec("patch", {"target": "free-to-obstacle"}), 0, {"area": 0.05}, multiclass
+        ComponentSpec("patch", {"target": "free-to-obstacle"}), data=multiclass, seed=0, area=0.05
     )
     assert patch.free_class == road and patch.ignore_index == multiclass.ignore_index
-    pgd = create_attack(ComponentSpec("pgd", {"free_class": 0}), 0, {"eps": 0.01}, multiclass)
+    pgd = create_attack(ComponentSpec("pgd", {"free_class": 0}), eps=0.01, data=multiclass, seed=0)
     assert pgd.free_class == 0  # the config's own value wins
     assert attack_for("patch", multiclass, eps=0.01).free_class == road
     assert attack_for("pgd", multiclass, eps=0.01, target="obstacle-to-free").free_class == road

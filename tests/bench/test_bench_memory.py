@@ -16,7 +16,7 @@ from robustseg.bench.families import CLEAN, PlannedCell
 from robustseg.bench.grid import prepare
 from robustseg.bench.identity import config_hash
 from robustseg.bench.store import BenchStore
-from robustseg.bench.units import eval_cell, load_trained
+from robustseg.bench.train_and_evaluate import eval_cell, load_trained
 from robustseg.errors import ConfigError
 
 CLEAN_CELL = PlannedCell(CLEAN, None, 0.0)

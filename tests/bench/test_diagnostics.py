@@ -13,6 +13,7 @@ import pytest
 import torch
 from bench_helpers import tiny_config
 
+from robustseg.attacks.traits import reference_attack
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.diagnostics import (
     LARGE_EPS,
@@ -20,12 +21,11 @@ from robustseg.bench.diagnostics import (
     constant_floor,
     doubled,
     plan,
-    reference_attack,
 )
 from robustseg.bench.grid import prepare
 from robustseg.bench.results import DIAGNOSTIC_CHECKS, BenchResults
 from robustseg.bench.store import BenchStore
-from robustseg.bench.units import build_attack, evaluate_attack, load_trained
+from robustseg.bench.train_and_evaluate import bench_attack, evaluate_attack, load_trained
 from robustseg.metrics import scores_from_confusion
 
 QUANTISED = ComponentSpec("factory", {"factory": "masking_models:quantised"}, "quantised")
@@ -140,8 +140,8 @@ def test_transfer_from_a_normal_model_beats_a_masked_white_box(
         matrices = torch.from_numpy(evaluate_attack(prep, target, attack)[1].sum(axis=0))
         return scores_from_confusion(matrices, prep.test_split.class_names).miou
 
-    white_box = miou(build_attack(prep, pgd, 0.03))
-    transfer = TransferAttack(build_attack(prep, pgd, 0.03), source)
+    white_box = miou(bench_attack(prep, pgd, 0.03))
+    transfer = TransferAttack(bench_attack(prep, pgd, 0.03), source)
     assert transfer.describe()["transfer_of"]["name"] == "pgd"
     assert miou(transfer) < white_box - 0.01
 

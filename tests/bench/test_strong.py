@@ -13,12 +13,13 @@ import torch
 from bench_helpers import tiny_config
 
 from robustseg.attacks.sea import SEA, per_image_worst
+from robustseg.attacks.traits import strong_entries
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.grid import prepare
 from robustseg.bench.results import WORST_CASE, BenchResults
 from robustseg.bench.store import BenchStore
-from robustseg.bench.strong import advlib_entries, strong_attacks, with_strong
-from robustseg.bench.units import build_attack, load_trained
+from robustseg.bench.strong import strong_attacks, with_strong
+from robustseg.bench.train_and_evaluate import bench_attack, load_trained
 from robustseg.cli import main
 from robustseg.metrics import per_image_confusion
 
@@ -51,11 +52,12 @@ def test_strong_appends_sea_once(tmp_path: Path) -> None:
 
 
 def test_advlib_entries_need_three_classes() -> None:
-    assert advlib_entries(2) == []
+    assert strong_entries(2) == ["sea"]
     if importlib.util.find_spec("adv_lib") is None:
-        assert advlib_entries(11) == []
+        assert strong_entries(11) == ["sea"]
     else:  # untargeted L-inf entries (asma is targeted, pdgd L2 only)
-        assert advlib_entries(11) == ["advlib:alma_prox", "advlib:dag", "advlib:pdpgd"]
+        advlib = ["advlib:alma_prox", "advlib:dag", "advlib:pdpgd"]
+        assert strong_entries(11) == ["sea", *advlib]
 
 
 def test_default_run_adds_nothing(tmp_path: Path) -> None:
@@ -135,7 +137,7 @@ def test_sea_cell_holds_both_worst_cases_from_one_attack(
         test = prep.test_set
         images, labels = test.images, test.masks  # one size: stacked
         model.eval()
-        runs = build_attack(prep, sea_spec, 0.03).runs(
+        runs = bench_attack(prep, sea_spec, 0.03).runs(
             model, images, labels, sample_ids=list(range(len(test)))
         )
         with torch.no_grad():
@@ -160,9 +162,12 @@ def test_strong_rerun_is_cached(strong_run: tuple[BenchConfig, BenchResults, int
 
 
 def test_sanity_counts_the_iterations_of_sea_and_apgd() -> None:
-    from robustseg.bench.sanity import _steps
+    from robustseg.bench.sanity import iterations
 
-    assert _steps({"name": "sea", "args": {}}) == 900  # 300 per loss, 3 losses
-    assert _steps({"name": "sea", "args": {"steps": 3, "losses": ["js"]}}) == 3
-    assert _steps({"name": "apgd", "args": {}}) == 100
-    assert _steps({"name": "pgd", "args": {}}) == 10 and _steps({"name": "fgsm"}) == 1
+    assert iterations({"name": "sea", "args": {}}) == 900  # 300 per loss, 3 losses
+    assert iterations({"name": "sea", "args": {"steps": 3, "losses": ["js"]}}) == 3
+    assert iterations({"name": "apgd", "args": {}}) == 100
+    assert iterations({"name": "pgd", "args": {}}) == 10 and iterations({"name": "fgsm"}) == 1
+    assert iterations({"name": "ta:FGSM"}) == 1 and iterations({"name": "ta:PGD"}) == 10
+    assert iterations({"name": "random-search"}) is None  # gradient-free: not compared
+    assert iterations({"name": "not-registered-any-more"}) is None

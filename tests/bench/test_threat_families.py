@@ -302,7 +302,7 @@ def test_a_schema_2_file_loads_as_lp_cells_and_renders(tmp_path: Path) -> None:
 
 def test_a_fit_sees_the_same_batches_whatever_epoch_training_left(tmp_path: Path) -> None:
     from robustseg.bench.families import create_threat
-    from robustseg.bench.fitting import fit_or_load
+    from robustseg.bench.fitted_cells import fit_or_load
     from robustseg.engine import build_model
 
     config = tiny_config(

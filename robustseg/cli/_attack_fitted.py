@@ -20,7 +20,8 @@ import torch
 from torch import nn
 
 from robustseg._atomic import make_dirs
-from robustseg.attacks.fitted import FittedAttack, load_fitted
+from robustseg.attacks.fitted import FittedAttack
+from robustseg.attacks.fitted_files import load_fitted
 from robustseg.errors import ConfigError
 
 __all__ = ["FITTED_DIR", "applied_summary", "load_saved", "ready_fitted"]

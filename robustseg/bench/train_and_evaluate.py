@@ -1,4 +1,4 @@
-"""The two units of bench work: one training and one cell (with the gallery it carries).
+"""The bench's work: train one (model, defense) and evaluate one cell (with its gallery).
 
 Under torch.distributed every rank calls these (DDP training, sharded evaluation); rank 0
 alone writes the cache.
@@ -15,10 +15,12 @@ import torch
 from rich.console import Console
 
 from robustseg._modes import eval_mode
+from robustseg.attacks.creation import create_attack
+from robustseg.attacks.traits import FITTED_FAMILIES
 from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
 from robustseg.bench.config import ComponentSpec
-from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_attack, create_threat
-from robustseg.bench.fitting import fit_or_load, save_patch_images
+from robustseg.bench.families import PlannedCell, create_threat
+from robustseg.bench.fitted_cells import fit_or_load, save_patch_images
 from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.store import BenchStore
@@ -28,7 +30,7 @@ from robustseg.registry import DEFENSES
 
 __all__ = [
     "Cell",
-    "build_attack",
+    "bench_attack",
     "capture_gallery",
     "eval_cell",
     "evaluate_attack",
@@ -41,13 +43,13 @@ logger = logging.getLogger(__name__)
 Cell = tuple[dict[str, Any], np.ndarray]
 
 
-def build_attack(prep: PreparedGrid, spec: ComponentSpec | None, eps: float) -> Any:
-    """The attack of a cell (``None`` for the clean cell), seeded with the bench's seed, with
-    the test split's ignore index and free class
-    (:func:`~robustseg.bench.families.create_attack`)."""
+def bench_attack(prep: PreparedGrid, spec: ComponentSpec | None, eps: float) -> Any:
+    """The attack of an L-p cell (``None`` for the clean cell), seeded with the bench's seed,
+    with the test split's ignore index and free class
+    (:func:`~robustseg.attacks.creation.create_attack`)."""
     if spec is None:
         return None
-    return create_attack(spec, prep.config.seed, {"eps": eps}, prep.test_split)
+    return create_attack(spec, eps=eps, data=prep.test_split, seed=prep.config.seed)
 
 
 def train_one(
@@ -133,7 +135,7 @@ def eval_cell(
     """Evaluate one cell with the training's best checkpoint and cache it.
 
     A fitted cell (``universal``, ``patch``) first loads its saved state or fits it on
-    the training split (:mod:`robustseg.bench.fitting`); a patch cell also writes the patch
+    the training split (:mod:`robustseg.bench.fitted_cells`); a patch cell also writes the patch
     PNG and the scenes image, a universal cell its perturbation (amplified) as a PNG. The
     gallery cell (:meth:`PreparedGrid.is_gallery_cell`) also captures the report's gallery
     (:func:`capture_gallery`). The cell is written
@@ -245,7 +247,7 @@ def capture_gallery(
     images = torch.stack([test_set.images[i] for i in indices]).to(prep.device)
     labels = torch.stack([test_set.masks[i] for i in indices]).to(prep.device)
     adv, clean_pred, adv_pred = _predict(
-        model, build_attack(prep, attack_spec, eps), images, labels, indices
+        model, bench_attack(prep, attack_spec, eps), images, labels, indices
     )
     for name, pred, cached in (("clean", clean_pred, clean[1]), ("attacked", adv_pred, matrices)):
         again = per_image_confusion(pred, labels, test_set.num_classes, test_set.ignore_index)
