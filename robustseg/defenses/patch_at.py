@@ -56,7 +56,7 @@ def _patch_attack(
                 hint="configure the Patch object itself, or pass attack as a dict",
             )
         return attack
-    spec: dict[str, Any] = {"name": "patch"} if attack is None else {}
+    spec: dict[str, Any] = {"name": Patch.name} if attack is None else {}
     if isinstance(attack, str):
         spec = {"name": attack}
     elif isinstance(attack, Mapping):
@@ -66,7 +66,7 @@ def _patch_attack(
             "Expected argument `attack` of 'patch-at' to be a 'patch' attack, its name, a dict "
             f"or None, but got {type(attack).__name__}"
         )
-    if spec.get("name") != "patch":
+    if spec.get("name") != Patch.name:
         raise ConfigError(
             f"Expected the training attack of 'patch-at' to be 'patch', but got "
             f"{spec.get('name')!r}",
