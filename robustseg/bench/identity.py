@@ -38,10 +38,12 @@ from robustseg._provenance import (
     source_digest,
     stable_hash,
 )
+from robustseg.attacks.creation import create_attack
+from robustseg.attacks.traits import FITTED_FAMILIES
 from robustseg.bench.cache_format import CACHE_FORMAT
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.config import BenchConfig
-from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_attack, create_threat
+from robustseg.bench.families import PlannedCell, create_threat
 from robustseg.bench.source_files import component_files, pipeline_digest
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
@@ -134,7 +136,7 @@ def attack_identity(
 ) -> dict[str, Any]:
     """The resolved attack at ``eps`` (for the test split ``data``): ``describe()`` and its
     source (torchattacks' version for the adapter)."""
-    attack = create_attack(spec, seed, {"eps": eps}, data)
+    attack = create_attack(spec, eps=eps, data=data, seed=seed)
     return {"name": spec.name, **_threat_described(attack)}
 
 
