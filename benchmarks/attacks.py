@@ -322,8 +322,8 @@ def bench_trained_stop(
     call (``steps`` per loss) timed with and without ``early_stop``; the images every valid
     pixel of which ends up fooled are counted.
     """
+    from robustseg.datasets.checkpoint_data import checkpoint_data
     from robustseg.engine import load_model
-    from robustseg.engine.checkpoint_data import checkpoint_data
 
     model, metadata = load_model(checkpoint, map_location=device)
     model.eval()

@@ -1,7 +1,7 @@
 """Throughput of automatic micro-batching against the largest batch that fits.
 
 ``evaluate(..., batch_size=N, max_memory=BUDGET)`` splits each batch of ``N`` images into
-micro-batches sized from the cost of one image (see ``robustseg/engine/_microbatch.py``).
+micro-batches sized from the cost of one image (see ``robustseg/engine/microbatch.py``).
 This compares its images per second with ``evaluate(..., batch_size=K)``, where ``K`` is the
 largest batch the budget holds (the micro-batch size the budget gives, run without a
 budget), clean and under PGD-10: the overhead of probing and slicing (target: >= 90 %).
@@ -32,7 +32,7 @@ import torch
 
 from robustseg import ATTACKS, DATASETS
 from robustseg.engine import build_model, evaluate, resolve_device
-from robustseg.engine._microbatch import estimate_bytes
+from robustseg.engine.microbatch import estimate_bytes
 from robustseg.models import SegModel
 
 

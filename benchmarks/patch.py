@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from robustseg import ATTACKS, DATASETS, MODELS
-from robustseg.attacks._forward import attack_guard
+from robustseg.attacks.forward import attack_guard
 
 
 def _batch(size: int, batch: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:

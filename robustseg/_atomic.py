@@ -18,6 +18,7 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "json_ready",
+    "json_text",
     "make_dirs",
 ]
 
@@ -129,6 +130,26 @@ def _ready(obj: Any, where: str) -> Any:
     raise TypeError(
         f"Expected JSON-serialisable values, but {where} is a {type(obj).__name__}: {obj!r}"
     )
+
+
+def json_text(obj: Any, *, indent: int | None = None) -> str:
+    """``obj`` as standard JSON text with sorted keys (see :func:`json_ready`).
+
+    Args:
+        obj: the value (checkpoint metadata, a metrics record, a results document).
+        indent: as for :func:`json.dumps` (``None``: one line).
+
+    Returns:
+        The JSON text.
+
+    Raises:
+        TypeError: ``obj`` holds a value that is not JSON, naming where it sits.
+
+    Example:
+        >>> json_text({"b": (1, float("inf")), "a": PurePath("r")})
+        '{"a": "r", "b": [1, null]}'
+    """
+    return json.dumps(json_ready(obj), indent=indent, sort_keys=True, allow_nan=False)
 
 
 def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:

@@ -10,8 +10,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.pgd import resolve_loss
 from robustseg.attacks.steps import (
     Forward,

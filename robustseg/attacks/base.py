@@ -39,9 +39,9 @@ import torch
 from torch import Tensor, nn
 
 from robustseg._precision import amp_context, check_amp
-from robustseg.attacks._forward import CheckedForward, attack_guard, no_valid_pixels
 from robustseg.attacks._signature import fixing_init, public_signature
 from robustseg.attacks.checks import check_attack_images, check_labels, check_sample_ids
+from robustseg.attacks.forward import CheckedForward, attack_guard, no_valid_pixels
 from robustseg.attacks.targets import check_target, make_target
 from robustseg.errors import AttackError, ConfigError
 from robustseg.seeding import RandomSource

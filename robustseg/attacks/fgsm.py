@@ -8,8 +8,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.pgd import resolve_loss
 from robustseg.attacks.steps import loss_arguments, loss_gradient
 from robustseg.registry import ATTACKS

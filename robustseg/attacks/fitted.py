@@ -65,9 +65,9 @@ from torch import Tensor, nn
 
 from robustseg._atomic import atomic_write, atomic_write_json
 from robustseg._precision import amp_context
-from robustseg.attacks._forward import CheckedForward, attack_guard
 from robustseg.attacks.base import Attack
 from robustseg.attacks.checks import check_attack_images, check_labels
+from robustseg.attacks.forward import CheckedForward, attack_guard
 from robustseg.errors import ConfigError
 from robustseg.seeding import RandomSource
 from robustseg.validation import check_int

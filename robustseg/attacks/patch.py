@@ -36,10 +36,10 @@ from torch import Tensor, nn
 
 from robustseg._atomic import atomic_write
 from robustseg.attacks import _eot
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks._printable import PRINTABLE_RANGE, non_printability, total_variation
 from robustseg.attacks.checks import check_attack_images, check_labels
 from robustseg.attacks.fitted import PERTURBATION, FittedAttack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.errors import ConfigError, MissingDependencyError
 from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource

@@ -8,8 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.losses import LOSSES
 from robustseg.attacks.steps import iterate, per_image_score, random_start
 from robustseg.errors import ConfigError

@@ -38,8 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.steps import per_image_score
 from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource

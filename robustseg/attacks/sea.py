@@ -9,11 +9,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from robustseg.attacks._forward import CheckedForward
-from robustseg.attacks._sea_selection import dataset_level_worst, per_image_worst
 from robustseg.attacks.apgd import check_best, check_class_weights, resolve_track_loss, run_apgd
 from robustseg.attacks.base import Attack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.pgd import resolve_loss
+from robustseg.attacks.sea_selection import dataset_level_worst, per_image_worst
 from robustseg.attacks.steps import Forward, per_image_score, project_, random_start
 from robustseg.errors import ConfigError
 from robustseg.metrics import per_image_confusion

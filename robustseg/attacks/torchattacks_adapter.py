@@ -41,8 +41,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.base import Attack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.steps import project_
 from robustseg.errors import ConfigError, MissingDependencyError
 from robustseg.registry import ATTACKS

@@ -12,8 +12,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robustseg._atomic import atomic_write
-from robustseg.attacks._forward import CheckedForward
 from robustseg.attacks.fitted import PERTURBATION, FittedAttack
+from robustseg.attacks.forward import CheckedForward
 from robustseg.attacks.pgd import default_alpha, resolve_loss
 from robustseg.attacks.steps import direction_, loss_arguments, loss_gradient, project_
 from robustseg.errors import ConfigError

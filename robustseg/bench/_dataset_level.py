@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from robustseg.attacks._sea_selection import dataset_level_worst, per_image_worst
+from robustseg.attacks.sea_selection import dataset_level_worst, per_image_worst
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import per_image_confusion, scores_from_confusion
 

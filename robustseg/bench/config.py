@@ -296,7 +296,7 @@ def _parse_val_fraction(name: str, value: Any) -> float:
 
 def _parse_max_memory(name: str, value: Any) -> int | str | None:
     """``max_memory`` as given (bytes or text like ``"4GiB"``), checked to be a size."""
-    from robustseg.engine._microbatch import parse_memory
+    from robustseg.engine.microbatch import parse_memory
 
     parse_memory(value, name)
     return value

@@ -171,9 +171,9 @@ def create_attack(
 ) -> Any:
     """An attack of the bench: seeded, given the test data's ``ignore_index`` and
     ``free_class`` where it takes them and its args do not set them
-    (:func:`~robustseg.engine.attack_setup.data_arguments`), and its ``budget`` (eps or
+    (:func:`~robustseg.attacks.for_dataset.data_arguments`), and its ``budget`` (eps or
     area), which wins over its args."""
-    from robustseg.engine.attack_setup import data_arguments
+    from robustseg.attacks.for_dataset import data_arguments
 
     extra = {} if data is None else data_arguments(spec.name, data, spec.args)
     return ATTACKS.create(spec.name, **{"seed": seed, **extra, **spec.args, **budget})

@@ -2,7 +2,7 @@
 
 For the first ``--num-images`` items of the split it writes adversarial images, amplified
 perturbations, panels and ``summary.json`` under ``--out`` (see
-:mod:`robustseg.engine.attack_run`) and prints the scores as a table. A fitted attack
+:mod:`robustseg.inspection.attack_run`) and prints the scores as a table. A fitted attack
 (``patch``, ``universal``) is first fitted on ``--fit-images`` items of ``--fit-split``, or
 loaded with ``--fitted`` (see :mod:`robustseg.cli._fitting`).
 """
@@ -74,8 +74,8 @@ def _model_and_data(
 ) -> tuple[Any, dict[str, Any], Any]:
     """``(model, how it was made, data)``: a checkpoint's model, or a fresh ``(model,
     --model-arg, seed)`` one for the data's classes; data as trained unless told otherwise."""
+    from robustseg.datasets.checkpoint_data import checkpoint_data
     from robustseg.engine import build_model, load_model
-    from robustseg.engine.checkpoint_data import checkpoint_data
 
     name, model_arg, seed = fresh
     net: Any = None
@@ -130,8 +130,8 @@ def attack_command(
     """Attack a model on a dataset split; write adversarial images, perturbations, panels
     and a metrics summary. A patch or universal perturbation is fitted on --fit-split first
     (or loaded with --fitted) and saved under OUT/fitted."""
-    from robustseg.engine.attack_run import run_attack
-    from robustseg.engine.attack_setup import check_attack_name
+    from robustseg.attacks.for_dataset import check_attack_name
+    from robustseg.inspection.attack_run import run_attack
 
     opt.check_count(num_images, "--num-images")
     opt.check_count(batch_size, "--batch-size")
@@ -200,8 +200,8 @@ def _adversary(
 ) -> Any:
     """The attack to run: created for the data, or a fitted one loaded from ``fitted``."""
     from robustseg.attacks.fitted import is_fitted_attack
+    from robustseg.attacks.for_dataset import attack_for
     from robustseg.cli._fitting import load_saved
-    from robustseg.engine.attack_setup import attack_for
 
     if fitted is None:
         return attack_for(attack, data.dataset, args=attack_args, **settings)

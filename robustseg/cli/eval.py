@@ -43,7 +43,7 @@ def inference_settings(
     Raises:
         ConfigError: a value that is not a memory size or a window.
     """
-    from robustseg.engine._microbatch import parse_memory
+    from robustseg.engine.microbatch import parse_memory
     from robustseg.models.sliding_window import parse_window
 
     budget = parse_memory(max_memory, "--max-memory")
@@ -96,8 +96,8 @@ def eval_command(
     sliding_window: SlidingWindowOption = None,
 ) -> None:
     """Evaluate a checkpoint clean and under an attack at each eps; print a table, write JSON."""
+    from robustseg.attacks.for_dataset import check_attack_name
     from robustseg.engine import resolve_device
-    from robustseg.engine.attack_setup import check_attack_name
 
     eps_list = opt.parse_eps(eps)
     opt.check_count(max_images, "--max-images")
@@ -144,8 +144,8 @@ def _load(
     overrides: dict[str, Any],
 ) -> tuple[Any, Any]:
     """The checkpoint's model on ``device`` (in a sliding window if given) and its data."""
+    from robustseg.datasets.checkpoint_data import checkpoint_data
     from robustseg.engine import load_model
-    from robustseg.engine.checkpoint_data import checkpoint_data
 
     model, metadata = load_model(checkpoint, map_location=device)
     data = checkpoint_data(
@@ -163,8 +163,8 @@ def _evaluate_at(
     model: Any, dataset: Any, attack: str | None, spec: dict[str, Any], **settings: Any
 ) -> dict[str, Any]:
     """The results row of one eps: clean without ``attack``, else under it."""
+    from robustseg.attacks.for_dataset import attack_for
     from robustseg.engine import evaluate
-    from robustseg.engine.attack_setup import attack_for
 
     adversary = None if attack is None else attack_for(attack, dataset, **spec)
     label = "clean" if attack is None else f"{attack} eps={spec['eps']:g}"
@@ -181,8 +181,7 @@ def _report(
     model: Any = None,
 ) -> None:
     """Print the table and write the JSON document (with ``model``'s sliding window, if any)."""
-    from robustseg._atomic import atomic_write_text
-    from robustseg.engine._io import dumps
+    from robustseg._atomic import atomic_write_text, json_text
 
     count = results[0]["n_images"]
     table = Table(
@@ -216,7 +215,7 @@ def _report(
     }
     if hasattr(model, "crop") and hasattr(model, "stride"):  # a SlidingWindow
         document["sliding_window"] = {"crop": model.crop, "stride": model.stride}
-    atomic_write_text(target, dumps(document, indent=2) + "\n")
+    atomic_write_text(target, json_text(document, indent=2) + "\n")
     console.print(f"results: {target}")
 
 

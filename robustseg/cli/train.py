@@ -204,8 +204,8 @@ def _run(
     data: tuple[str, dict[str, Any]],
 ) -> None:
     """Train (``parts``: model, defense, training and validation split) and report."""
+    from robustseg.datasets.checkpoint_data import training_data_metadata
     from robustseg.engine import distributed, train
-    from robustseg.engine.checkpoint_data import training_data_metadata
 
     console = Console(quiet=not distributed.is_main())  # under torchrun rank 0 reports
     net, objective, train_set, val_set = parts

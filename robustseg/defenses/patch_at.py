@@ -20,8 +20,8 @@ import torch
 from torch import Tensor, nn
 
 from robustseg._precision import amp_context
-from robustseg.attacks._forward import CheckedForward, attack_guard
 from robustseg.attacks.fitted import PERTURBATION
+from robustseg.attacks.forward import CheckedForward, attack_guard
 from robustseg.attacks.patch import Patch
 from robustseg.defenses.base import Defense
 from robustseg.errors import ConfigError

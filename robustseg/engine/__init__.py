@@ -1,4 +1,7 @@
-"""Training and evaluation loops, checkpoints.
+"""Training and evaluation loops (single process and torch.distributed).
+
+Model building and checkpoints live in :mod:`robustseg.models` (``build``, ``checkpoint``);
+they are re-exported here, the stable import path.
 
 Example:
     >>> from robustseg import DATASETS, DEFENSES
@@ -13,12 +16,12 @@ Example:
     True
 """
 
-from robustseg.engine.build import build_model, model_spec
-from robustseg.engine.checkpoint import load_model, load_state, read_metadata, save_model
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.distributed import resolve_device
 from robustseg.engine.evaluation import EvalResult, evaluate
 from robustseg.engine.training import TrainResult, prepare_as_is, train
+from robustseg.models.build import build_model, model_spec
+from robustseg.models.checkpoint import load_model, load_state, read_metadata, save_model
 
 __all__ = [
     "EvalResult",

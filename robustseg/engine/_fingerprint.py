@@ -9,10 +9,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from robustseg._atomic import json_ready
 from robustseg._provenance import stable_hash
-from robustseg.engine._io import jsonable
-from robustseg.engine.checkpoint import model_metadata
 from robustseg.engine.config import TrainConfig
+from robustseg.models.checkpoint import model_metadata
 
 __all__ = [
     "TRAINING_FORMAT",
@@ -104,11 +104,13 @@ def fingerprint(
 def run_hash(value: Mapping[str, Any]) -> str:
     """The hash of a :func:`fingerprint` as checkpoints record it (the library's one hash).
 
-    Hashed in the form the checkpoint's JSON holds (:func:`~robustseg.engine._io.jsonable`:
-    a value that is not JSON is written as its ``repr``), so the hash is that of what the
-    checkpoint records.
+    Hashed in the form the checkpoint's JSON holds (:func:`robustseg._atomic.json_ready`),
+    so the hash is that of what the checkpoint records.
+
+    Raises:
+        TypeError: ``value`` holds a value that is not JSON, naming where it sits.
     """
-    return stable_hash(jsonable(value))
+    return stable_hash(value)
 
 
 def mismatch(recorded: Mapping[str, Any], expected: Mapping[str, Any], *, limit: int = 5) -> str:
@@ -124,7 +126,7 @@ def mismatch(recorded: Mapping[str, Any], expected: Mapping[str, Any], *, limit:
         ``"train_config.lr: 0.05 -> 0.02; ..."`` (``""`` when nothing differs).
     """
     # Compare what is written with what was written (tuples become lists, NaN null, ...).
-    new = jsonable(expected)
+    new = json_ready(expected)
     old = {key: recorded.get(key) for key in new}
     stored = old.get("train_config")
     if isinstance(stored, Mapping):

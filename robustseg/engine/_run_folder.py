@@ -17,12 +17,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from robustseg._atomic import make_dirs
+from robustseg._atomic import atomic_write_text, json_text, make_dirs
 from robustseg.engine._fingerprint import mismatch
-from robustseg.engine._io import atomic_write_text, dumps, read_safetensors, write_safetensors
 from robustseg.engine._optimization import Optimization
-from robustseg.engine.checkpoint import load_state, read_metadata, save_model
 from robustseg.errors import CheckpointError
+from robustseg.models.checkpoint import load_state, read_metadata, save_model
+from robustseg.models.safetensors_file import read_safetensors, write_safetensors
 
 # The file names (re-exported by robustseg.engine.training, which documents them).
 LAST = "last.safetensors"
@@ -35,7 +35,7 @@ METRICS = "metrics.jsonl"
 def write_metrics(folder: Path, history: Sequence[Mapping[str, Any]]) -> None:
     """Write ``metrics.jsonl`` (one JSON line per completed epoch), creating the folder."""
     make_dirs(folder)
-    atomic_write_text(folder / METRICS, "".join(dumps(r) + "\n" for r in history))
+    atomic_write_text(folder / METRICS, "".join(json_text(r) + "\n" for r in history))
 
 
 def write_epoch(

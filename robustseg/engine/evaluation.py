@@ -11,7 +11,7 @@ into dataset order on every rank, so the result (mIoU, per-image scores) is exac
 single-process one.
 
 With ``max_memory`` (bytes, or text like ``"4GiB"``) each batch runs as micro-batches sized
-to fit that budget (see :mod:`robustseg.engine._microbatch` for how the cost of an image is
+to fit that budget (see :mod:`robustseg.engine.microbatch` for how the cost of an image is
 measured); with or without it, an out-of-memory error halves the micro-batch and retries.
 The attack gets each micro-batch's own ``sample_ids`` and images are scored one by one, so
 the result is the one of the unsplit batches.
@@ -32,10 +32,10 @@ from torch.utils.data import DataLoader, Dataset, Subset
 
 from robustseg._modes import eval_mode
 from robustseg.engine import distributed as _dist
-from robustseg.engine._microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.engine._progress import ProgressBar
 from robustseg.engine._runtime import autocast, eval_shard, make_loader
 from robustseg.engine.distributed import resolve_device
+from robustseg.engine.microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.errors import AttackError, ConfigError, NumericalError
 from robustseg.metrics import per_image_confusion, per_image_miou, scores_from_confusion
 from robustseg.validation import check_positive_int

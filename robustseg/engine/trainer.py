@@ -22,11 +22,11 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from robustseg._atomic import json_text
 from robustseg.engine import distributed as _dist
 from robustseg.engine._early_stopping import EarlyStopping
 from robustseg.engine._fingerprint import fingerprint, run_hash
 from robustseg.engine._freezing import Frozen
-from robustseg.engine._io import dumps
 from robustseg.engine._optimization import Optimization
 from robustseg.engine._progress import ProgressBar, format_terms
 from robustseg.engine._run_folder import BEST, LAST, resume, write_epoch, write_metrics
@@ -314,7 +314,7 @@ class Trainer:
         self.completed = epoch + 1
         record["seconds"] = time.perf_counter() - epoch_start
         self.history.append(record)
-        logger.info("epoch %d done: %s", self.completed, dumps(record))
+        logger.info("epoch %d done: %s", self.completed, json_text(record))
         if self.writes:
             self._write(best=improved)
         if self.stopping.stopped_early:

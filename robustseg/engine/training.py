@@ -55,9 +55,9 @@ from robustseg._atomic import make_dirs
 from robustseg.engine._fingerprint import initial_weights
 from robustseg.engine._optimization import scaler_step
 from robustseg.engine._run_folder import BEST, LAST, METRICS, PREVIOUS_STATE, STATE
-from robustseg.engine.checkpoint import save_model
 from robustseg.engine.config import TrainConfig
 from robustseg.engine.trainer import Trainer, TrainResult
+from robustseg.models.checkpoint import save_model
 from robustseg.registry import DEFENSES
 
 __all__ = [
@@ -89,7 +89,7 @@ def train(
 
     Args:
         model: a SegModel; built with :func:`robustseg.engine.build_model`, its checkpoints
-            can rebuild it (:func:`robustseg.engine.checkpoint.load_model`).
+            can rebuild it (:func:`robustseg.models.checkpoint.load_model`).
         defense: a defense (``defense.loss(model, images, labels, sample_ids=...)``), e.g.
             ``DEFENSES.create("hidden-at", lam=1.0)``.
         train_set: the training split (a SegDataset; ``set_epoch`` is called every epoch).

@@ -14,7 +14,7 @@ defenses' training losses); eval-mode passes (attacks, evaluation) run as before
   step updates them once, as without checkpointing.
 
 Example:
-    >>> from robustseg.engine import build_model
+    >>> from robustseg.models.build import build_model
     >>> from robustseg.models.activation_checkpointing import enable_activation_checkpointing
     >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
     >>> enable_activation_checkpointing(model)

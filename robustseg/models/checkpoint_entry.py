@@ -62,10 +62,10 @@ def from_checkpoint(path: str, num_classes: int | None = None) -> SegModel:
 
     Raises:
         CheckpointError: see :func:`checkpoint_file` and
-            :func:`robustseg.engine.checkpoint.load_model`.
+            :func:`robustseg.models.checkpoint.load_model`.
         ConfigError: a checkpoint of another number of classes.
     """
-    from robustseg.engine.checkpoint import load_model
+    from robustseg.models.checkpoint import load_model
 
     if not isinstance(path, (str, os.PathLike)) or not str(path):
         raise ConfigError(f"Expected argument `path` to be a checkpoint path, but got {path!r}")
@@ -83,8 +83,8 @@ def from_checkpoint(path: str, num_classes: int | None = None) -> SegModel:
 
 def tiny_files(folder: Path, num_classes: int) -> dict[str, Any]:
     """Write a tiny checkpoint into ``folder``; the entry's test arguments for it."""
-    from robustseg.engine.build import build_model
-    from robustseg.engine.checkpoint import save_model
+    from robustseg.models.build import build_model
+    from robustseg.models.checkpoint import save_model
 
     model = build_model("segformer", variant="tiny", num_classes=num_classes, seed=0)
     path = save_model(model, Path(folder) / f"tiny_checkpoint_{num_classes}.safetensors")

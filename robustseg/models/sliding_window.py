@@ -14,7 +14,7 @@ checks and normalisation with the wrapped model's mean/std).
 
 Example:
     >>> import torch
-    >>> from robustseg.engine import build_model
+    >>> from robustseg.models.build import build_model
     >>> from robustseg.models.sliding_window import SlidingWindow
     >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0).eval()
     >>> slide = SlidingWindow(model, crop=32, stride=16)

@@ -64,7 +64,7 @@ def test_keyword_arguments_pass_through() -> None:
 
 
 def _forward(model: torch.nn.Module, labels: torch.Tensor) -> object:
-    from robustseg.attacks._forward import CheckedForward
+    from robustseg.attacks.forward import CheckedForward
 
     return CheckedForward(model, {"labels": labels}, ignore_index=255)
 

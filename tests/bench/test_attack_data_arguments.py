@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from robustseg import DATASETS
+from robustseg.attacks.for_dataset import attack_for, data_arguments
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.families import create_attack
-from robustseg.engine.attack_setup import attack_for, data_arguments
 
 CAMVID = Path(__file__).resolve().parents[3] / "shared" / "data" / "camvid"
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from robustseg.cli.app import main
+from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, save_model
-from robustseg.engine.checkpoint_data import training_data_metadata
 
 
 def run(args: list[str]) -> int:
@@ -102,7 +102,7 @@ def test_attack_with_a_budget_scores_the_same(checkpoint: Path, tmp_path: Path) 
 
 def test_run_attack_runs_micro_batches_under_the_budget() -> None:
     from robustseg import ATTACKS, DATASETS
-    from robustseg.engine.attack_run import run_attack
+    from robustseg.inspection.attack_run import run_attack
 
     data = DATASETS.create("synthetic-indoor", split="test", image_size=32, num_items=3)
     model = build_model("segformer", variant="tiny", num_classes=data.num_classes, seed=0)

@@ -59,8 +59,8 @@ def test_eps_list() -> None:
 
 
 def test_attack_options_are_the_dedicated_attack_arguments() -> None:
+    from robustseg.attacks.for_dataset import DEDICATED
     from robustseg.cli._options import _ATTACK_OPTIONS
-    from robustseg.engine.attack_setup import DEDICATED
 
     assert set(_ATTACK_OPTIONS) == set(DEDICATED)
     assert all(option == f"--{key}" for key, option in _ATTACK_OPTIONS.items())

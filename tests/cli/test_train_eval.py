@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from robustseg.cli.app import main
+from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, load_model, read_metadata, save_model
-from robustseg.engine.checkpoint_data import training_data_metadata
 
 TRAIN = [
     "train",

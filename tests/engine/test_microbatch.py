@@ -9,7 +9,7 @@ import torch
 
 from robustseg import ATTACKS, DATASETS
 from robustseg.engine import build_model, evaluate
-from robustseg.engine._microbatch import MicroBatcher, estimate_bytes, parse_memory
+from robustseg.engine.microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.errors import ConfigError
 from robustseg.models import SegModel
 

@@ -14,10 +14,10 @@ from torch import nn
 
 from robustseg import DATASETS, DEFENSES
 from robustseg.engine import TrainConfig, train
-from robustseg.engine._io import read_safetensors
 from robustseg.errors import ConfigError
 from robustseg.models import wrap_module
 from robustseg.models._tinynet import TinyConvNet
+from robustseg.models.safetensors_file import read_safetensors
 
 ATTACK = {"name": "pgd", "eps": 0.02, "steps": 2, "seed": 0}
 

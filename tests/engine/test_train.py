@@ -23,11 +23,11 @@ from robustseg.engine import (
 )
 from robustseg.engine._early_stopping import EarlyStopping
 from robustseg.engine._fingerprint import weights_digest
-from robustseg.engine._io import read_safetensors, write_safetensors
 from robustseg.engine._optimization import ClosedFormPolynomialLR
 from robustseg.errors import CheckpointError, ConfigError, UnknownNameError
 from robustseg.models import wrap_module
 from robustseg.models._tinynet import TinyConvNet
+from robustseg.models.safetensors_file import read_safetensors, write_safetensors
 
 ATTACK = {"name": "pgd", "eps": 0.02, "steps": 1, "seed": 0}
 

@@ -32,8 +32,8 @@ import pytest
 from safetensors import safe_open
 from safetensors.numpy import load as safetensors_load
 
-from robustseg.engine._io import read_safetensors
-from robustseg.engine.checkpoint import read_metadata
+from robustseg.models.checkpoint import read_metadata
+from robustseg.models.safetensors_file import read_safetensors
 
 SEED = int(os.environ.get("ROBUSTSEG_FAULT_SEED", "20240807"))
 

@@ -26,9 +26,9 @@ from robustseg import ATTACKS, DATASETS, DEFENSES, MODELS
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import TrainConfig, build_model, evaluate, train
-from robustseg.engine.checkpoint import save_model
 from robustseg.errors import AttackError, NumericalError, RobustSegError
 from robustseg.models import wrap_module
+from robustseg.models.checkpoint import save_model
 
 
 class Images(SegDataset):

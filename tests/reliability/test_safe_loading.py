@@ -27,8 +27,8 @@ from safetensors.torch import save_file
 from robustseg import DATASETS, DEFENSES, MODELS
 from robustseg.bench.store import BenchStore
 from robustseg.engine import TrainConfig, build_model, train
-from robustseg.engine.checkpoint import load_model, load_state, read_metadata, save_model
 from robustseg.errors import CheckpointError, ConfigError
+from robustseg.models.checkpoint import load_model, load_state, read_metadata, save_model
 
 PY = sys.executable
 

@@ -5,7 +5,7 @@ an attack argument means the same in both commands.
 
 Example:
     >>> from robustseg import DATASETS
-    >>> from robustseg.engine.attack_setup import attack_for
+    >>> from robustseg.attacks.for_dataset import attack_for
     >>> data = DATASETS.create("synthetic-indoor", split="test", image_size=32, num_items=2)
     >>> attack = attack_for("pgd", data, eps=0.01, seed=3, steps=2)
     >>> attack.describe()["steps"], attack.describe()["seed"]

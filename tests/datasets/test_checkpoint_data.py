@@ -6,12 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from robustseg.engine import build_model, read_metadata, save_model
-from robustseg.engine.checkpoint_data import (
+from robustseg.datasets.checkpoint_data import (
     TRAINING_DATA_KEY,
     checkpoint_data,
     training_data_metadata,
 )
+from robustseg.engine import build_model, read_metadata, save_model
 from robustseg.errors import ConfigError, UnknownNameError
 
 RECORDED = {"image_size": 24, "num_items": 3, "augment": True}

@@ -18,7 +18,7 @@ This is ``robustseg attack``.
 Example:
     >>> from robustseg import ATTACKS, DATASETS
     >>> from robustseg.engine import build_model
-    >>> from robustseg.engine.attack_run import run_attack
+    >>> from robustseg.inspection.attack_run import run_attack
     >>> data = DATASETS.create("synthetic-indoor", split="test", image_size=32, num_items=2)
     >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
     >>> run = run_attack(model, data, ATTACKS.create("fgsm", eps=0.03), num_images=2)
@@ -38,8 +38,7 @@ import torch
 from torch import nn
 
 from robustseg._atomic import atomic_write_bytes, atomic_write_json, make_dirs
-from robustseg.engine.distributed import resolve_device
-from robustseg.engine.evaluation import EvalResult, evaluate
+from robustseg.engine import EvalResult, evaluate, resolve_device
 from robustseg.errors import ConfigError
 from robustseg.metrics import SegmentationScores, scores_from_confusion
 from robustseg.validation import check_positive_int

@@ -1,4 +1,4 @@
-"""Attacking the first images of a split and writing what the attack did (engine.attack_run)."""
+"""Attacking the first images of a split and writing what the attack did (inspection.attack_run)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from PIL import Image
 from robustseg import ATTACKS, DATASETS
 from robustseg.datasets import SegDataset
 from robustseg.engine import build_model, evaluate
-from robustseg.engine.attack_run import run_attack
 from robustseg.errors import ConfigError
+from robustseg.inspection.attack_run import run_attack
 from robustseg.visualize import amplified_perturbation, image_to_uint8
 
 
@@ -105,9 +105,9 @@ class Mixed(SegDataset):
 @pytest.mark.parametrize(
     "name",
     [
-        "robustseg.engine.attack_run",
-        "robustseg.engine.attack_setup",
-        "robustseg.engine.checkpoint_data",
+        "robustseg.inspection.attack_run",
+        "robustseg.attacks.for_dataset",
+        "robustseg.datasets.checkpoint_data",
     ],
 )
 def test_module_examples(name: str) -> None:

@@ -4,7 +4,7 @@ A checkpoint ``NAME.safetensors`` holds the model's ``state_dict`` (safetensors:
 nothing executed at load time); its robustseg metadata (JSON) is embedded in the safetensors
 header, so the weights and their description can never disagree, and written again next to
 it as ``NAME.json`` for people and tools. The metadata records the model's registry name and
-keyword arguments (see :func:`robustseg.engine.build_model`), its class and number of classes,
+keyword arguments (see :func:`robustseg.models.build.build_model`), its class and number of classes,
 the versions of robustseg, torch, transformers and segmentation-models-pytorch, and whatever
 the caller adds (the engine adds the defense, datasets, train config, its hash, the epoch and
 the best metric). Files are written atomically (temporary file + ``os.replace``).
@@ -12,8 +12,8 @@ the best metric). Files are written atomically (temporary file + ``os.replace``)
 Example:
     >>> import tempfile, torch
     >>> from pathlib import Path
-    >>> from robustseg.engine import build_model
-    >>> from robustseg.engine.checkpoint import load_model, save_model
+    >>> from robustseg.models.build import build_model
+    >>> from robustseg.models.checkpoint import load_model, save_model
     >>> model = build_model("segformer", variant="tiny", num_classes=2).eval()
     >>> path = save_model(model, Path(tempfile.mkdtemp()) / "model.safetensors")
     >>> again, meta = load_model(path)
@@ -32,18 +32,13 @@ from typing import Any
 import torch
 from torch import nn
 
+from robustseg._atomic import atomic_write_text, json_ready, json_text
 from robustseg._provenance import library_versions
 from robustseg._version import __version__
-from robustseg.engine._io import (
-    atomic_write_text,
-    dumps,
-    jsonable,
-    read_safetensors,
-    write_safetensors,
-)
-from robustseg.engine.build import SPEC_ATTRIBUTE, model_spec
 from robustseg.errors import CheckpointError, RobustSegError
 from robustseg.models._weights import state_problems
+from robustseg.models.build import SPEC_ATTRIBUTE, model_spec
+from robustseg.models.safetensors_file import read_safetensors, write_safetensors
 from robustseg.registry import MODELS
 
 __all__ = [
@@ -85,7 +80,7 @@ def model_metadata(model: nn.Module) -> dict[str, Any]:
     }
     architecture = getattr(model, "architecture", None)
     if callable(architecture) and _made_by_its_class(model, meta.get("name")):
-        meta["architecture"] = jsonable(architecture())
+        meta["architecture"] = json_ready(architecture())
     return meta
 
 
@@ -105,7 +100,7 @@ def save_model(
     """Save ``model``'s weights to ``path`` (safetensors) and a sidecar ``.json`` next to it.
 
     Args:
-        model: the model; built with :func:`~robustseg.engine.build_model` it can be rebuilt
+        model: the model; built with :func:`~robustseg.models.build.build_model` it can be rebuilt
             by :func:`load_model`, otherwise it can be loaded with :func:`load_state`.
         path: the ``.safetensors`` file to write (folders are created).
         metadata: extra JSON-serialisable entries for the sidecar (NaN becomes null).
@@ -129,7 +124,7 @@ def save_model(
         **dict(metadata or {}),
     }
     write_safetensors(path, model.state_dict(), meta)
-    atomic_write_text(path.with_suffix(".json"), dumps(meta, indent=2) + "\n")
+    atomic_write_text(path.with_suffix(".json"), json_text(meta, indent=2) + "\n")
     return path
 
 
@@ -202,7 +197,7 @@ def load_model(
 
     The model is rebuilt with ``MODELS.create(name, **kwargs)`` from the spec recorded when
     it was made (``metadata["model"]``: ``name`` and ``kwargs``, see
-    :func:`~robustseg.engine.build.model_spec`), with the recorded ``architecture``
+    :func:`~robustseg.models.build.model_spec`), with the recorded ``architecture``
     arguments on top (the network's own configuration in place of the directory, hub id or
     weights file it came from: the weights come from the checkpoint, nothing is read from
     elsewhere or downloaded). Checkpoints without ``architecture`` (older ones) get a

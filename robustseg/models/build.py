@@ -22,10 +22,10 @@ def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.M
 
     ``MODELS.create`` records on the model how it was made (its name and keyword arguments,
     see :func:`model_spec`); checkpoints store that, so that
-    :func:`robustseg.engine.checkpoint.load_model` can rebuild the model the same way.
+    :func:`robustseg.models.checkpoint.load_model` can rebuild the model the same way.
     Keyword arguments that are not JSON-serialisable (for example an ``nn.Module`` given to
     the ``module`` entry) cannot be stored: the model is built, but its checkpoints must be
-    loaded into a model you build yourself (:func:`~robustseg.engine.checkpoint.load_state`).
+    loaded into a model you build yourself (:func:`~robustseg.models.checkpoint.load_state`).
 
     Args:
         name: a ``MODELS`` name, e.g. ``"segformer"``.
@@ -41,7 +41,7 @@ def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.M
         ConfigError: arguments the factory does not accept, or a seed that is not an int.
 
     Example:
-        >>> from robustseg.engine import build_model, model_spec
+        >>> from robustseg.models.build import build_model, model_spec
         >>> model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
         >>> model_spec(model)
         {'name': 'segformer', 'kwargs': {'variant': 'tiny', 'num_classes': 2}}

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from robustseg import ATTACKS, DATASETS
-from robustseg.engine.attack_setup import attack_for, check_attack_name
+from robustseg.attacks.for_dataset import attack_for, check_attack_name
 from robustseg.errors import ConfigError, UnknownNameError
 
 

@@ -1,53 +1,21 @@
-"""Strict JSON, and safetensors files with embedded metadata (written atomically)."""
+"""Safetensors files with robustseg metadata (JSON) embedded in their header, written atomically."""
 
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from robustseg._atomic import atomic_write_bytes, atomic_write_text
+from robustseg._atomic import atomic_write_bytes, json_text
 from robustseg.errors import CheckpointError
 
-__all__ = [
-    "METADATA_KEY",
-    "atomic_write_bytes",
-    "atomic_write_text",
-    "dumps",
-    "jsonable",
-    "read_json",
-    "read_safetensors",
-    "write_safetensors",
-]
+__all__ = ["METADATA_KEY", "read_safetensors", "write_safetensors"]
 
 # The key under which the robustseg metadata (JSON) sits in a safetensors header.
 METADATA_KEY = "robustseg"
-
-
-def jsonable(value: Any) -> Any:
-    """``value`` made strictly JSON-serialisable (NaN/inf -> None; tuples, tensors -> lists)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, torch.Tensor):
-        return jsonable(value.tolist())
-    if isinstance(value, Path):
-        return str(value)
-    if value is None or isinstance(value, (bool, int, str)):
-        return value
-    return repr(value)
-
-
-def dumps(value: Any, *, indent: int | None = None) -> str:
-    """Strict JSON text (no NaN), keys sorted, for files."""
-    return json.dumps(jsonable(value), indent=indent, sort_keys=True, allow_nan=False)
 
 
 def _unshare(tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -65,10 +33,20 @@ def _unshare(tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def write_safetensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: Any) -> None:
-    """Atomically write ``tensors`` with ``metadata`` (JSON) embedded in the header."""
+    """Atomically write ``tensors`` with ``metadata`` (JSON) embedded in the header.
+
+    Args:
+        path: the ``.safetensors`` file to write.
+        tensors: the tensors by name (moved to the CPU; tied weights are copied).
+        metadata: the robustseg metadata, written as :func:`robustseg._atomic.json_text`.
+
+    Raises:
+        TypeError: ``metadata`` holds a value that is not JSON, naming where it sits.
+        RobustSegError: the file cannot be written, naming ``path``.
+    """
     from safetensors.torch import save
 
-    data = save(_unshare(tensors), metadata={METADATA_KEY: dumps(metadata)})
+    data = save(_unshare(tensors), metadata={METADATA_KEY: json_text(metadata)})
     atomic_write_bytes(path, data)
 
 
@@ -124,17 +102,3 @@ def read_safetensors(
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"Checkpoint file '{path}' has corrupt metadata: {exc}") from None
     return tensors, metadata
-
-
-def read_json(path: Path) -> Any:
-    """Parse a JSON file.
-
-    Raises:
-        CheckpointError: missing or unparsable, naming the file.
-    """
-    try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CheckpointError(f"File '{path}' does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"File '{path}' is corrupt: {exc}") from None

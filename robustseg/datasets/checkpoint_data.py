@@ -7,7 +7,7 @@ with which arguments (:func:`training_data_metadata`); ``robustseg eval`` and
 otherwise.
 
 Example:
-    >>> from robustseg.engine.checkpoint_data import checkpoint_data, training_data_metadata
+    >>> from robustseg.datasets.checkpoint_data import checkpoint_data, training_data_metadata
     >>> metadata = training_data_metadata("synthetic-indoor", {"image_size": 32, "augment": True})
     >>> data = checkpoint_data(metadata, split="test", overrides={"num_items": 2})
     >>> data.name, data.kwargs, len(data.dataset)
