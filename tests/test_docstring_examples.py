@@ -20,7 +20,7 @@ MODULES = [
     "robustseg.datasets.synthetic.indoor",
     "robustseg.models.sliding_window",
     "robustseg.models.activation_checkpointing",
-    "robustseg.engine.training",
+    "robustseg.engine.train_api",
     "robustseg.defenses.as_is",
 ]
 

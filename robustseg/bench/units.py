@@ -67,7 +67,7 @@ def train_one(
         to the output directory).
     """
     from robustseg.engine import TrainConfig, TrainResult, build_model, prepare_as_is, train
-    from robustseg.engine.training import BEST
+    from robustseg.engine.train_api import BEST
 
     config = prep.config
     train_hash = prep.keys.train_hash(model_spec, defense_spec)

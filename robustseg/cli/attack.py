@@ -170,7 +170,7 @@ def _fit_first(
     it was loaded) and save it under ``out``; what to record. ``None`` for other attacks."""
     from robustseg.attacks.fitted import FittedAttack
     from robustseg.cli._fitting import ready_fitted
-    from robustseg.engine.distributed import resolve_device
+    from robustseg.engine import resolve_device
     from robustseg.registry import DATASETS
 
     if not isinstance(adversary, FittedAttack):

@@ -7,13 +7,6 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from robustseg.bench.config import (
-    BenchConfig,
-    from_mapping,
-    load_config,
-    quick_config,
-    quick_keeps,
-)
 from robustseg.cli._options import (
     DataRootOption,
     ImageSizeOption,
@@ -25,6 +18,7 @@ from robustseg.cli.eval import MaxMemoryOption
 from robustseg.errors import ConfigError
 
 if TYPE_CHECKING:
+    from robustseg.bench.config import BenchConfig
     from robustseg.bench.results import BenchResults
 
 _QUICK_HELP = (
@@ -174,6 +168,14 @@ def bench_settings(config: Path | None, flags: dict[str, Any], *, quick: bool) -
     Raises:
         ConfigError: a bad file, key or value.
     """
+    from robustseg.bench.config import (
+        BenchConfig,
+        from_mapping,
+        load_config,
+        quick_config,
+        quick_keeps,
+    )
+
     base = load_config(config) if config is not None else None
     if quick:
         kept = quick_keeps(base) if base is not None else []

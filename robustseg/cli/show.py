@@ -11,14 +11,15 @@ failed checks of each.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from robustseg.bench.results import BenchResults, eps_label, format_value
+if TYPE_CHECKING:
+    from robustseg.bench.results import BenchResults
 
 
 def _side_by_side(
@@ -28,6 +29,8 @@ def _side_by_side(
     theirs: dict[str, list[float | None]],
 ) -> Table:
     """``left | right (right - left)`` per cell; a row or value the right lacks is ``-``."""
+    from robustseg.bench.results import format_value
+
     table = Table(title=escape(title))
     table.add_column("defense", style="bold")
     for name in header:
@@ -44,6 +47,7 @@ def _side_by_side(
 
 def _compare(results: BenchResults, right: BenchResults, where: str) -> list[Table]:
     """The L-p mIoU matrices, then every threat-family table, of both results."""
+    from robustseg.bench.results import eps_label
     from robustseg.report.headline import matrix_title
     from robustseg.report.threats import family_tables
 
@@ -83,6 +87,7 @@ def show(
     ] = None,
 ) -> None:
     """Print the matrices of a bench result; with two directories, the difference."""
+    from robustseg.bench.results import BenchResults
     from robustseg.report import print_matrices
     from robustseg.report.diagnostics import warning_messages
 

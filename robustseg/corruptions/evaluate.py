@@ -23,7 +23,8 @@ from torch.utils.data import Dataset
 from robustseg.corruptions import CORRUPTIONS
 from robustseg.corruptions.base import SEVERITIES, Corruption, check_severity
 from robustseg.corruptions.common import COMMON
-from robustseg.engine.evaluation import EvalResult, evaluate
+from robustseg.engine.eval_result import EvalResult
+from robustseg.engine.evaluation import evaluate
 from robustseg.errors import ConfigError
 from robustseg.validation import check_int
 

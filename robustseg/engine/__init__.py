@@ -16,12 +16,38 @@ Example:
     True
 """
 
-from robustseg.engine.config import TrainConfig
-from robustseg.engine.distributed import resolve_device
-from robustseg.engine.evaluation import EvalResult, evaluate
-from robustseg.engine.training import TrainResult, prepare_as_is, train
-from robustseg.models.build import build_model, model_spec
-from robustseg.models.checkpoint import load_model, load_state, read_metadata, save_model
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from robustseg.engine.config import TrainConfig
+    from robustseg.engine.device import resolve_device
+    from robustseg.engine.eval_result import EvalResult
+    from robustseg.engine.evaluation import evaluate
+    from robustseg.engine.train_api import prepare_as_is, train
+    from robustseg.engine.train_result import TrainResult
+    from robustseg.models.build import build_model, model_spec
+    from robustseg.models.checkpoint import load_model, load_state, read_metadata, save_model
+
+# Where each public name lives. Imported at first access, so that importing a light
+# submodule (``robustseg.engine.config``: the CLI reads it for ``--help``) loads no torch.
+_HOMES = {
+    "EvalResult": "robustseg.engine.eval_result",
+    "TrainConfig": "robustseg.engine.config",
+    "TrainResult": "robustseg.engine.train_result",
+    "build_model": "robustseg.models.build",
+    "evaluate": "robustseg.engine.evaluation",
+    "load_model": "robustseg.models.checkpoint",
+    "load_state": "robustseg.models.checkpoint",
+    "model_spec": "robustseg.models.build",
+    "prepare_as_is": "robustseg.engine.train_api",
+    "read_metadata": "robustseg.models.checkpoint",
+    "resolve_device": "robustseg.engine.device",
+    "save_model": "robustseg.models.checkpoint",
+    "train": "robustseg.engine.train_api",
+}
 
 __all__ = [
     "EvalResult",
@@ -38,3 +64,15 @@ __all__ = [
     "save_model",
     "train",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOMES:
+        value = getattr(importlib.import_module(_HOMES[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'robustseg.engine' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_HOMES])

@@ -24,7 +24,7 @@ from robustseg.errors import CheckpointError
 from robustseg.models.checkpoint import load_state, read_metadata, save_model
 from robustseg.models.safetensors_file import read_safetensors, write_safetensors
 
-# The file names (re-exported by robustseg.engine.training, which documents them).
+# The file names (re-exported by robustseg.engine.train_api, which documents them).
 LAST = "last.safetensors"
 STATE = "last.state.safetensors"
 PREVIOUS_STATE = "previous.state.safetensors"

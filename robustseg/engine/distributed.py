@@ -1,4 +1,4 @@
-"""torch.distributed plumbing: the process group, rank helpers, shards and collectives.
+"""torch.distributed plumbing: the process group, rank helpers and collectives.
 
 robustseg runs as one plain process unless it is started by ``torchrun`` (or anything else
 that sets the ``torch.distributed`` environment variables ``RANK``, ``WORLD_SIZE``,
@@ -8,25 +8,21 @@ that sets the ``torch.distributed`` environment variables ``RANK``, ``WORLD_SIZE
 
 - backend ``cpu:gloo,cuda:nccl`` when CUDA is available (CUDA tensors go over NCCL, CPU
   tensors and pickled objects over gloo), plain ``gloo`` on CPU-only machines;
-- each rank uses ``cuda:LOCAL_RANK`` (see :func:`resolve_device`);
+- each rank uses ``cuda:LOCAL_RANK`` (see :func:`robustseg.engine.device.resolve_device`);
 - the group is destroyed at interpreter exit.
 
 Without ``WORLD_SIZE`` (or with ``WORLD_SIZE=1``) nothing here creates a group and every
 helper answers as for a single process (rank 0 of 1), so library code can call them
 unconditionally.
 
-Shards: evaluation splits the *batches* a single process would run (contiguous runs of
-whole batches per rank, :func:`shard_batches`), so every rank computes exactly the batches
-one process would have computed, bit for bit, and the gathered per-image results equal the
-single-process ones. Training uses :class:`ShardedBatchSampler`: the global batches of a
-single process (same seeded order), each rank taking its contiguous slice of every batch.
+Which batches each rank runs is :mod:`robustseg.engine.loaders`' concern
+(:func:`~robustseg.engine.loaders.shard_batches`,
+:class:`~robustseg.engine.loaders.ShardedBatchSampler`).
 
 Example:
     >>> from robustseg.engine import distributed
     >>> distributed.is_distributed(), distributed.rank(), distributed.world_size()
     (False, 0, 1)
-    >>> distributed.shard_batches(7, 2, rank=1, world=2)
-    [[4, 5], [6]]
 """
 
 from __future__ import annotations
@@ -35,19 +31,16 @@ import atexit
 import datetime
 import logging
 import os
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Sampler
 
 from robustseg.errors import ConfigError, RobustSegError
 
 __all__ = [
-    "DistributedObjective",
-    "ShardedBatchSampler",
     "all_reduce_mean",
     "barrier",
     "broadcast_object",
@@ -59,9 +52,7 @@ __all__ = [
     "local_rank",
     "rank",
     "requested_world_size",
-    "resolve_device",
     "run_on_main",
-    "shard_batches",
     "sync_buffers",
     "world_size",
 ]
@@ -199,47 +190,6 @@ def barrier() -> None:
         dist.barrier()
 
 
-def resolve_device(device: str | torch.device) -> torch.device:
-    """The device this process uses: ``"auto"`` and strings checked, ``cuda:LOCAL_RANK`` in a group.
-
-    ``"auto"`` means CUDA when available, else CPU. In a process group (``torchrun``) a CUDA
-    device without index becomes ``cuda:LOCAL_RANK``, so every rank of a node uses its own GPU;
-    an explicit ``cuda:N`` and the CPU are kept. Resolving a resolved device again gives the
-    same device.
-
-    Args:
-        device: ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a :class:`torch.device`.
-
-    Returns:
-        The device.
-
-    Raises:
-        ConfigError: an unknown device string, or CUDA asked for but not available.
-
-    Example:
-        >>> from robustseg.engine import resolve_device
-        >>> resolve_device("cpu")
-        device(type='cpu')
-    """
-    if isinstance(device, torch.device):
-        resolved = device
-    elif device == "auto":
-        resolved = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        try:
-            resolved = torch.device(device)
-        except (RuntimeError, TypeError):
-            raise ConfigError(
-                "Expected argument `device` to be 'auto', 'cpu', 'cuda' or 'cuda:N', "
-                f"but got {device!r}"
-            ) from None
-        if resolved.type == "cuda" and not torch.cuda.is_available():
-            raise ConfigError(f"Device '{device}' was asked for, but CUDA is not available")
-    if is_distributed() and resolved.type == "cuda" and resolved.index is None:
-        return torch.device("cuda", local_rank())
-    return resolved
-
-
 def broadcast_object(obj: T, src: int = 0) -> T:
     """``obj`` of rank ``src`` on every rank (pickled; returns ``obj`` without a group).
 
@@ -341,114 +291,3 @@ def sync_buffers(module: nn.Module) -> None:
         return
     for buffer in module.buffers():
         dist.broadcast(buffer.data, src=0)
-
-
-def shard_batches(n: int, batch_size: int, *, rank: int, world: int) -> list[list[int]]:
-    """The evaluation batches of one rank: a contiguous run of a single process's batches.
-
-    One process would run ``[0, b), [b, 2b), ...`` (the last batch possibly short); the
-    batches are split into ``world`` contiguous runs whose lengths differ by at most one,
-    so concatenating the ranks' results in rank order gives dataset order.
-
-    Args:
-        n: number of items.
-        batch_size: items per batch.
-        rank: this rank.
-        world: number of ranks.
-
-    Returns:
-        The batches (lists of dataset indices) of ``rank``; empty when there are fewer
-        batches than ranks.
-    """
-    batches = [list(range(s, min(s + batch_size, n))) for s in range(0, n, batch_size)]
-    per, extra = divmod(len(batches), world)
-    start = rank * per + min(rank, extra)
-    return batches[start : start + per + (1 if rank < extra else 0)]
-
-
-class ShardedBatchSampler(Sampler[list[int]]):
-    """This rank's part of the batches a single process would train on.
-
-    The global batches are those of a single process's shuffled DataLoader with a generator
-    seeded ``seed`` (same permutation, same dropped ragged batch); rank ``r`` takes items
-    ``[r * b / world, (r + 1) * b / world)`` of every global batch of size ``b``, so the
-    union of the ranks' batches of step ``k`` is exactly the single-process batch ``k``.
-
-    Args:
-        n: number of items.
-        batch_size: the global batch size (a multiple of ``world``).
-        seed: the seed of the single-process loader's generator.
-        rank: this rank.
-        world: number of ranks.
-
-    Raises:
-        ConfigError: ``batch_size`` is not a multiple of ``world``.
-    """
-
-    def __init__(self, n: int, batch_size: int, *, seed: int, rank: int, world: int) -> None:
-        if batch_size % world:
-            raise ConfigError(
-                f"Expected the batch size ({batch_size}) to be a multiple of the number of "
-                f"processes ({world}) for distributed training",
-                hint="the batch size is global: each process gets batch_size / WORLD_SIZE",
-            )
-        self.n = n
-        self.batch_size = batch_size
-        self.seed = seed
-        self.rank = rank
-        self.world = world
-
-    def global_batches(self) -> list[list[int]]:
-        """The single-process batches (same draws from the same seeded generator)."""
-        generator = torch.Generator()
-        generator.manual_seed(self.seed)
-        loader: DataLoader[Any] = DataLoader(
-            range(self.n),  # type: ignore[arg-type]
-            batch_size=self.batch_size,
-            shuffle=True,
-            drop_last=True,
-            generator=generator,
-        )
-        return [batch.tolist() for batch in loader]
-
-    def __iter__(self) -> Iterator[list[int]]:
-        local = self.batch_size // self.world
-        for batch in self.global_batches():
-            yield batch[self.rank * local : (self.rank + 1) * local]
-
-    def __len__(self) -> int:
-        return self.n // self.batch_size
-
-
-class DistributedObjective(nn.Module):
-    """A defense's training loss as a module, so that DDP can wrap the whole objective.
-
-    ``DistributedDataParallel(DistributedObjective(model, defense))`` runs
-    ``defense.loss(model, ...)`` inside DDP's forward: the defense calls ``model.forward``,
-    ``forward_features`` (forward hooks) and its training attack on the plain model as
-    usual, however many forward passes it needs, and DDP prepares one gradient all-reduce
-    for the backward of the returned loss. (Calling the plain model outside DDP's forward
-    would silently skip the all-reduce; calling the attack through DDP's forward would leave
-    a reduction pending, since an attack only takes gradients with respect to the images.)
-
-    Args:
-        model: the model being trained (its parameters are this module's).
-        defense: the defense (``loss(model, images, labels, sample_ids=...)``).
-    """
-
-    def __init__(self, model: nn.Module, defense: Any) -> None:
-        super().__init__()
-        self.model = model
-        self.__dict__["defense"] = defense  # not a submodule, whatever its type
-
-    def forward(
-        self,
-        images: torch.Tensor,
-        labels: torch.Tensor,
-        sample_ids: Sequence[int] | None = None,
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """``defense.loss(model, images, labels, sample_ids=sample_ids)``."""
-        loss, logs = self.__dict__["defense"].loss(
-            self.model, images, labels, sample_ids=sample_ids
-        )
-        return loss, logs

@@ -1,94 +1,56 @@
-"""The :class:`Trainer` behind :func:`robustseg.engine.train`, and :class:`TrainResult`.
+"""The :class:`Trainer` behind :func:`robustseg.engine.train`: the steps of one training run.
 
 One method per concern: setting up the model, the optimisation and the batches
 (``__init__``), resuming a run folder (:meth:`Trainer._resume`), wrapping the objective for
 ``DistributedDataParallel`` (:meth:`Trainer._objective`), one epoch
 (:meth:`Trainer._train_epoch`), one step with its finite-loss check (:meth:`Trainer._step`),
 validation with early stopping (:meth:`Trainer._validate`) and writing the checkpoints
-(:meth:`Trainer._write`). :mod:`robustseg.engine.training` documents what a run does.
+(:meth:`Trainer._write`). :mod:`robustseg.engine.train_api` documents what a run does;
+:class:`~robustseg.engine.train_result.TrainResult` is what it returns.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import random
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from robustseg._atomic import json_text
 from robustseg.engine import distributed as _dist
+from robustseg.engine._autocast import autocast
+from robustseg.engine._ddp_objective import DistributedObjective
 from robustseg.engine._early_stopping import EarlyStopping
 from robustseg.engine._fingerprint import fingerprint, run_hash
 from robustseg.engine._freezing import Frozen
 from robustseg.engine._optimization import Optimization
 from robustseg.engine._progress import ProgressBar, format_terms
-from robustseg.engine._run_folder import BEST, LAST, resume, write_epoch, write_metrics
-from robustseg.engine._runtime import autocast, count_batches, make_loader, seed_everything
+from robustseg.engine._run_folder import resume, write_epoch, write_metrics
 from robustseg.engine.config import TrainConfig
-from robustseg.engine.distributed import resolve_device
+from robustseg.engine.device import resolve_device
 from robustseg.engine.evaluation import evaluate
+from robustseg.engine.loaders import (
+    ShardedBatchSampler,
+    check_global_batch,
+    count_batches,
+    make_loader,
+)
+from robustseg.engine.train_result import TrainResult
 from robustseg.errors import ConfigError, NumericalError
 from robustseg.seeding import derive_seed
 
 __all__ = ["TrainResult", "Trainer"]
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class TrainResult:
-    """What :func:`~robustseg.engine.train` did.
-
-    Attributes:
-        model: the trained model (the state after the last completed epoch; the best
-            epoch's weights are in ``best_checkpoint``).
-        history: one record per completed epoch (also of earlier, resumed-from calls):
-            ``epoch``, ``steps``, ``lr`` (of the epoch's last step), ``seconds``, ``train``
-            (mean of each loss term), ``skipped_steps``, and ``val_miou`` /
-            ``val_pixel_accuracy`` with a validation set.
-        epochs_completed: epochs completed in total.
-        best_epoch: the epoch (1-based) of the best validation mIoU (the last epoch without a
-            validation set).
-        best_metric: that mIoU (``None`` without a validation set).
-        stopped_early: whether early stopping ended the run.
-        resumed_from: epochs that were already completed when this call started.
-        config_hash: the hash identifying the configuration.
-        out_dir: the output folder, or ``None``.
-        seconds: wall time of this call.
-    """
-
-    model: nn.Module
-    history: list[dict[str, Any]] = field(default_factory=list)
-    epochs_completed: int = 0
-    best_epoch: int | None = None
-    best_metric: float | None = None
-    stopped_early: bool = False
-    resumed_from: int = 0
-    config_hash: str = ""
-    out_dir: Path | None = None
-    seconds: float = 0.0
-
-    @property
-    def epochs_run(self) -> int:
-        """Epochs run by this call (``epochs_completed - resumed_from``)."""
-        return self.epochs_completed - self.resumed_from
-
-    @property
-    def last_checkpoint(self) -> Path | None:
-        """``out_dir/last.safetensors`` when there is an output folder."""
-        return self.out_dir / LAST if self.out_dir is not None else None
-
-    @property
-    def best_checkpoint(self) -> Path | None:
-        """``out_dir/best.safetensors`` when there is an output folder."""
-        return self.out_dir / BEST if self.out_dir is not None else None
 
 
 @dataclass
@@ -256,13 +218,8 @@ class Trainer:
     def _batch_size(self) -> int:
         """The global batch size: at most the training set, a multiple of the processes."""
         batch_size = min(self.config.batch_size, self.train_len)
-        world = _dist.world_size()
-        if self.distributed and batch_size % world:
-            raise ConfigError(
-                f"Expected `batch_size` ({batch_size}) to be a multiple of the number of "
-                f"processes ({world}) for distributed training",
-                hint="the batch size is global: each process gets batch_size / WORLD_SIZE",
-            )
+        if self.distributed:
+            check_global_batch(batch_size, _dist.world_size())
         return batch_size
 
     def _objective(self) -> nn.Module | None:
@@ -270,7 +227,7 @@ class Trainer:
         if not self.distributed:
             return None
         return torch.nn.parallel.DistributedDataParallel(
-            _dist.DistributedObjective(self.model, self.defense),
+            DistributedObjective(self.model, self.defense),
             device_ids=[self.device.index] if self.device.type == "cuda" else None,
             # A defense may leave parameters without gradient (e.g. a head it does not use).
             find_unused_parameters=True,
@@ -331,7 +288,7 @@ class Trainer:
         set_epoch = getattr(self.train_set, "set_epoch", None)
         if callable(set_epoch):
             set_epoch(epoch)
-        shards = _dist.ShardedBatchSampler(
+        shards = ShardedBatchSampler(
             self.train_len,
             self.batch_size,
             seed=epoch_seed,
@@ -472,6 +429,13 @@ class Trainer:
             "history": self.history,
         }
         write_epoch(self.folder, self.model, self.optimization, meta, best=best)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python's ``random``, numpy's global RNG and torch (CPU and every CUDA device)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
 
 
 def _check_trains(defense: Any) -> None:

@@ -21,8 +21,9 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from robustseg import ATTACKS, DEFENSES
-from robustseg.engine import TrainConfig, distributed, evaluate, resolve_device, train
-from robustseg.engine._runtime import make_loader
+from robustseg.engine import TrainConfig, distributed, evaluate, loaders, resolve_device, train
+from robustseg.engine import device as device_module
+from robustseg.engine.loaders import make_loader
 from robustseg.errors import ConfigError
 from robustseg.models import wrap_module
 
@@ -122,7 +123,7 @@ def test_single_process_helpers_without_group() -> None:
 
 
 def test_one_resolve_device() -> None:
-    assert distributed.resolve_device is resolve_device
+    assert device_module.resolve_device is resolve_device
     assert resolve_device("cpu") == resolve_device(torch.device("cpu")) == torch.device("cpu")
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
     # Without a group a device is kept as it is (LOCAL_RANK only counts under torchrun).
@@ -136,7 +137,7 @@ def test_one_resolve_device() -> None:
 
 def test_shard_batches_cover_the_batches_in_order() -> None:
     for n, batch, world in [(7, 2, 2), (7, 3, 2), (1, 4, 2), (10, 1, 3), (5, 2, 4)]:
-        shards = [distributed.shard_batches(n, batch, rank=r, world=world) for r in range(world)]
+        shards = [loaders.shard_batches(n, batch, rank=r, world=world) for r in range(world)]
         flat = [b for shard in shards for b in shard]
         assert flat == [list(range(s, min(s + batch, n))) for s in range(0, n, batch)]
         sizes = [len(s) for s in shards]
@@ -155,12 +156,10 @@ def test_sharded_sampler_slices_the_single_process_batches() -> None:
         pin_memory=False,
     )
     single = [index.tolist() for _, _, index in loader]
-    ranks = [
-        list(distributed.ShardedBatchSampler(10, 4, seed=123, rank=r, world=2)) for r in range(2)
-    ]
+    ranks = [list(loaders.ShardedBatchSampler(10, 4, seed=123, rank=r, world=2)) for r in range(2)]
     assert [a + b for a, b in zip(*ranks, strict=True)] == single
     with pytest.raises(ConfigError, match=r"batch size \(5\).*processes \(2\)"):
-        distributed.ShardedBatchSampler(10, 5, seed=0, rank=0, world=2)
+        loaders.ShardedBatchSampler(10, 5, seed=0, rank=0, world=2)
 
 
 def test_init_names_missing_variable(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -17,8 +17,7 @@ from robustseg import DATASETS, DEFENSES
 from robustseg.datasets import size_batches
 from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
 from robustseg.engine import TrainConfig, build_model, evaluate, train
-from robustseg.engine._runtime import count_batches, eval_shard, make_loader
-from robustseg.engine.distributed import shard_batches
+from robustseg.engine.loaders import count_batches, eval_shard, make_loader, shard_batches
 from robustseg.errors import ConfigError, DataError
 
 # Interleaved sizes (as files sorted by name often are): 9 images of 3 sizes.

@@ -9,7 +9,7 @@ from test_distributed import bn_model, run_ranks
 from torch.utils.data import Dataset
 
 from robustseg.engine import evaluate
-from robustseg.engine._runtime import eval_shard
+from robustseg.engine.loaders import eval_shard
 
 SIZES = [(32, 32), (32, 32), (24, 40), (24, 40), (24, 40), (32, 32), (16, 48)]
 

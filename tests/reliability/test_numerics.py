@@ -184,7 +184,7 @@ def test_bench_surfaces_a_model_that_is_nan_at_evaluation(tmp_path: Path) -> Non
 
 # --------------------------------------------------------------------------- mixed precision
 def test_scaler_step_counts_skipped_steps_on_cpu() -> None:
-    from robustseg.engine.training import scaler_step
+    from robustseg.engine._optimization import scaler_step
 
     param = nn.Parameter(torch.full((4,), 1e-30))
     optimizer = torch.optim.SGD([param], lr=0.1)

@@ -1,4 +1,10 @@
-"""Seeding, autocast and the DataLoader plumbing shared by train and evaluate.
+"""The batches train and evaluate run: DataLoaders, and each rank's share of the batches.
+
+Shards: evaluation splits the *batches* a single process would run (contiguous runs of
+whole batches per rank, :func:`shard_batches`), so every rank computes exactly the batches
+one process would have computed, bit for bit, and the gathered per-image results equal the
+single-process ones. Training uses :class:`ShardedBatchSampler`: the global batches of a
+single process (same seeded order), each rank taking its contiguous slice of every batch.
 
 :func:`make_loader` batches a dataset whose images differ in size (``image_size="native"``
 on a folder of mixed sizes) by size, with
@@ -8,36 +14,28 @@ batch of mixed sizes with a message naming the items, where the stacking error w
 
 from __future__ import annotations
 
-import contextlib
 import random
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, default_collate
+from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from robustseg.datasets.size_batches import SizeBatchSampler, image_sizes
-from robustseg.engine.distributed import shard_batches
-from robustseg.errors import DataError
+from robustseg.errors import ConfigError, DataError
 
 __all__ = [
     "IndexedDataset",
-    "autocast",
+    "ShardedBatchSampler",
+    "check_global_batch",
     "collate",
     "count_batches",
     "eval_shard",
     "make_loader",
-    "seed_everything",
+    "shard_batches",
     "worker_init_fn",
 ]
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python's ``random``, numpy's global RNG and torch (CPU and every CUDA device)."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 def worker_init_fn(worker_id: int) -> None:
@@ -166,7 +164,7 @@ def count_batches(
 def eval_shard(dataset: Dataset[Any], batch_size: int, *, rank: int, world: int) -> list[list[int]]:
     """The evaluation batches of ``rank`` out of ``world``, for images of any sizes.
 
-    Images of one size: :func:`robustseg.engine.distributed.shard_batches`. Mixed sizes:
+    Images of one size: :func:`shard_batches`. Mixed sizes:
     the unshuffled batches of :func:`make_loader` (runs of one size, in dataset order) cut
     into ``world`` contiguous parts whose numbers of batches differ by at most one, so the
     ranks' batches in rank order are still in dataset order.
@@ -189,9 +187,87 @@ def eval_shard(dataset: Dataset[Any], batch_size: int, *, rank: int, world: int)
     return batches[rank * len(batches) // world : (rank + 1) * len(batches) // world]
 
 
-def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[Any]:
-    """Mixed precision for ``device`` (float16 on CUDA, bfloat16 elsewhere) or a no-op."""
-    if not enabled:
-        return contextlib.nullcontext()
-    dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
-    return torch.autocast(device_type=device.type, dtype=dtype)
+def shard_batches(n: int, batch_size: int, *, rank: int, world: int) -> list[list[int]]:
+    """The evaluation batches of one rank: a contiguous run of a single process's batches.
+
+    One process would run ``[0, b), [b, 2b), ...`` (the last batch possibly short); the
+    batches are split into ``world`` contiguous runs whose lengths differ by at most one,
+    so concatenating the ranks' results in rank order gives dataset order.
+
+    Args:
+        n: number of items.
+        batch_size: items per batch.
+        rank: this rank.
+        world: number of ranks.
+
+    Returns:
+        The batches (lists of dataset indices) of ``rank``; empty when there are fewer
+        batches than ranks.
+    """
+    batches = [list(range(s, min(s + batch_size, n))) for s in range(0, n, batch_size)]
+    per, extra = divmod(len(batches), world)
+    start = rank * per + min(rank, extra)
+    return batches[start : start + per + (1 if rank < extra else 0)]
+
+
+def check_global_batch(batch_size: int, world: int) -> None:
+    """Refuse a global batch that does not split evenly over the ``world`` processes.
+
+    Raises:
+        ConfigError: ``batch_size`` is not a multiple of ``world``, naming both.
+    """
+    if batch_size % world:
+        raise ConfigError(
+            f"Expected the batch size ({batch_size}) to be a multiple of the number of "
+            f"processes ({world}) for distributed training",
+            hint="the batch size is global: each process gets batch_size / WORLD_SIZE",
+        )
+
+
+class ShardedBatchSampler(Sampler[list[int]]):
+    """This rank's part of the batches a single process would train on.
+
+    The global batches are those of a single process's shuffled DataLoader with a generator
+    seeded ``seed`` (same permutation, same dropped ragged batch); rank ``r`` takes items
+    ``[r * b / world, (r + 1) * b / world)`` of every global batch of size ``b``, so the
+    union of the ranks' batches of step ``k`` is exactly the single-process batch ``k``.
+
+    Args:
+        n: number of items.
+        batch_size: the global batch size (a multiple of ``world``).
+        seed: the seed of the single-process loader's generator.
+        rank: this rank.
+        world: number of ranks.
+
+    Raises:
+        ConfigError: ``batch_size`` is not a multiple of ``world``.
+    """
+
+    def __init__(self, n: int, batch_size: int, *, seed: int, rank: int, world: int) -> None:
+        check_global_batch(batch_size, world)
+        self.n = n
+        self.batch_size = batch_size
+        self.seed = seed
+        self.rank = rank
+        self.world = world
+
+    def global_batches(self) -> list[list[int]]:
+        """The single-process batches (same draws from the same seeded generator)."""
+        generator = torch.Generator()
+        generator.manual_seed(self.seed)
+        loader: DataLoader[Any] = DataLoader(
+            range(self.n),  # type: ignore[arg-type]
+            batch_size=self.batch_size,
+            shuffle=True,
+            drop_last=True,
+            generator=generator,
+        )
+        return [batch.tolist() for batch in loader]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        local = self.batch_size // self.world
+        for batch in self.global_batches():
+            yield batch[self.rank * local : (self.rank + 1) * local]
+
+    def __len__(self) -> int:
+        return self.n // self.batch_size

@@ -1,4 +1,6 @@
-"""The training loop: :func:`train` (a thin call of :class:`~robustseg.engine.trainer.Trainer`).
+"""The training API: :func:`train` and :func:`prepare_as_is`, and the run folder they write.
+
+:func:`train` is a thin call of :class:`~robustseg.engine.trainer.Trainer`.
 
 SGD with momentum and weight decay (or AdamW: ``TrainConfig.optimizer``), a learning rate
 updated every step (``TrainConfig.schedule``; the default poly schedule is
@@ -34,7 +36,7 @@ Distributed (``torchrun``, see :mod:`robustseg.engine.distributed`): every rank 
 :func:`train`; the objective runs inside ``DistributedDataParallel`` (gradients averaged over
 the ranks), ``config.batch_size`` is the *global* batch (a multiple of ``WORLD_SIZE``) and
 each rank takes its slice of every single-process batch
-(:class:`~robustseg.engine.distributed.ShardedBatchSampler`) with the same ``sample_ids``, so
+(:class:`~robustseg.engine.loaders.ShardedBatchSampler`) with the same ``sample_ids``, so
 the attacks see the same per-image seeds as in one process. BatchNorm becomes SyncBatchNorm
 on CUDA; on CPU (gloo) it stays per-rank BatchNorm (statistics of the local batch; rank 0's
 running statistics are broadcast). Rank 0 alone resumes, writes checkpoints and
@@ -53,10 +55,10 @@ from torch.utils.data import Dataset
 
 from robustseg._atomic import make_dirs
 from robustseg.engine._fingerprint import initial_weights
-from robustseg.engine._optimization import scaler_step
 from robustseg.engine._run_folder import BEST, LAST, METRICS, PREVIOUS_STATE, STATE
 from robustseg.engine.config import TrainConfig
-from robustseg.engine.trainer import Trainer, TrainResult
+from robustseg.engine.train_result import TrainResult
+from robustseg.engine.trainer import Trainer
 from robustseg.models.checkpoint import save_model
 from robustseg.registry import DEFENSES
 
@@ -69,7 +71,6 @@ __all__ = [
     "TrainResult",
     "Trainer",
     "prepare_as_is",
-    "scaler_step",
     "train",
 ]
 
