@@ -100,11 +100,13 @@ def json_ready(obj: Any) -> Any:
     - non-finite floats (NaN, +-inf) become ``null``: the files are standard JSON that any
       parser (browsers, ``jq``) reads;
     - tuples become lists, paths become POSIX strings, NumPy and torch scalars and arrays
-      become numbers and lists, mapping keys become strings;
-    - anything else is refused (never written as its ``str()``).
+      become numbers and lists, torch dtypes and devices become their names
+      (``"torch.float32"``, ``"cuda:0"``), mapping keys become strings;
+    - anything else is refused (never written as its ``str()`` or ``repr()``).
 
     Raises:
-        TypeError: a value of another type, naming the type and where it sits.
+        TypeError: a value of another type, naming the type and where it sits (the key
+            path from the top, e.g. ``value['model']['kwargs']['net']``).
 
     Example:
         >>> json_ready({"eps": (0.01, float("nan")), "out": PurePath("r")})
@@ -124,8 +126,11 @@ def _ready(obj: Any, where: str) -> Any:
         return [_ready(v, f"{where}[{i}]") for i, v in enumerate(obj)]
     if isinstance(obj, PurePath):
         return obj.as_posix()
+    library = type(obj).__module__.split(".")[0]
+    if library == "torch" and type(obj).__name__ in ("dtype", "device"):
+        return str(obj)
     tolist = getattr(obj, "tolist", None)  # NumPy / torch scalars and arrays
-    if callable(tolist) and type(obj).__module__.split(".")[0] in ("numpy", "torch"):
+    if callable(tolist) and library in ("numpy", "torch"):
         return _ready(tolist(), where)
     raise TypeError(
         f"Expected JSON-serialisable values, but {where} is a {type(obj).__name__}: {obj!r}"

@@ -6,6 +6,11 @@ and ``smp`` (any segmentation-models-pytorch architecture, optionally from a wei
 and ``module`` (your own ``nn.Module``, see :func:`wrap_module`). Every registered factory
 has a ``tiny_kwargs`` dict giving a CPU-test-sized configuration. transformers and smp are
 imported only when a model is built.
+
+Persistence lives here too: :mod:`robustseg.models.build` (``build_model`` from a registry
+spec, ``model_spec``) and :mod:`robustseg.models.checkpoint` (``save_model``, ``load_model``,
+``load_state``, ``read_metadata``; safetensors files in :mod:`robustseg.models.safetensors_file`).
+:mod:`robustseg.engine` re-exports them, and this package never imports the engine.
 """
 
 from robustseg.models import checkpoint_entry, factory, torchscript

@@ -180,3 +180,17 @@ def test_model_made_by_the_registry_reloads_from_its_checkpoint(tmp_path: Path) 
     x = torch.rand(1, 3, 32, 32)
     with torch.no_grad():
         assert torch.equal(model(x), again(x))
+
+
+def test_metadata_follows_the_one_json_policy(tmp_path: Path) -> None:
+    model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
+    extra = {"dtype": torch.float16, "shape": (2, 3), "lr": torch.tensor(0.5), "nan": float("nan")}
+    path = save_model(model, tmp_path / "m.safetensors", metadata={"extra": extra})
+    written = json.loads(path.with_suffix(".json").read_text())["extra"]
+    assert written == {"dtype": "torch.float16", "shape": [2, 3], "lr": 0.5, "nan": None}
+    assert read_metadata(path)["extra"] == written
+    with pytest.raises(TypeError, match=r"\['extra'\]\['net'\] is a Linear"):
+        save_model(
+            model, tmp_path / "bad.safetensors", metadata={"extra": {"net": torch.nn.Linear(1, 1)}}
+        )
+    assert not (tmp_path / "bad.safetensors").exists()
