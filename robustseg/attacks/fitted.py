@@ -65,10 +65,10 @@ from torch import Tensor, nn
 
 from robustseg._precision import amp_context
 from robustseg.attacks._fit_batches import cycle_batches, model_device, unpack_batch
-from robustseg.attacks._forward import CheckedForward, attack_guard
 from robustseg.attacks.base import Attack
 from robustseg.attacks.checks import check_attack_images, check_labels
 from robustseg.attacks.fitted_files import load_state, save_state
+from robustseg.attacks.forward import CheckedForward, attack_guard
 from robustseg.errors import ConfigError
 from robustseg.seeding import RandomSource
 from robustseg.validation import check_int

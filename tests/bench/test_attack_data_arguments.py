@@ -9,8 +9,8 @@ import pytest
 
 from robustseg import DATASETS
 from robustseg.attacks.creation import create_attack, data_arguments
+from robustseg.attacks.for_dataset import attack_for
 from robustseg.bench.components import ComponentSpec
-from robustseg.engine.attack_setup import attack_for
 
 CAMVID = Path(__file__).resolve().parents[3] / "shared" / "data" / "camvid"
 

@@ -10,7 +10,7 @@ from batch_rounding import assert_confusions_match, assert_predictions_match
 
 from robustseg import ATTACKS, DATASETS
 from robustseg.engine import build_model, evaluate
-from robustseg.engine._microbatch import MicroBatcher, estimate_bytes, parse_memory
+from robustseg.engine.microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.errors import ConfigError
 from robustseg.models import SegModel
 

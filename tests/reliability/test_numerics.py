@@ -26,9 +26,9 @@ from robustseg import ATTACKS, DATASETS, DEFENSES, MODELS
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import TrainConfig, build_model, evaluate, train
-from robustseg.engine.checkpoint import save_model
 from robustseg.errors import AttackError, NumericalError, RobustSegError
 from robustseg.models import wrap_module
+from robustseg.models.checkpoint import save_model
 
 
 class Images(SegDataset):
@@ -184,7 +184,7 @@ def test_bench_surfaces_a_model_that_is_nan_at_evaluation(tmp_path: Path) -> Non
 
 # --------------------------------------------------------------------------- mixed precision
 def test_scaler_step_counts_skipped_steps_on_cpu() -> None:
-    from robustseg.engine.training import scaler_step
+    from robustseg.engine._optimization import scaler_step
 
     param = nn.Parameter(torch.full((4,), 1e-30))
     optimizer = torch.optim.SGD([param], lr=0.1)

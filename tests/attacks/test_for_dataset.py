@@ -1,4 +1,4 @@
-"""Attacks set up for a dataset (engine.attack_setup), as eval and attack build them."""
+"""Attacks set up for a dataset (attacks.for_dataset), as eval and attack build them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from robustseg import ATTACKS, DATASETS
-from robustseg.engine.attack_setup import attack_for, check_attack_name
+from robustseg.attacks.for_dataset import attack_for, check_attack_name
 from robustseg.errors import ConfigError, UnknownNameError
 
 
