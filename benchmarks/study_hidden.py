@@ -56,9 +56,10 @@ CENTRE = {
 # ---------------------------------------------------------------------------- running
 def _bench(config: Any) -> None:
     from robustseg.bench import run_bench
+    from robustseg.report import publish_report
 
     print(f"== {config.out}: {len(config.defenses)} defenses, seed {config.seed}", flush=True)
-    run_bench(config, overwrite=True, progress=False)
+    publish_report(run_bench(config, overwrite=True, progress=False), config.out)
 
 
 def _stage1_config(dataset: str) -> Any:

@@ -97,6 +97,7 @@ def config_for(setting: str, seed: int) -> Any:
 def run(settings: list[str], seeds: tuple[int, ...] | None) -> None:
     """Train and attack every (setting, seed); the bench cache skips what is done."""
     from robustseg.bench import run_bench
+    from robustseg.report import publish_report
 
     for setting in settings:
         for seed in SETTINGS[setting][2]:
@@ -104,7 +105,7 @@ def run(settings: list[str], seeds: tuple[int, ...] | None) -> None:
                 continue
             config = config_for(setting, seed)
             print(f"== {config.out}", flush=True)
-            run_bench(config, overwrite=True, progress=False)
+            publish_report(run_bench(config, overwrite=True, progress=False), config.out)
 
 
 #: The budget check: ``sea`` at more iterations per loss on a few models at eps 0.01.

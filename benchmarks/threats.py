@@ -66,6 +66,7 @@ def _checkpoints(run: Path) -> dict[str, Path]:
 def models_of(setting: str) -> dict[str, Path]:
     """Checkpoint of each defense: the SEA study's seed-0 run plus patch-at (trained now)."""
     from robustseg.bench import run_bench
+    from robustseg.report import publish_report
 
     run = study_hidden_sea.ROOT / f"{SETTINGS[setting]}-seed0"
     if not (run / "results.json").exists():
@@ -75,7 +76,7 @@ def models_of(setting: str) -> dict[str, Path]:
     config = study_hidden_sea.config_for(SETTINGS[setting], 0).with_overrides(
         out=str(patch_run), defenses=[PATCH_AT], attacks=[{"name": "pgd"}], eps=[0.0, 0.01]
     )
-    run_bench(config, overwrite=True, progress=False)
+    publish_report(run_bench(config, overwrite=True, progress=False), config.out)
     found.update(_checkpoints(patch_run))
     return found
 

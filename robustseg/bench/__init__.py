@@ -1,4 +1,4 @@
-"""The benchmark grid runner and its reports.
+"""The benchmark grid runner: trains, evaluates and writes the results of a bench grid.
 
 Example:
     >>> from robustseg.bench import BenchConfig, run_bench  # doctest: +SKIP
@@ -21,7 +21,7 @@ __all__ = [
     "run_bench",
 ]
 
-_LAZY = {"run_bench": "robustseg.bench.runner", "BenchResults": "robustseg.bench.results"}
+_LAZY = {"run_bench": "robustseg.bench.runner", "BenchResults": "robustseg.rundir.results"}
 
 
 def __getattr__(name: str) -> Any:

@@ -6,7 +6,7 @@ from the matrices themselves. A cell record carrying ``"dataset_level": {"miou",
 "chosen"}`` (an attack of several runs, such as ``sea``) gives ``dataset_level_miou``.
 Each family's summary rows (``worst-case``, ``worst-case:patch``, ``worst-case:corruption``,
 ``mean-corruption``) are computed here from the cached cells (see
-:mod:`robustseg.bench.results`).
+:mod:`robustseg.rundir.results`).
 """
 
 from __future__ import annotations
@@ -22,21 +22,21 @@ from robustseg._provenance import library_versions, machine_info, stable_hash
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.families import CLEAN, FAMILIES, PlannedCell, attacks_of
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.results import (
+from robustseg.bench.sanity import run_sanity_checks
+from robustseg.bench.units import Cell
+from robustseg.datasets.base import SegDataset
+from robustseg.metrics import mean_image_miou, per_image_miou, scores_from_confusion
+from robustseg.rundir.records import (
     CORRUPTION_WORST,
     MEAN_CORRUPTION,
     PATCH_WORST,
     WORST_CASE,
-    BenchResults,
     CellResult,
     TrainingRecord,
     cell_key,
 )
-from robustseg.bench.sanity import run_sanity_checks
-from robustseg.bench.store import BenchStore
-from robustseg.bench.units import Cell
-from robustseg.datasets.base import SegDataset
-from robustseg.metrics import mean_image_miou, per_image_miou, scores_from_confusion
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["assemble"]
 

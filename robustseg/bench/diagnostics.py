@@ -44,13 +44,14 @@ from torch import Tensor, nn
 from robustseg._modes import eval_mode
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.families import attacks_of, create_attack
-from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
-from robustseg.bench.store import BenchStore
 from robustseg.bench.units import build_attack, evaluate_attack, load_trained
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import scores_from_confusion
+from robustseg.rundir.gallery import main_eps
+from robustseg.rundir.records import WORST_CASE, SanityFinding
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 __all__ = [
     "GRADIENT_FREE",

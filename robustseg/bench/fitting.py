@@ -22,7 +22,7 @@ from torch import nn
 
 from robustseg._atomic import atomic_write
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.store import BenchStore
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["SCENES", "fit_or_load", "save_patch_images"]
 

@@ -10,12 +10,12 @@ import torch
 from robustseg.bench._data import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.bench.families import PlannedCell, attacks_of, check_threats, plan_cells
-from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.identity import CacheKeys, config_hash
 from robustseg.bench.strong import with_strong
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import distributed as _dist
 from robustseg.registry import MODELS, check_arguments
+from robustseg.rundir.gallery import main_eps
 
 __all__ = ["PreparedGrid", "prepare"]
 
@@ -72,7 +72,7 @@ class PreparedGrid:
 
     def is_gallery_cell(self, cell: PlannedCell) -> bool:
         """Whether the report's gallery is captured with this cell: the first L-p attack at
-        the main eps (:func:`~robustseg.bench.gallery_data.main_eps`)."""
+        the main eps (:func:`~robustseg.rundir.gallery.main_eps`)."""
         lp = attacks_of(self.config, "lp")
         return (
             cell.family == "lp"

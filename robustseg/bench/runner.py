@@ -6,6 +6,9 @@ Call it from Python as other teams' pipelines do::
     results = run_bench(BenchConfig(out=Path("runs/x"), epochs=3))
     rows, eps, values = results.matrix("segformer", "pgd")
 
+The runner writes the results (``results.json``); the reports are the report's
+(:func:`robustseg.report.publish_report`, which ``robustseg bench`` calls after it).
+
 Each training and each cell is cached under a key of everything that determines it (see
 :mod:`robustseg.bench.identity`), so a rerun, an interrupted run or a run with more eps
 values redoes nothing that is finished.
@@ -15,27 +18,21 @@ from __future__ import annotations
 
 import logging
 import time
-from pathlib import Path
 
 from rich.console import Console
 
-from robustseg._atomic import atomic_write_json
-from robustseg._provenance import source_digest, stable_hash
 from robustseg.bench import diagnostics
 from robustseg.bench.assemble import assemble
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.grid import PreparedGrid, prepare
-from robustseg.bench.results import BenchResults
 from robustseg.bench.scheduler import Scheduler, SoleBoard, WalkSummary
-from robustseg.bench.store import BenchStore
 from robustseg.engine import distributed as _dist
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["PreparedGrid", "prepare", "run_bench"]
 
 logger = logging.getLogger(__name__)
-
-#: The bench modules that draw reports (besides the ``robustseg.report`` package).
-_REPORT_MODULES = ("report", "html", "plots", "_gallery", "_htmlkit", "_svgchart", "results")
 
 
 def run_bench(
@@ -46,7 +43,8 @@ def run_bench(
     console: Console | None = None,
     merge: bool = False,
 ) -> BenchResults:
-    """Run (or resume) a bench grid and write its reports to ``config.out``.
+    """Run (or resume) a bench grid and write its results to ``config.out`` (the reports:
+    ``robustseg.report.publish_report(results, config.out)``, as ``robustseg bench`` does).
 
     Under ``torchrun`` every rank calls this: trainings use DDP, evaluations are sharded,
     rank 0 alone reads the cache (its answers are broadcast) and writes. Several
@@ -58,7 +56,7 @@ def run_bench(
             kept and reused where identical).
         progress: show progress bars and print the matrices.
         console: where to print (default: a new rich console).
-        merge: only assemble the reports from the cache (after ``--shard`` runs): nothing
+        merge: only assemble the results from the cache (after ``--shard`` runs): nothing
             is trained or evaluated; what is not cached is listed in ``results.missing``.
 
     With ``strong`` (or ``diagnostics``) the gradient-masking diagnostics
@@ -66,7 +64,7 @@ def run_bench(
     shards compute the grid only; ``merge`` reports the diagnostics already cached).
 
     Returns:
-        The :class:`~robustseg.bench.results.BenchResults`, also written to results.json.
+        The :class:`~robustseg.rundir.results.BenchResults`, also written to results.json.
 
     Raises:
         ConfigError: unknown names, bad arguments, or an output directory of another config.
@@ -90,7 +88,7 @@ def run_bench(
         lambda: _assemble(prep, store, probes, seconds=summary.seconds, started=started)
     )
     if main:
-        _publish(results, store, summary)
+        _write_results(results, store, summary)
         line = _reuse_line(prep, summary, results)
         logger.info("%s", line)
         console.print(line)
@@ -115,7 +113,7 @@ def _compute(
         done = len(summary.trained) + len(summary.cells) + len(summary.galleries)
         if done > written[0]:
             partial = _assemble(prep, store, probes, seconds=summary.seconds, started=started)
-            atomic_write_json(store.root / "results.json", partial.to_dict())
+            store.write_results(partial)
             written[0] = done
 
     scheduler.on_block = snapshot
@@ -149,34 +147,15 @@ def _reuse_line(prep: PreparedGrid, summary: WalkSummary, results: BenchResults)
     )
 
 
-def _publish(results: BenchResults, store: BenchStore, summary: WalkSummary) -> None:
-    """Write results.json and the reports, unless the ones there are of these very results.
+def _write_results(results: BenchResults, store: BenchStore, summary: WalkSummary) -> None:
+    """Write results.json, unless this run computed nothing and it holds these results.
 
-    The reports are keyed on the results (without their timing and machine) and on the
-    report code: a rerun that computed nothing and finds its reports in place leaves them
-    as they are, so a fully cached rerun costs no plotting.
+    A run that changed the cache also drops the reports' key, so that publishing draws
+    them again (a gallery or a training log can change without the results changing).
     """
-    content = {k: v for k, v in results.to_dict().items() if k not in ("seconds", "machine")}
-    key = stable_hash({"results": content, "report": _report_source_digest()})
     computed = summary.trained or summary.cells or summary.galleries or summary.diagnostics
-    if not computed and store.reports_current(key):
+    if computed:
+        store.forget_reports()
+    elif store.holds_results(results):
         return
-    atomic_write_json(store.root / "results.json", results.to_dict())
-    _write_reports(results, store.root)
-    store.record_reports(key)
-
-
-def _report_source_digest() -> str:
-    package = Path(__file__).resolve().parents[1]
-    files = [
-        p for p in (package / "report").rglob("*") if p.is_file() and "__pycache__" not in p.parts
-    ]
-    files += [package / "bench" / f"{name}.py" for name in _REPORT_MODULES]
-    return source_digest([f for f in files if f.is_file()])
-
-
-def _write_reports(results: BenchResults, root: Path) -> None:
-    """Every report but results.json (written by the runner): the one call of the report."""
-    from robustseg.report import write_report
-
-    write_report(results, root)
+    store.write_results(results)

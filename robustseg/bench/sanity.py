@@ -13,7 +13,8 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
-from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
+from robustseg.rundir.records import WORST_CASE, SanityFinding
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["run_sanity_checks"]
 

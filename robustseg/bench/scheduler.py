@@ -31,11 +31,10 @@ import torch
 from rich.console import Console
 
 from robustseg.bench.config import ComponentSpec
-from robustseg.bench.gallery_data import gallery_path
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.store import BenchStore
 from robustseg.bench.units import capture_gallery, eval_cell, load_trained, train_one
 from robustseg.engine import distributed as _dist
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["Board", "Scheduler", "SoleBoard", "WalkSummary"]
 
@@ -122,7 +121,7 @@ class Scheduler:
         self.summary = WalkSummary()
         self._log: Path | None = None
         if worker is not None:
-            self._log = store.root / "cache" / "workers" / f"{worker.replace('/', '_')}.jsonl"
+            self._log = store.worker_log(worker)
 
     def run(self, *, poll_s: float = 1.0) -> WalkSummary:
         """Walk until every unit of the blocks is cached (waiting ``poll_s`` between walks
@@ -231,7 +230,7 @@ class Scheduler:
         return True if self.store.has_cell(cell_hash) else None
 
     def _has_gallery(self, cell_hash: str) -> bool | None:
-        return True if gallery_path(self.store.root, cell_hash).is_file() else None
+        return True if self.store.gallery(cell_hash).is_file() else None
 
     def _claim(self, key: str, done: Callable[[], Any]) -> bool:
         """The main rank claims ``key`` unless ``done()``; every rank gets the decision."""

@@ -19,12 +19,12 @@ from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
 from robustseg.bench.config import ComponentSpec
 from robustseg.bench.families import FITTED_FAMILIES, PlannedCell, create_attack, create_threat
 from robustseg.bench.fitting import fit_or_load, save_patch_images
-from robustseg.bench.gallery_data import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.store import BenchStore
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import per_image_confusion
 from robustseg.registry import DEFENSES
+from robustseg.rundir.gallery import GALLERY_SIZE, GalleryData, save_gallery, select_worst
+from robustseg.rundir.store import BenchStore
 
 __all__ = [
     "Cell",

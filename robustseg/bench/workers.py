@@ -8,12 +8,12 @@ atomically (:class:`~robustseg.bench.claims.ClaimBoard`, ``OUT/cache/claims/``) 
 result is written (atomically) before the claim is released, so no unit is computed twice and none
 is lost: a worker killed with ``kill -9`` leaves a stale claim that the next worker takes
 over (same host: the pid is dead; another host: the heartbeat is older than the lease).
-Workers write no reports; :func:`~robustseg.bench.runner.run_bench` assembles them from the
+Workers write no results; :func:`~robustseg.bench.runner.run_bench` assembles them from the
 cache afterwards (a plain rerun computes whatever is still missing; ``merge=True`` only
-assembles).
+assembles), and ``robustseg bench`` then publishes the reports.
 
 - ``robustseg bench --workers N``: :func:`run_workers` spawns N local worker processes,
-  waits for them, then writes the reports.
+  waits for them; then ``robustseg bench`` assembles the results and publishes the reports.
 - ``robustseg bench --shard i/n`` (one per machine or SLURM array task): a worker that only
   takes the trainings ``k`` with ``k % n == i`` (in grid order: models, then defenses) and
   their cells, so shards never wait for each other; then ``robustseg bench --merge``.
@@ -44,9 +44,9 @@ from robustseg.bench.claims import ClaimBoard
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.grid import prepare
 from robustseg.bench.scheduler import Scheduler
-from robustseg.bench.store import BenchStore
 from robustseg.engine import distributed as _dist
 from robustseg.errors import ConfigError, RobustSegError
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["WorkerSummary", "parse_shard", "run_worker", "run_workers"]
 

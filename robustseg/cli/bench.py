@@ -25,7 +25,7 @@ from robustseg.cli.eval import MaxMemoryOption
 from robustseg.errors import ConfigError
 
 if TYPE_CHECKING:
-    from robustseg.bench.results import BenchResults
+    from robustseg.rundir.results import BenchResults
 
 _QUICK_HELP = (
     "A real, small run: 48 px, 64/32 images, 2 epochs; PGD-3 at eps 0, 0.01, 0.03 unless "
@@ -210,12 +210,14 @@ def _run(
         return
     results = run_bench(settings, overwrite=overwrite, progress=progress, merge=merge)
     if distributed.is_main():
-        _summary(settings, results)
+        _publish(settings, results)
 
 
-def _summary(settings: BenchConfig, results: BenchResults) -> None:
-    from robustseg.report import print_matrices
+def _publish(settings: BenchConfig, results: BenchResults) -> None:
+    """Write the reports (unless current) and print the matrices."""
+    from robustseg.report import print_matrices, publish_report
 
+    publish_report(results, settings.out)
     print_matrices(results)
     if results.missing:
         typer.echo(f"Missing (not cached): {len(results.missing)} cells, e.g. {results.missing[0]}")

@@ -18,7 +18,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from robustseg.bench.results import BenchResults, eps_label, format_value
+from robustseg.rundir.labels import eps_label, format_value
+from robustseg.rundir.results import BenchResults
 
 
 def _side_by_side(
@@ -84,7 +85,7 @@ def show(
 ) -> None:
     """Print the matrices of a bench result; with two directories, the difference."""
     from robustseg.report import print_matrices
-    from robustseg.report.diagnostics import warning_messages
+    from robustseg.report.masking_panel import warning_messages
 
     results = BenchResults.load(directory)
     if other is None:

@@ -8,10 +8,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from robustseg.bench.results import BenchResults, eps_label
 from robustseg.report import plots
 from robustseg.report.best import best_per_column, marked_matrix
 from robustseg.report.threats import FamilyTable
+from robustseg.rundir.labels import eps_label
+from robustseg.rundir.results import BenchResults
 
 
 @dataclass

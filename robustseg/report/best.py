@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from robustseg.bench.results import BenchResults
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["MarkedRow", "best_per_column", "marked_matrix"]
 
@@ -59,7 +59,7 @@ def marked_matrix(
         results: the bench results.
         model: a model label.
         attack: an attack row (``worst-case`` included).
-        metric: a :class:`~robustseg.bench.results.CellResult` score (``miou``,
+        metric: a :class:`~robustseg.rundir.records.CellResult` score (``miou``,
             ``obstacle_as_free``, ...).
         lower_is_better: mark the smallest value of each column instead of the largest.
 

@@ -1,7 +1,7 @@
 """The report's gallery: the worst-hit test images of each trained model, from the cache.
 
 Per trained (model, defense), the gallery is what the bench stored with the cell of the
-first attack at the main eps (:mod:`robustseg.bench.gallery_data`): the clean image, the
+first attack at the main eps (:mod:`robustseg.rundir.gallery`): the clean image, the
 adversarial image, the amplified perturbation, the ground truth and both predictions, worst
 first. The report only draws what is stored; it never runs a model. A cell without a stored
 gallery (an older cache, a merged result) gets a note instead of images.
@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.bench.gallery_data import GalleryData, load_gallery, main_eps
-from robustseg.bench.results import BenchResults, CellResult
+from robustseg.rundir.gallery import GalleryData, load_gallery, main_eps
+from robustseg.rundir.records import CellResult
+from robustseg.rundir.results import BenchResults
 from robustseg.visualize import (
     IGNORE_GREY,
     amplified_perturbation,
@@ -176,7 +177,7 @@ def build_gallery(out: Path, results: BenchResults, *, size: int) -> GallerySect
     """The gallery section of the bench directory ``out``, drawn from its cache only.
 
     Args:
-        out: the bench output directory (its ``cache/cells/`` holds the galleries).
+        out: the bench output directory (its cells' galleries, ``RunDir.gallery``).
         results: its results.
         size: at most this many images per (model, defense); 0 turns the gallery off.
 

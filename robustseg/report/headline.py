@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import math
 
-from robustseg.bench.gallery_data import main_eps
-from robustseg.bench.results import WORST_CASE, BenchResults
+from robustseg.rundir.gallery import main_eps
+from robustseg.rundir.records import WORST_CASE
+from robustseg.rundir.results import BenchResults
 
 __all__ = [
     "baseline_defense",
@@ -31,7 +32,7 @@ def robust_attack(results: BenchResults) -> str | None:
 def worst_of(results: BenchResults, model: str) -> list[str]:
     """The attacks the ``worst-case`` row of ``model`` is the worst case of.
 
-    As its cells record them (``worst_of``); for results written before they did, the
+    As its cells record them (``worst_of``); before a ``worst-case`` cell is finished, the
     listed attacks.
     """
     for cell in results.cells:

@@ -25,20 +25,21 @@ from typing import Any
 import jinja2
 
 from robustseg._version import __version__
-from robustseg.bench.results import WORST_CASE, BenchResults, cell_key
 from robustseg.report import plots
 from robustseg.report._tables import key_values, matrix_table
-from robustseg.report.diagnostics import (
+from robustseg.report.gallery import COLUMNS, build_gallery
+from robustseg.report.headline import headline, robust_attack, robust_label
+from robustseg.report.masking_panel import (
     DIAGNOSTIC_COLUMNS,
     diagnostic_rows,
     failed_diagnostics,
     warning_messages,
 )
-from robustseg.report.gallery import COLUMNS, build_gallery
-from robustseg.report.headline import headline, robust_attack, robust_label
 from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, dataset_level_attacks, has_score
 from robustseg.report.threat_panels import threat_panels
-from robustseg.report.training import build_training
+from robustseg.report.training_curves import build_training
+from robustseg.rundir.records import WORST_CASE, cell_key
+from robustseg.rundir.results import BenchResults
 from robustseg.validation import check_int
 
 __all__ = ["NO_CHARTS", "render_html"]

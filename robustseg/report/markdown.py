@@ -5,15 +5,13 @@ from __future__ import annotations
 import csv
 import io
 
-from robustseg.bench.gallery_data import main_eps
-from robustseg.bench.results import BenchResults, eps_label, format_value
 from robustseg.report.best import best_per_column, marked_matrix
-from robustseg.report.diagnostics import (
+from robustseg.report.headline import headline, matrix_title
+from robustseg.report.masking_panel import (
     DIAGNOSTIC_COLUMNS,
     diagnostic_rows,
     failed_diagnostics,
 )
-from robustseg.report.headline import headline, matrix_title
 from robustseg.report.scores import (
     DATASET_LEVEL,
     has_score,
@@ -22,6 +20,9 @@ from robustseg.report.scores import (
     score_title,
 )
 from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables
+from robustseg.rundir.gallery import main_eps
+from robustseg.rundir.labels import eps_label, format_value
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["matrix_csv", "matrix_markdown"]
 
@@ -55,6 +56,20 @@ def matrix_csv(results: BenchResults) -> str:
     return buffer.getvalue()
 
 
+def _rows(header: list[str], rows: list[list[str]], aligns: list[str]) -> list[str]:
+    """A Markdown table: the header, the alignment row (``---`` / ``---:``), the rows."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(aligns) + "|"]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def _right(left: int, count: int) -> list[str]:
+    return ["---"] * left + ["---:"] * count
+
+
+def _bold_best(defense: str, cells: list[tuple[float | None, bool]]) -> list[str]:
+    return [defense, *[f"**{format_value(v)}**" if best else format_value(v) for v, best in cells]]
+
+
 def _table(results: BenchResults, model: str, attack: str) -> list[str]:
     """The mIoU matrix of (model, attack), then each further score's matrix that applies."""
     tables = [("miou", matrix_title(results, model, attack), False)]
@@ -62,14 +77,11 @@ def _table(results: BenchResults, model: str, attack: str) -> list[str]:
         if has_score(results, metric, model, attack):
             tables.append((metric, f"{model} / {attack}: {title}", lower))
     lines: list[str] = []
+    header = ["defense", *map(eps_label, results.eps)]
     for metric, title, lower in tables:
         rows = marked_matrix(results, model, attack, metric, lower_is_better=lower)
-        lines += ["", f"## {title}", ""]
-        lines.append("| " + " | ".join(["defense", *map(eps_label, results.eps)]) + " |")
-        lines.append("|" + "|".join(["---"] + ["---:"] * len(results.eps)) + "|")
-        for defense, cells in rows:
-            texts = [f"**{format_value(v)}**" if best else format_value(v) for v, best in cells]
-            lines.append(f"| {defense} | " + " | ".join(texts) + " |")
+        body = [_bold_best(defense, cells) for defense, cells in rows]
+        lines += ["", f"## {title}", "", *_rows(header, body, _right(1, len(results.eps)))]
     return lines
 
 
@@ -79,28 +91,25 @@ def _scores(results: BenchResults, model: str) -> list[str]:
     if eps is None or not results.cells:
         return []
     columns = [title for _, title in score_columns(results, model)]
-    lines = ["", f"## {score_title(results, model, eps)}", ""]
-    lines.append("| " + " | ".join(["row", "defense", *columns]) + " |")
-    lines.append("|" + "|".join(["---", "---"] + ["---:"] * len(columns)) + "|")
-    for row, defense, values in score_rows(results, model, eps):
-        lines.append("| " + " | ".join([row, defense, *map(format_value, values)]) + " |")
-    return lines
+    body = [[r, d, *map(format_value, v)] for r, d, v in score_rows(results, model, eps)]
+    aligns = _right(2, len(columns))
+    return [
+        "",
+        f"## {score_title(results, model, eps)}",
+        "",
+        *_rows(["row", "defense", *columns], body, aligns),
+    ]
 
 
 def _family_table(table: FamilyTable) -> list[str]:
     """One table of a threat family, the best of each column bold."""
-    values = [row for _, row in table.rows]
-    marks = best_per_column(values, lower_is_better=table.lower_is_better)
-    lines = ["", f"### {table.title}", ""]
-    lines.append("| " + " | ".join(["defense", *table.header]) + " |")
-    lines.append("|" + "|".join(["---"] + ["---:"] * len(table.header)) + "|")
-    for (defense, row), flags in zip(table.rows, marks, strict=True):
-        texts = [
-            f"**{format_value(v)}**" if b else format_value(v)
-            for v, b in zip(row, flags, strict=True)
-        ]
-        lines.append(f"| {defense} | " + " | ".join(texts) + " |")
-    return lines
+    marks = best_per_column([row for _, row in table.rows], lower_is_better=table.lower_is_better)
+    body = [
+        _bold_best(defense, list(zip(row, flags, strict=True)))
+        for (defense, row), flags in zip(table.rows, marks, strict=True)
+    ]
+    aligns = _right(1, len(table.header))
+    return ["", f"### {table.title}", "", *_rows(["defense", *table.header], body, aligns)]
 
 
 def _families(results: BenchResults) -> list[str]:
@@ -122,12 +131,13 @@ def _checks(results: BenchResults) -> list[str]:
         for f in results.sanity
     ]
     if results.diagnostics:
+        body = [
+            [*cells[:-1], cells[-1] if passed else f"**{cells[-1]}**", message]
+            for cells, passed, message in diagnostic_rows(results)
+        ]
+        aligns = [*_right(3, 3), "---", "---"]
         lines += ["", "## Gradient-masking diagnostics", ""]
-        lines.append("| " + " | ".join([*DIAGNOSTIC_COLUMNS, "message"]) + " |")
-        lines.append("|" + "|".join(["---"] * 3 + ["---:"] * 3 + ["---", "---"]) + "|")
-        for cells, passed, message in diagnostic_rows(results):
-            result = cells[-1] if passed else f"**{cells[-1]}**"
-            lines.append("| " + " | ".join([*cells[:-1], result, message]) + " |")
+        lines += _rows([*DIAGNOSTIC_COLUMNS, "message"], body, aligns)
     return lines
 
 

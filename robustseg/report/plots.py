@@ -15,7 +15,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from robustseg.bench.results import BenchResults, eps_label
+from robustseg.rundir.labels import eps_label
+from robustseg.rundir.results import BenchResults
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 
-from robustseg.bench.results import BenchResults, CellResult
+from robustseg.rundir.records import CellResult
+from robustseg.rundir.results import BenchResults
 
 __all__ = [
     "DATASET_LEVEL",
@@ -45,7 +46,7 @@ def has_score(
 ) -> bool:
     """Whether any cell (of ``model`` and ``attack``, when given) has a defined ``metric``.
 
-    A result written before a score existed has none, and its tables are left out.
+    Without one (no cell finished, or undefined everywhere), its tables are left out.
     """
     return any(
         _defined(getattr(c, metric, None))

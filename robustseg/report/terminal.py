@@ -6,16 +6,14 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from robustseg.bench.gallery_data import main_eps
-from robustseg.bench.results import BenchResults, eps_label, format_value
-from robustseg.report.best import best_per_column, marked_matrix
-from robustseg.report.diagnostics import (
+from robustseg.report.best import MarkedRow, best_per_column, marked_matrix
+from robustseg.report.headline import matrix_title
+from robustseg.report.masking_panel import (
     DIAGNOSTIC_COLUMNS,
     diagnostic_rows,
     failed_diagnostics,
     failed_messages,
 )
-from robustseg.report.headline import matrix_title
 from robustseg.report.scores import (
     DATASET_LEVEL,
     dataset_level_attacks,
@@ -24,23 +22,30 @@ from robustseg.report.scores import (
     score_title,
 )
 from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables
+from robustseg.rundir.gallery import main_eps
+from robustseg.rundir.labels import eps_label, format_value
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["print_matrices"]
 
 _LEVEL_STYLES = {"warning": "bold yellow", "ok": "green"}
 
 
-def _matrix(results: BenchResults, model: str, attack: str, metric: str) -> Table:
+def _green_best(header: list[str], rows: list[MarkedRow]) -> Table:
+    """A table of defense rows, the best value of each column in green."""
     table = Table()
     table.add_column("defense", style="bold")
-    for eps in results.eps:
-        table.add_column(eps_label(eps), justify="right")
-    for defense, cells in marked_matrix(results, model, attack, metric):
-        texts = [
-            f"[green]{format_value(v)}[/green]" if best else format_value(v) for v, best in cells
-        ]
+    for name in header:
+        table.add_column(escape(name), justify="right")
+    for defense, cells in rows:
+        texts = [f"[green]{format_value(v)}[/green]" if b else format_value(v) for v, b in cells]
         table.add_row(escape(defense), *texts)
     return table
+
+
+def _matrix(results: BenchResults, model: str, attack: str, metric: str) -> Table:
+    header = [eps_label(eps) for eps in results.eps]
+    return _green_best(header, marked_matrix(results, model, attack, metric))
 
 
 def _scores_table(results: BenchResults, model: str, eps: float) -> Table:
@@ -59,18 +64,12 @@ def _scores_table(results: BenchResults, model: str, eps: float) -> Table:
 
 def _family_table(table: FamilyTable) -> Table:
     """A threat family's table, the best of each column in green."""
-    out = Table()
-    out.add_column("defense", style="bold")
-    for name in table.header:
-        out.add_column(escape(name), justify="right")
     marks = best_per_column([row for _, row in table.rows], lower_is_better=table.lower_is_better)
-    for (defense, row), flags in zip(table.rows, marks, strict=True):
-        texts = [
-            f"[green]{format_value(v)}[/green]" if b else format_value(v)
-            for v, b in zip(row, flags, strict=True)
-        ]
-        out.add_row(escape(defense), *texts)
-    return out
+    rows = [
+        (defense, list(zip(row, flags, strict=True)))
+        for (defense, row), flags in zip(table.rows, marks, strict=True)
+    ]
+    return _green_best(list(table.header), rows)
 
 
 def print_families(results: BenchResults, console: Console) -> None:

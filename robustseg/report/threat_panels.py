@@ -15,11 +15,11 @@ import base64
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from robustseg.bench.results import BenchResults
-from robustseg.bench.store import BenchStore
 from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, family_matrix_table
 from robustseg.report.threats import FAMILY_TITLES, family_tables
+from robustseg.rundir.layout import RunDir
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["PatchImage", "ThreatPanel", "cached_images", "threat_panels"]
 
@@ -67,7 +67,7 @@ def cached_images(results: BenchResults, out: Path, family: str) -> list[PatchIm
     row = _main_row(results)
     if row is None or not columns:
         return []
-    store, (model, defense) = BenchStore(out), row
+    cache, (model, defense) = RunDir(out), row
     column = "area" if family == "patch" else "eps"
     images = []
     for attack in results.threats.get(family, []):
@@ -77,13 +77,13 @@ def cached_images(results: BenchResults, out: Path, family: str) -> list[PatchIm
         what = f"{attack}, {column} {columns[-1]:g}, {model} / {defense}"
         files = (
             [
-                (store.patch_png(cell.cell_hash), f"the patch {what}, as printed", "patch-image"),
-                (store.scenes_png(cell.cell_hash), f"test scenes with the patch {what}", "scenes"),
+                (cache.patch_png(cell.cell_hash), f"the patch {what}, as printed", "patch-image"),
+                (cache.scenes_png(cell.cell_hash), f"test scenes with the patch {what}", "scenes"),
             ]
             if family == "patch"
             else [
                 (
-                    store.universal_png(cell.cell_hash),
+                    cache.universal_png(cell.cell_hash),
                     f"the perturbation {what}, amplified",
                     "patch-image",
                 )

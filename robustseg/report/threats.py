@@ -16,13 +16,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from robustseg.bench.results import (
-    CORRUPTION_WORST,
-    MEAN_CORRUPTION,
-    BenchResults,
-    CellResult,
-    eps_label,
-)
+from robustseg.rundir.labels import eps_label
+from robustseg.rundir.records import CORRUPTION_WORST, MEAN_CORRUPTION, CellResult
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["FAMILY_TITLES", "FamilyTable", "family_tables", "per_corruption_table"]
 

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
 from robustseg._atomic import atomic_write_bytes, atomic_write_text
-from robustseg.bench.results import BenchResults
 from robustseg.errors import ConfigError
 from robustseg.report.html import grid_charts, render_html
 from robustseg.report.markdown import matrix_csv, matrix_markdown
+from robustseg.rundir.layout import RunDir
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["REPORT_FILES", "load_results", "rebuild_report", "write_report"]
 
@@ -43,33 +44,20 @@ def write_report(
         ConfigError: ``gallery_size`` is not an int >= 0.
         RobustSegError: a file cannot be written.
     """
-    out = Path(out)
+    out, run_dir = Path(out), RunDir(out)
     drawn = grid_charts(results)
     if not drawn and results.cells:
         logger.warning("matplotlib is not installed: heatmap.png and curves.png are skipped")
     charts = {name: chart for name, (chart, _) in drawn.items()}
     html = render_html(results, out, gallery_size=gallery_size, charts=charts)
     written = [
-        atomic_write_text(out / "matrix.csv", matrix_csv(results)),
-        atomic_write_text(out / "matrix.md", matrix_markdown(results)),
-        *[atomic_write_bytes(out / name, png) for name, (_, png) in drawn.items()],
-        atomic_write_text(out / "report.html", html),
+        atomic_write_text(run_dir.report_file("matrix.csv"), matrix_csv(results)),
+        atomic_write_text(run_dir.report_file("matrix.md"), matrix_markdown(results)),
+        *[atomic_write_bytes(run_dir.report_file(name), png) for name, (_, png) in drawn.items()],
+        atomic_write_text(run_dir.report_file("report.html"), html),
     ]
-    logger.info("wrote the report %s", out / "report.html")
+    logger.info("wrote the report %s", written[-1])
     return written
-
-
-def _directory(path: Path) -> Path:
-    if path.is_dir():
-        return path
-    if path.is_file() and path.name == "results.json":
-        return path.parent
-    if path.exists():
-        raise ConfigError(
-            "Expected argument `directory` to be a bench --out directory or its "
-            f"results.json, but got the file {path}"
-        )
-    raise ConfigError(f"No bench results at {path}", hint="run `robustseg bench --out DIR` first")
 
 
 def load_results(path: str | Path) -> tuple[BenchResults, Path]:
@@ -87,15 +75,15 @@ def load_results(path: str | Path) -> tuple[BenchResults, Path]:
     Raises:
         ConfigError: ``path`` does not exist, is another file, or holds no readable result.
     """
-    directory = _directory(Path(path))
-    marker = directory / "bench.json"
-    if (directory / "results.json").exists() or not marker.exists():
-        return BenchResults.load(directory), directory
+    store = BenchStore(RunDir.of(path).root)
+    if store.results_json.exists() or not store.bench_json.exists():
+        return BenchResults.load(store.results_json), store.root
+    claimed = store.claimed_config()
     try:
-        data = json.loads(marker.read_text(encoding="utf-8"))
-        return BenchResults(config=data["config"], config_hash=data["config_hash"]), directory
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ConfigError(f"Cannot read {marker}: {exc}") from None
+        results = BenchResults(config=claimed["config"], config_hash=claimed["config_hash"])
+    except KeyError as exc:
+        raise ConfigError(f"Cannot read {store.bench_json}: no {exc}") from None
+    return results, store.root
 
 
 def rebuild_report(path: str | Path, *, gallery_size: int | None = None) -> list[Path]:

@@ -15,9 +15,9 @@ from robustseg.bench.config import from_mapping
 from robustseg.bench.families import CLEAN, PlannedCell
 from robustseg.bench.grid import prepare
 from robustseg.bench.identity import config_hash
-from robustseg.bench.store import BenchStore
 from robustseg.bench.units import eval_cell, load_trained
 from robustseg.errors import ConfigError
+from robustseg.rundir.store import BenchStore
 
 CLEAN_CELL = PlannedCell(CLEAN, None, 0.0)
 

@@ -23,10 +23,11 @@ from robustseg.bench.diagnostics import (
     reference_attack,
 )
 from robustseg.bench.grid import prepare
-from robustseg.bench.results import DIAGNOSTIC_CHECKS, BenchResults
-from robustseg.bench.store import BenchStore
 from robustseg.bench.units import build_attack, evaluate_attack, load_trained
 from robustseg.metrics import scores_from_confusion
+from robustseg.rundir.records import DIAGNOSTIC_CHECKS
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 QUANTISED = ComponentSpec("factory", {"factory": "masking_models:quantised"}, "quantised")
 PLAIN = ComponentSpec("factory", {"factory": "masking_models:plain"}, "plain")

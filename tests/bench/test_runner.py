@@ -20,11 +20,14 @@ from bench_helpers import exit_code, tiny_config
 from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
-from robustseg.bench.gallery_data import GALLERY_SIZE, gallery_path, load_gallery, select_worst
-from robustseg.bench.results import SCHEMA, WORST_CASE, BenchResults
 from robustseg.cli import main
 from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.metrics import per_image_confusion
+from robustseg.report import publish_report
+from robustseg.rundir import RunDir
+from robustseg.rundir.gallery import GALLERY_SIZE, load_gallery, select_worst
+from robustseg.rundir.records import WORST_CASE
+from robustseg.rundir.results import SCHEMA, BenchResults
 
 
 def snapshot(out: Path) -> dict[str, int]:
@@ -38,7 +41,9 @@ def snapshot(out: Path) -> dict[str, int]:
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[BenchConfig, BenchResults]:
     config = tiny_config(tmp_path_factory.mktemp("bench") / "out")
-    return config, run_bench(config, progress=False)
+    results = run_bench(config, progress=False)
+    publish_report(results, config.out)  # what `robustseg bench` does after the run
+    return config, results
 
 
 def test_complete_grid_and_reports(finished: tuple[BenchConfig, BenchResults]) -> None:
@@ -156,7 +161,7 @@ def test_the_gallery_is_cached_with_its_cell(finished: tuple[BenchConfig, BenchR
         assert np.abs(gallery.adv_images - gallery.images).max() <= 0.02 + 1e-6
     # Only the first attack's main-eps cell carries a gallery.
     others = [c for c in results.cells if c.attack != "pgd" or c.eps != 0.02]
-    assert not any(gallery_path(config.out, c.cell_hash).exists() for c in others)
+    assert not any(RunDir(config.out).gallery(c.cell_hash).exists() for c in others)
 
 
 def test_a_cached_cell_without_its_gallery_gets_one_and_nothing_else_changes(
@@ -165,7 +170,7 @@ def test_a_cached_cell_without_its_gallery_gets_one_and_nothing_else_changes(
     config, results = finished
     cell = results.cell("segformer", "at", "pgd", 0.02)
     assert cell is not None
-    path = gallery_path(config.out, cell.cell_hash)
+    path = RunDir(config.out).gallery(cell.cell_hash)
     stored = load_gallery(config.out, cell.cell_hash)
     path.unlink()
     before = snapshot(config.out)
@@ -181,7 +186,7 @@ def test_a_noop_rerun_rewrites_no_report_until_one_is_missing(
     finished: tuple[BenchConfig, BenchResults],
 ) -> None:
     config, _ = finished
-    run_bench(config, progress=False)
+    publish_report(run_bench(config, progress=False), config.out)
 
     def reports() -> dict[str, int]:
         return {
@@ -191,12 +196,27 @@ def test_a_noop_rerun_rewrites_no_report_until_one_is_missing(
         }
 
     before = reports()
-    assert {"results.json", "report.html", "matrix.md"} <= before.keys()
-    run_bench(config, progress=False)
+    assert {"results.json", "report.html", "matrix.md", ".reports.json"} <= before.keys()
+    assert publish_report(run_bench(config, progress=False), config.out) == []
     assert reports() == before
     (config.out / "report.html").unlink()
-    run_bench(config, progress=False)
+    assert publish_report(run_bench(config, progress=False), config.out)
     assert (config.out / "report.html").stat().st_size > 0
+    assert reports()["results.json"] == before["results.json"]  # the results did not change
+
+
+def test_a_run_that_changed_the_cache_draws_the_reports_again(
+    finished: tuple[BenchConfig, BenchResults],
+) -> None:
+    config, results = finished
+    publish_report(run_bench(config, progress=False), config.out)
+    cell = results.cell("segformer", "at", "pgd", 0.1)
+    assert cell is not None and RunDir(config.out).reports_stamp.is_file()
+    RunDir(config.out).gallery(cell.cell_hash).unlink(missing_ok=True)
+    RunDir(config.out).cell_json(cell.cell_hash).unlink()
+    again = run_bench(config, progress=False)  # recomputes the cell: the stamp is dropped
+    assert not RunDir(config.out).reports_stamp.exists()
+    assert publish_report(again, config.out) and RunDir(config.out).reports_stamp.is_file()
 
 
 def test_missing_cell_is_recomputed_identically(

@@ -15,12 +15,13 @@ from bench_helpers import tiny_config
 from robustseg.attacks.sea import SEA, per_image_worst
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.grid import prepare
-from robustseg.bench.results import WORST_CASE, BenchResults
-from robustseg.bench.store import BenchStore
 from robustseg.bench.strong import advlib_entries, strong_attacks, with_strong
 from robustseg.bench.units import build_attack, load_trained
 from robustseg.cli import main
 from robustseg.metrics import per_image_confusion
+from robustseg.rundir.records import WORST_CASE
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 SEA_STEPS = 3  # one iteration per stage of the radius schedule
 

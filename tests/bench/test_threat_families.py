@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
-import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -28,19 +26,11 @@ from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.config import from_mapping
 from robustseg.bench.families import PlannedCell, attack_family
 from robustseg.bench.grid import prepare
-from robustseg.bench.results import (
-    CORRUPTION_WORST,
-    MEAN_CORRUPTION,
-    PATCH_WORST,
-    WORST_CASE,
-    BenchResults,
-)
-from robustseg.bench.store import BenchStore
 from robustseg.errors import ConfigError, UnknownNameError
-from robustseg.report import rebuild_report
-
-#: A results.json of schema robustseg.bench/2 (a tiny real run: pgd and fgsm at eps 0, 0.02).
-V2_FILE = Path(__file__).with_name("results_schema_v2.json")
+from robustseg.report import publish_report
+from robustseg.rundir.records import CORRUPTION_WORST, MEAN_CORRUPTION, PATCH_WORST, WORST_CASE
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 PATCH_ARGS = {"steps": 2, "printable": True}
 ATTACKS = (
@@ -74,6 +64,7 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = tmp_path_factory.mktemp("families")
     config = family_config(out)
     results = run_bench(config, progress=False)
+    publish_report(results, out)
     store = BenchStore(out)
     return {"config": config, "results": results, "store": store, "mtimes": _mtimes(store)}
 
@@ -280,24 +271,6 @@ def test_corruption_groups_expand_to_their_names() -> None:
     assert robot and config.corruptions[: len(robot)] == tuple(robot)
     assert set(config.corruptions) == set(robot) | set(COMMON) and len(config.corruptions) == 21
     assert from_mapping({"patch_areas": "0.1, 0.02"}).patch_areas == (0.02, 0.1)
-
-
-def test_a_schema_2_file_loads_as_lp_cells_and_renders(tmp_path: Path) -> None:
-    doc = json.loads(V2_FILE.read_text())
-    assert doc["schema"] == "robustseg.bench/2" and "threats" not in doc
-    results = BenchResults.from_dict(doc)
-    assert results.threats == {"lp": ["pgd", "fgsm"]} and results.families == ["lp"]
-    assert all(c.family == "lp" and c.column == c.eps for c in results.cells)
-    assert results.attacks == ["pgd", "fgsm", WORST_CASE]
-    cell = results.cell("segformer", "none", "pgd", 0.02)
-    assert cell is not None and not math.isnan(cell.miou)
-    assert results.to_dict()["schema"] == "robustseg.bench/3"
-    (tmp_path / "results.json").write_text(json.dumps(doc))
-    rebuild_report(tmp_path)
-    html = (tmp_path / "report.html").read_text()
-    assert 'id="threat-' not in html and 'data-attack="worst-case"' in html
-    assert "## Adversarial patches" not in (tmp_path / "matrix.md").read_text()
-    assert os.path.getsize(tmp_path / "matrix.csv") > 0
 
 
 def test_a_fit_sees_the_same_batches_whatever_epoch_training_left(tmp_path: Path) -> None:

@@ -22,10 +22,10 @@ from typer.testing import CliRunner
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.claims import ClaimBoard, process_alive
-from robustseg.bench.results import BenchResults
 from robustseg.bench.workers import parse_shard, run_worker, run_workers
 from robustseg.cli.app import app
 from robustseg.errors import ConfigError
+from robustseg.rundir.results import BenchResults
 
 
 def grid(out: Path) -> BenchConfig:

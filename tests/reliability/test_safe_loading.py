@@ -25,10 +25,10 @@ import torch
 from safetensors.torch import save_file
 
 from robustseg import DATASETS, DEFENSES, MODELS
-from robustseg.bench.store import BenchStore
 from robustseg.engine import TrainConfig, build_model, train
 from robustseg.engine.checkpoint import load_model, load_state, read_metadata, save_model
 from robustseg.errors import CheckpointError, ConfigError
+from robustseg.rundir.store import BenchStore
 
 PY = sys.executable
 

@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.bench.gallery_data import GalleryData
-from robustseg.bench.results import WORST_CASE, BenchResults, CellResult, TrainingRecord
+from robustseg.rundir.gallery import GalleryData
+from robustseg.rundir.records import WORST_CASE, CellResult, TrainingRecord
+from robustseg.rundir.results import BenchResults
 
 CLASS_NAMES = ("obstacle", "free")
 

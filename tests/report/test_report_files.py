@@ -11,11 +11,11 @@ import pytest
 from report_factory import make_gallery, make_results
 from report_page import parse
 
-from robustseg.bench.gallery_data import save_gallery
-from robustseg.bench.results import BenchResults
 from robustseg.errors import ConfigError
 from robustseg.report import rebuild_report
 from robustseg.report.html import NO_CHARTS
+from robustseg.rundir.gallery import save_gallery
+from robustseg.rundir.results import BenchResults
 
 M = "segformer"
 SCORES = {

@@ -12,9 +12,10 @@ import pytest
 from report_factory import component, make_gallery, make_results
 from report_page import Page, decode_png, matrix_rows, parse, section_ids, unbalanced
 
-from robustseg.bench.gallery_data import save_gallery
-from robustseg.bench.results import BenchResults, SanityFinding
 from robustseg.report import REPORT_FILES, headline, write_report
+from robustseg.rundir.gallery import save_gallery
+from robustseg.rundir.records import SanityFinding
+from robustseg.rundir.results import BenchResults
 from robustseg.visualize import amplified_perturbation, image_to_uint8, mask_to_rgb
 
 M = "segformer"
@@ -318,7 +319,7 @@ def test_partial_run_lists_missing_cells_and_trainings(tmp_path: Path) -> None:
 
 
 def test_main_eps_and_worst_first_selection() -> None:
-    from robustseg.bench.gallery_data import main_eps, select_worst
+    from robustseg.rundir.gallery import main_eps, select_worst
 
     assert main_eps([0.0, 0.005, 0.02, 0.05]) == 0.005
     assert main_eps([0.0, 0.03, 0.011]) == 0.011

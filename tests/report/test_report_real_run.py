@@ -12,9 +12,9 @@ import pytest
 from report_page import decode_png, matrix_rows, parse
 
 from robustseg.bench import BenchConfig, ComponentSpec, quick_config
-from robustseg.bench.gallery_data import load_gallery, select_worst
-from robustseg.bench.results import BenchResults
 from robustseg.report import REPORT_FILES, write_report
+from robustseg.rundir.gallery import load_gallery, select_worst
+from robustseg.rundir.results import BenchResults
 from robustseg.visualize import class_palette
 
 pytestmark = pytest.mark.slow  # one real bench run per session (training and attacks)

@@ -13,9 +13,10 @@ from report_factory import component, make_diagnostic, make_results, scores_of
 from report_page import matrix_rows, parse, section_ids
 from rich.console import Console
 
-from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
 from robustseg.cli import main
 from robustseg.report import matrix_markdown, print_matrices, write_report
+from robustseg.rundir.records import WORST_CASE, SanityFinding
+from robustseg.rundir.results import BenchResults
 
 M = "segformer"
 ATTACKS = ("pgd", "segpgd", "cospgd", "sea")
@@ -203,20 +204,6 @@ def test_html_without_diagnostics_has_no_warning_box(tmp_path: Path) -> None:
     assert not page.tables_of("diagnostics") and not page.tables_of("dataset_level_miou")
 
 
-def test_a_schema_1_result_renders_what_it_has(tmp_path: Path) -> None:
-    v1 = Path(__file__).parents[1] / "bench" / "results_schema_v1.json"
-    results = BenchResults.load(v1)
-    text = matrix_markdown(results)
-    assert f"## {M} / worst-case: robust mIoU = worst case of pgd, fgsm" in text
-    assert f"## {M}, clean and at eps 0.02: mIoU, aAcc\n" in text
-    assert "mAcc" not in text and "per-image" not in text
-    write_report(results, tmp_path, gallery_size=0)
-    page = parse((tmp_path / "report.html").read_text(encoding="utf-8"))
-    assert page.tables_of("pixel_accuracy") and not page.tables_of("mean_class_accuracy")
-    _, plain = _terminal(results)
-    assert "robust mIoU = worst case of pgd, fgsm" in plain
-
-
 def test_show_prints_the_scores_and_the_failed_check(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -235,7 +222,7 @@ def test_show_prints_the_scores_and_the_failed_check(
 
 
 def test_a_message_that_names_its_model_is_not_prefixed_again() -> None:
-    from robustseg.report.diagnostics import failed_diagnostics, warning_messages
+    from robustseg.report.masking_panel import failed_diagnostics, warning_messages
 
     results = strong_results(diagnostics=False)
     message = f"{M}/at at eps 0.01: sea x2 leaves mIoU 0.60 against 0.65; not converged"

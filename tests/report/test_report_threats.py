@@ -12,12 +12,13 @@ from PIL import Image
 from report_factory import _cell, component, make_results
 from rich.console import Console
 
-from robustseg.bench.results import MEAN_CORRUPTION, PATCH_WORST, BenchResults
-from robustseg.bench.store import BenchStore
 from robustseg.report import print_matrices
 from robustseg.report.html import render_html
 from robustseg.report.markdown import matrix_markdown
 from robustseg.report.threats import family_tables
+from robustseg.rundir.records import MEAN_CORRUPTION, PATCH_WORST
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 PATCHES = ("patch-o2f", "patch-f2o")
 

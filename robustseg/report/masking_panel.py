@@ -1,7 +1,7 @@
 """The gradient-masking diagnostics and the failed sanity checks, as the report shows them.
 
 ``BenchResults.diagnostics`` holds one record per check and (model, defense) (see
-:class:`~robustseg.bench.results.BenchResults`); a failed one, like a sanity warning, gets a
+:class:`~robustseg.rundir.results.BenchResults`); a failed one, like a sanity warning, gets a
 visible warning in every report (terminal: a red line, HTML: a warning box, Markdown: a bold
 line), so a robust number that a check puts in doubt is never shown silently.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from robustseg.bench.results import BenchResults
+from robustseg.rundir.results import BenchResults
 
 __all__ = [
     "DIAGNOSTIC_COLUMNS",

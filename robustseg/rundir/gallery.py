@@ -3,8 +3,8 @@
 The gallery of a trained (model, defense) is the few test images that an attack at the main
 eps hurt most. The bench picks them from the cell's per-image confusion matrices as soon as
 the cell is evaluated, keeps the clean and adversarial images and both predictions, and
-writes them next to the cell (``cache/cells/<cell-hash>.gallery.npz``). The report only
-draws what is stored, so a report of a finished grid never runs a model again.
+writes them next to the cell (``RunDir.gallery``). The report only draws what is stored, so
+a report of a finished grid never runs a model again.
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from robustseg._atomic import atomic_write
+from robustseg.rundir.layout import RunDir
 
 __all__ = [
     "GALLERY_SIZE",
     "MAIN_EPS_TARGET",
     "GalleryData",
-    "gallery_path",
     "load_gallery",
     "main_eps",
     "save_gallery",
@@ -78,11 +78,6 @@ def main_eps(eps: Sequence[float]) -> float | None:
     return min(positive, key=lambda e: (abs(e - MAIN_EPS_TARGET), e))
 
 
-def gallery_path(root: Path, cell_hash: str) -> Path:
-    """Where the gallery of cell ``cell_hash`` of the bench directory ``root`` is cached."""
-    return Path(root) / "cache" / "cells" / f"{cell_hash}.gallery.npz"
-
-
 def save_gallery(root: Path, cell_hash: str, data: GalleryData) -> None:
     """Write ``data`` atomically as the gallery of cell ``cell_hash``."""
 
@@ -94,12 +89,12 @@ def save_gallery(root: Path, cell_hash: str, data: GalleryData) -> None:
         with open(tmp, "wb") as handle:
             np.savez_compressed(handle, allow_pickle=False, **arrays)
 
-    atomic_write(gallery_path(root, cell_hash), write)
+    atomic_write(RunDir(root).gallery(cell_hash), write)
 
 
 def load_gallery(root: Path, cell_hash: str) -> GalleryData | None:
     """The cached gallery of cell ``cell_hash``, or ``None`` when there is none (or unreadable)."""
-    path = gallery_path(root, cell_hash)
+    path = RunDir(root).gallery(cell_hash)
     if not path.is_file():
         return None
     try:

@@ -1,4 +1,5 @@
-"""The report's training curves: the engine's per-epoch log of every cached training."""
+"""The report's training section: per-epoch tables and loss / validation-mIoU curves of
+every cached training, read from the engine's logs."""
 
 from __future__ import annotations
 
@@ -7,13 +8,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robustseg.bench.results import BenchResults
 from robustseg.report import plots
+from robustseg.rundir.layout import RunDir
+from robustseg.rundir.results import BenchResults
 
-__all__ = ["METRICS_LOG", "TrainingLog", "TrainingSection", "build_training"]
-
-#: The engine's per-epoch log in a training's cache folder.
-METRICS_LOG = "metrics.jsonl"
+__all__ = ["TrainingLog", "TrainingSection", "build_training", "read_metrics"]
 #: The loss term charted for every training (the objective); else its first term.
 TOTAL = "total"
 
@@ -111,7 +110,7 @@ def build_training(out: Path, results: BenchResults, *, charts: bool) -> Trainin
     """The training section: one log per finished training of ``results``.
 
     Args:
-        out: the bench output directory (logs under ``cache/train/<hash>/``).
+        out: the bench output directory (each training's ``RunDir.metrics_log``).
         results: its results.
         charts: draw the two charts (matplotlib is installed).
 
@@ -122,9 +121,10 @@ def build_training(out: Path, results: BenchResults, *, charts: bool) -> Trainin
     losses: dict[str, list[tuple[float, float]]] = {}
     vals: dict[str, list[tuple[float, float]]] = {}
     single_model = len({t.model for t in results.trainings}) == 1
+    run_dir = RunDir(out)
     for t in results.trainings:
         name = f"{t.model} / {t.defense}"
-        records, note = read_metrics(out / "cache" / "train" / t.train_hash / METRICS_LOG)
+        records, note = read_metrics(run_dir.metrics_log(t.train_hash))
         terms = _terms(records)
         section.logs.append(_log(name, records, terms))
         section.logs[-1].notes += [note] if note else []

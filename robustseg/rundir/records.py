@@ -1,0 +1,158 @@
+"""The records of results.json: one cell's scores, one training, one sanity finding.
+
+Every cell belongs to a threat family (:mod:`robustseg.bench.families`), ``family`` with
+its ``column``: ``lp`` and ``universal`` cells at an eps (``column`` = ``eps``; the clean
+cell is repeated as eps 0 of every L-p and universal row), ``patch`` cells at an area
+(``column`` = the area, ``eps`` = the patch's own, 1), ``corruption`` cells at a severity
+(``column`` = the severity, ``eps`` = 0). A family's summary rows: ``worst-case`` (the L-p
+attacks only), ``worst-case:patch`` (per area, per image the worst of the patch attacks),
+``worst-case:corruption`` (per severity, per image the worst corruption) and
+``mean-corruption`` (per severity the mean over the corruptions of each score, ``kind``
+``mean``; ``column`` 0 is the mean over every severity).
+
+``kind`` is ``clean`` (eps 0: no attack; repeated under every attack so each attack's row is
+whole), ``attack``, or ``worst-case`` (attack ``"worst-case"``: per image, the prediction under
+whichever listed attack hurt that image most; its ``worst_of`` names those attacks).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+__all__ = [
+    "CORRUPTION_WORST",
+    "DIAGNOSTIC_CHECKS",
+    "MEAN_CORRUPTION",
+    "PATCH_WORST",
+    "WORST_CASE",
+    "CellResult",
+    "SanityFinding",
+    "TrainingRecord",
+    "cell_key",
+]
+
+WORST_CASE = "worst-case"
+#: Per area, per image the worst of the patch attacks.
+PATCH_WORST = "worst-case:patch"
+#: Per severity, per image the worst corruption.
+CORRUPTION_WORST = "worst-case:corruption"
+#: Per severity (and over all at column 0), the mean of each score over the corruptions.
+MEAN_CORRUPTION = "mean-corruption"
+#: The gradient-masking checks a record of ``BenchResults.diagnostics`` can name.
+DIAGNOSTIC_CHECKS = ("more-iterations", "large-eps", "transfer", "gradient-free")
+
+
+class _Record:
+    """A record of results.json: a dataclass written as a dict of its fields."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict."""
+        return asdict(self)  # type: ignore[call-overload]
+
+
+@dataclass
+class CellResult(_Record):
+    """The scores of one trained (model, defense) under one attack at one eps.
+
+    Attributes:
+        miou: dataset-level mean IoU (one confusion matrix over the test set).
+        pixel_accuracy: correctly classified valid pixels / valid pixels (aAcc).
+        mean_class_accuracy: mean over the classes present in the labels of the class's
+            recall (mAcc).
+        mean_image_miou: mean over images of each image's own mIoU (NaN-aware).
+        dataset_level_miou: for an attack with several runs (``sea``), the dataset-level
+            worst case: per image the run chosen greedily to lower the dataset mIoU most;
+            ``None`` for other attacks.
+        worst_of: for a ``worst-case`` row, the labels of the attacks it is the worst case
+            of; ``None`` for other rows.
+        family: the threat family (``lp``, ``universal``, ``patch``, ``corruption``).
+        column: the cell's column: eps (``lp``, ``universal``; the default), area
+            (``patch``) or severity (``corruption``).
+    """
+
+    model: str
+    defense: str
+    attack: str
+    eps: float
+    kind: str
+    miou: float
+    per_class_iou: dict[str, float]
+    pixel_accuracy: float
+    obstacle_as_free: float | None
+    free_as_obstacle: float | None
+    num_images: int
+    seconds: float
+    train_hash: str
+    cell_hash: str
+    seed: int
+    mean_class_accuracy: float = math.nan
+    mean_image_miou: float = math.nan
+    dataset_level_miou: float | None = None
+    worst_of: list[str] | None = None
+    family: str = "lp"
+    column: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.column is None:
+            self.column = self.eps
+
+    @property
+    def key(self) -> str:
+        """``model/defense/attack/eps``; ``.../attack/area=0.05`` for a patch cell,
+        ``.../name/severity=3`` for a corruption cell."""
+        return cell_key(self.model, self.defense, self.attack, self.family, self.column)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CellResult:
+        """A cell read back: JSON ``null`` (how NaN is written) is NaN again for the scores
+        that always exist; ``obstacle_as_free`` / ``free_as_obstacle`` stay ``None``
+        (undefined or not applicable).
+
+        Raises:
+            KeyError, TypeError: a field is missing or unknown.
+        """
+        cell = dict(data)
+        for name in ("miou", "pixel_accuracy", "mean_class_accuracy", "mean_image_miou"):
+            cell[name] = _undefined_as_nan(cell[name])
+        cell["per_class_iou"] = {k: _undefined_as_nan(v) for k, v in cell["per_class_iou"].items()}
+        return cls(**cell)
+
+
+@dataclass
+class TrainingRecord(_Record):
+    """One trained (model, defense)."""
+
+    model: str
+    defense: str
+    train_hash: str
+    seconds: float
+    epochs: int
+    best_val_miou: float | None
+    checkpoint: str
+
+
+@dataclass
+class SanityFinding(_Record):
+    """A check on the results: ``level`` is ``ok``, ``warning`` or ``info``."""
+
+    level: str
+    check: str
+    message: str
+
+
+def cell_key(model: str, defense: str, attack: str, family: str, column: float | None) -> str:
+    """The key of a cell in ``missing`` and reports: ``model/defense/attack/eps``, with
+    ``area=`` / ``severity=`` before the column of a patch / corruption cell.
+
+    Example:
+        >>> cell_key("segformer", "at", "patch", "patch", 0.05)
+        'segformer/at/patch/area=0.05'
+    """
+    prefix = {"patch": "area=", "corruption": "severity="}.get(family, "")
+    return f"{model}/{defense}/{attack}/{prefix}{(column or 0.0):g}"
+
+
+def _undefined_as_nan(value: Any) -> float:
+    return math.nan if value is None else float(value)
