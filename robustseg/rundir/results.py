@@ -1,28 +1,9 @@
 """The results of a bench run (``results.json``): what ``run_bench`` returns and the report reads.
 
-``results.json`` is :meth:`BenchResults.to_dict` (schema ``robustseg.bench/3``)::
-
-    {
-      "schema": "robustseg.bench/3",
-      "config": {...},            # BenchConfig.to_dict()
-      "config_hash": "...",
-      "complete": true,           # false while cells are missing (partial run)
-      "missing": ["segformer/at/pgd/0.05", ...],
-      "versions": {"robustseg": "0.1.0", "torch": "...", ...},
-      "machine": {...},
-      "seconds": {"total": ..., "train": ..., "eval": ...},
-      "trainings": [{"model", "defense", "train_hash", "seconds", "epochs", "best_val_miou",
-                     "checkpoint"}],
-      "cells": [{"model", "defense", "attack", "eps", "kind", "miou", "per_class_iou",
-                 "pixel_accuracy", "obstacle_as_free", "free_as_obstacle", "num_images",
-                 "seconds", "train_hash", "cell_hash", "seed", "mean_class_accuracy",
-                 "mean_image_miou", "dataset_level_miou", "worst_of", "family", "column"}],
-      "threats": {"lp": [...], "universal": [...], "patch": [...], "corruption": [...]},
-      "sanity": [{"level", "check", "message"}],
-      "diagnostics": [{"model", "defense", "check", "eps", "value", "reference", "passed",
-                       "message"}]
-    }
-
+``results.json`` is :meth:`BenchResults.to_dict` (schema ``robustseg.bench/3``): the
+``schema``, the ``config`` and its hash, ``complete`` and the ``missing`` cell keys, the
+``versions``, ``machine`` and ``seconds`` of the run, and its ``trainings``, ``cells``,
+``threats``, ``sanity`` findings and ``diagnostics`` (every field: docs/bench.md, "Outputs").
 The records are :mod:`robustseg.rundir.records`. ``threats`` lists the attack labels
 (corruption names) of each family in config order. Only this schema is read: a file of any
 other schema is refused with one line saying how to recompute it (before 1.0, results are
