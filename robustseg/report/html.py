@@ -26,7 +26,7 @@ import jinja2
 
 from robustseg._version import __version__
 from robustseg.report import plots
-from robustseg.report._tables import key_values, matrix_table
+from robustseg.report._tables import MatrixTable, key_values, matrix_table
 from robustseg.report.gallery import COLUMNS, build_gallery
 from robustseg.report.headline import headline, robust_attack, robust_label
 from robustseg.report.masking_panel import (
@@ -106,18 +106,19 @@ def _missing(results: BenchResults) -> dict[str, Any]:
     return {"total": len(keys), "cells": cells, "trainings": trainings}
 
 
+def _eps_table(
+    results: BenchResults, model: str, attack: str, what: str, colours: bool, **options: Any
+) -> MatrixTable:
+    """The defense-by-eps matrix of (model, attack), captioned ``"model / attack: what"``."""
+    caption = f"{model} / {attack}: {what}; rows: defense, columns: eps"
+    return matrix_table(results, model, attack, caption, colours=colours, **options)
+
+
 def _dataset_level(results: BenchResults, model: str, colours: bool) -> list[Any]:
     """SEA's dataset-level worst case of each attack of ``model`` that recorded one."""
+    what = f"{DATASET_LEVEL[1]} (per image, the run chosen greedily to lower the dataset mIoU most)"
     return [
-        matrix_table(
-            results,
-            model,
-            attack,
-            f"{model} / {attack}: {DATASET_LEVEL[1]} (per image, the run chosen greedily to "
-            "lower the dataset mIoU most); rows: defense, columns: eps",
-            metric=DATASET_LEVEL[0],
-            colours=colours,
-        )
+        _eps_table(results, model, attack, what, colours, metric=DATASET_LEVEL[0])
         for attack in dataset_level_attacks(results, model)
     ]
 
@@ -147,14 +148,7 @@ def _scores(results: BenchResults, colours: bool) -> list[list[Any]]:
     (shown side by side) per model and attack."""
     groups = [
         [
-            matrix_table(
-                results,
-                model,
-                attack,
-                f"{model} / {attack}: {title}; rows: defense, columns: eps",
-                metric=metric,
-                colours=colours,
-            )
+            _eps_table(results, model, attack, title, colours, metric=metric)
             for metric, title in EXTRA_SCORES
             if has_score(results, metric, model, attack)
         ]
@@ -177,13 +171,7 @@ def _matrices(results: BenchResults, colours: bool) -> list[Any]:
     if robust_attack(results) != WORST_CASE:
         return []  # the only attack's matrix is the headline's
     return [
-        matrix_table(
-            results,
-            model,
-            attack,
-            f"{model} / {attack}: mIoU; rows: defense, columns: eps",
-            colours=colours,
-        )
+        _eps_table(results, model, attack, "mIoU", colours)
         for model in results.models
         for attack in results.attacks
         if attack != WORST_CASE
@@ -192,25 +180,16 @@ def _matrices(results: BenchResults, colours: bool) -> list[Any]:
 
 def _safety(results: BenchResults, colours: bool) -> dict[str, Any]:
     has_rates = not results.cells or any(c.obstacle_as_free is not None for c in results.cells)
-    tables = []
-    for model in results.models if has_rates else []:
-        for attack in results.attacks:
-            for metric, what in (
-                ("obstacle_as_free", "obstacle predicted as free (fraction of obstacle pixels)"),
-                ("free_as_obstacle", "free space predicted as obstacle (fraction of free pixels)"),
-            ):
-                caption = f"{model} / {attack}: {what}; rows: defense, columns: eps"
-                tables.append(
-                    matrix_table(
-                        results,
-                        model,
-                        attack,
-                        caption,
-                        metric=metric,
-                        lower_is_better=True,
-                        colours=colours,
-                    )
-                )
+    rates = (
+        ("obstacle_as_free", "obstacle predicted as free (fraction of obstacle pixels)"),
+        ("free_as_obstacle", "free space predicted as obstacle (fraction of free pixels)"),
+    )
+    tables = [
+        _eps_table(results, model, attack, what, colours, metric=metric, lower_is_better=True)
+        for model in (results.models if has_rates else [])
+        for attack in results.attacks
+        for metric, what in rates
+    ]
     return {"has_rates": has_rates, "tables": tables}
 
 
