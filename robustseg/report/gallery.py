@@ -113,17 +113,11 @@ def legend(class_names: list[str], free_class: int | None) -> list[tuple[str, st
     ]
 
 
-def _classes(data: GalleryData, cell: CellResult) -> tuple[list[str], int | None, int]:
-    """``(class names, free class, ignore index)`` of the gallery's dataset."""
-    names = getattr(data, "class_names", None) or list(cell.per_class_iou)
-    return list(names), getattr(data, "free_class", None), int(getattr(data, "ignore_index", 255))
-
-
 def _rows(data: GalleryData, cell: CellResult, size: int) -> list[GalleryRow]:
-    names, free_class, ignore = _classes(data, cell)
+    classes = len(cell.per_class_iou)  # the masks are drawn in the default palette
 
     def mask(values: Any) -> str:
-        return png_data_uri(mask_to_rgb(values, len(names), ignore, free_class=free_class))
+        return png_data_uri(mask_to_rgb(values, classes))
 
     rows = []
     for k in range(min(size, len(data))):
@@ -168,8 +162,7 @@ def _defense_gallery(
         except (ValueError, IndexError, TypeError) as exc:
             gallery.notes.append(f"the cached gallery of cell {cell.cell_hash} is unusable: {exc}")
             return gallery, []
-        names, free_class, _ = _classes(data, cell)
-        return gallery, legend(names, free_class)
+        return gallery, legend(list(cell.per_class_iou), None)
     return gallery, []
 
 
