@@ -51,13 +51,14 @@ from robustseg.attacks.creation import create_attack
 from robustseg.attacks.traits import GRADIENT_FREE, declared, reference_attack
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.families import attacks_of
-from robustseg.bench.gallery_data import main_eps
 from robustseg.bench.grid import PreparedGrid
-from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
-from robustseg.bench.store import BenchStore
 from robustseg.bench.train_and_evaluate import bench_attack, evaluate_attack, load_trained
 from robustseg.engine import distributed as _dist
 from robustseg.metrics import scores_from_confusion
+from robustseg.rundir.gallery import main_eps
+from robustseg.rundir.records import WORST_CASE, SanityFinding
+from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 __all__ = [
     "ITERATION_TOLERANCE",

@@ -16,8 +16,9 @@ import itertools
 from typing import Any
 
 from robustseg.attacks.traits import iterations_per_image
-from robustseg.bench.results import WORST_CASE, BenchResults, SanityFinding
 from robustseg.errors import UnknownNameError
+from robustseg.rundir.records import WORST_CASE, SanityFinding
+from robustseg.rundir.results import BenchResults
 
 __all__ = ["run_sanity_checks"]
 

@@ -19,7 +19,7 @@ from rich.markup import escape
 from rich.table import Table
 
 if TYPE_CHECKING:
-    from robustseg.bench.results import BenchResults
+    from robustseg.rundir.results import BenchResults
 
 
 def _side_by_side(
@@ -29,7 +29,7 @@ def _side_by_side(
     theirs: dict[str, list[float | None]],
 ) -> Table:
     """``left | right (right - left)`` per cell; a row or value the right lacks is ``-``."""
-    from robustseg.bench.results import format_value
+    from robustseg.rundir.labels import format_value
 
     table = Table(title=escape(title))
     table.add_column("defense", style="bold")
@@ -47,9 +47,9 @@ def _side_by_side(
 
 def _compare(results: BenchResults, right: BenchResults, where: str) -> list[Table]:
     """The L-p mIoU matrices, then every threat-family table, of both results."""
-    from robustseg.bench.results import eps_label
     from robustseg.report.headline import matrix_title
     from robustseg.report.threats import family_tables
+    from robustseg.rundir.labels import eps_label
 
     tables = []
     for model in results.models:
@@ -87,9 +87,9 @@ def show(
     ] = None,
 ) -> None:
     """Print the matrices of a bench result; with two directories, the difference."""
-    from robustseg.bench.results import BenchResults
     from robustseg.report import print_matrices
-    from robustseg.report.diagnostics import warning_messages
+    from robustseg.report.masking_panel import warning_messages
+    from robustseg.rundir.results import BenchResults
 
     results = BenchResults.load(directory)
     if other is None:

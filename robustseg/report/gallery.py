@@ -1,7 +1,7 @@
 """The report's gallery: the worst-hit test images of each trained model, from the cache.
 
 Per trained (model, defense), the gallery is what the bench stored with the cell of the
-first attack at the main eps (:mod:`robustseg.bench.gallery_data`): the clean image, the
+first attack at the main eps (:mod:`robustseg.rundir.gallery`): the clean image, the
 adversarial image, the amplified perturbation, the ground truth and both predictions, worst
 first. The report only draws what is stored; it never runs a model. A cell without a stored
 gallery (an older cache, a merged result) gets a note instead of images.
@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from robustseg.bench.gallery_data import GalleryData, load_gallery, main_eps
-from robustseg.bench.results import BenchResults, CellResult
+from robustseg.rundir.gallery import GalleryData, load_gallery, main_eps
+from robustseg.rundir.records import CellResult
+from robustseg.rundir.results import BenchResults
 from robustseg.visualize import (
     IGNORE_GREY,
     amplified_perturbation,
@@ -112,17 +113,11 @@ def legend(class_names: list[str], free_class: int | None) -> list[tuple[str, st
     ]
 
 
-def _classes(data: GalleryData, cell: CellResult) -> tuple[list[str], int | None, int]:
-    """``(class names, free class, ignore index)`` of the gallery's dataset."""
-    names = getattr(data, "class_names", None) or list(cell.per_class_iou)
-    return list(names), getattr(data, "free_class", None), int(getattr(data, "ignore_index", 255))
-
-
 def _rows(data: GalleryData, cell: CellResult, size: int) -> list[GalleryRow]:
-    names, free_class, ignore = _classes(data, cell)
+    classes = len(cell.per_class_iou)  # the masks are drawn in the default palette
 
     def mask(values: Any) -> str:
-        return png_data_uri(mask_to_rgb(values, len(names), ignore, free_class=free_class))
+        return png_data_uri(mask_to_rgb(values, classes))
 
     rows = []
     for k in range(min(size, len(data))):
@@ -167,8 +162,7 @@ def _defense_gallery(
         except (ValueError, IndexError, TypeError) as exc:
             gallery.notes.append(f"the cached gallery of cell {cell.cell_hash} is unusable: {exc}")
             return gallery, []
-        names, free_class, _ = _classes(data, cell)
-        return gallery, legend(names, free_class)
+        return gallery, legend(list(cell.per_class_iou), None)
     return gallery, []
 
 
@@ -176,7 +170,7 @@ def build_gallery(out: Path, results: BenchResults, *, size: int) -> GallerySect
     """The gallery section of the bench directory ``out``, drawn from its cache only.
 
     Args:
-        out: the bench output directory (its ``cache/cells/`` holds the galleries).
+        out: the bench output directory (its cells' galleries, ``RunDir.gallery``).
         results: its results.
         size: at most this many images per (model, defense); 0 turns the gallery off.
 
