@@ -113,8 +113,7 @@ def eval_command(
     dev = resolve_device(device)
     overrides = opt.dataset_overrides(dataset_arg, image_size, data_root)
     checkpoint = _checkpoint_file(checkpoint)
-    model, data = _load(checkpoint, dev, split=split, dataset=dataset, overrides=overrides)
-    model = windowed(model, window, data.dataset)
+    model, data = _load(checkpoint, dev, window, split=split, dataset=dataset, overrides=overrides)
     spec = {"seed": seed, "steps": steps, "target": target}
     results = [
         _evaluate_at(
@@ -143,12 +142,13 @@ def _checkpoint_file(checkpoint: Path) -> Path:
 def _load(
     checkpoint: Path,
     device: Any,
+    window: Any,
     *,
     split: str,
     dataset: str | None,
     overrides: dict[str, Any],
 ) -> tuple[Any, Any]:
-    """The checkpoint's model on ``device`` and its data."""
+    """The checkpoint's model on ``device`` (in a sliding window if given) and its data."""
     from robustseg.datasets.checkpoint_data import checkpoint_data
     from robustseg.engine import load_model
 
@@ -161,7 +161,7 @@ def _load(
         source=f"Checkpoint '{checkpoint}'",
     )
     data.check_model(model)
-    return model, data
+    return windowed(model, window, data.dataset), data
 
 
 def _evaluate_at(

@@ -127,6 +127,42 @@ def _replaced_head(
     return tuple(key for key, _, _ in head)
 
 
+def _load_error(
+    exc: Exception, what: str, argument: str, pretrained: str, is_dir: bool
+) -> CheckpointError:
+    """The one-line error of a failed ``from_pretrained``."""
+    from safetensors import SafetensorError
+
+    if isinstance(exc, pickle.UnpicklingError):
+        # torch.load(weights_only=True) refused a pickle that needs arbitrary code to load.
+        return CheckpointError(
+            f"Refusing to load {what} weights from `{argument}`='{pretrained}': a pickle "
+            "weights file (.bin) there needs code execution to load "
+            f"({_unpickler_reason(exc)})",
+            hint="only load checkpoints you trust; prefer model.safetensors "
+            "(save_pretrained writes it)",
+        )
+    if isinstance(exc, SafetensorError):
+        return CheckpointError(
+            f"Cannot read the {what} weights of `{argument}`='{pretrained}': the safetensors "
+            f"file is damaged or truncated ({exc})",
+            hint="save the model again with save_pretrained, or copy the weights file again",
+        )
+    where = "directory" if is_dir else "hub id"
+    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() not in ("", "0", "false")
+    hint = (
+        "hub ids need network access (HF_HUB_OFFLINE is set); pass a local directory "
+        "saved with save_pretrained instead"
+        if offline and where == "hub id"
+        else "pass a directory saved with save_pretrained, or a hub id such as 'nvidia/mit-b0'"
+    )
+    return CheckpointError(
+        f"Could not load {what} weights from {where} `{argument}`='{pretrained}': "
+        f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+        hint=hint,
+    )
+
+
 def load_pretrained(
     pretrained: str,
     *,
@@ -172,35 +208,16 @@ def load_pretrained(
             **head,
             **dict(overrides or {}),
         )
-    except pickle.UnpicklingError as exc:
-        # torch.load(weights_only=True) refused a pickle that needs arbitrary code to load.
-        raise CheckpointError(
-            f"Refusing to load {what} weights from `{argument}`='{pretrained}': a pickle "
-            "weights file (.bin) there needs code execution to load "
-            f"({_unpickler_reason(exc)})",
-            hint="only load checkpoints you trust; prefer model.safetensors "
-            "(save_pretrained writes it)",
-        ) from None
-    except SafetensorError as exc:
-        raise CheckpointError(
-            f"Cannot read the {what} weights of `{argument}`='{pretrained}': the safetensors "
-            f"file is damaged or truncated ({exc})",
-            hint="save the model again with save_pretrained, or copy the weights file again",
-        ) from None
-    except (OSError, ValueError, KeyError, RuntimeError) as exc:
-        where = "directory" if is_dir else "hub id"
-        offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() not in ("", "0", "false")
-        hint = (
-            "hub ids need network access (HF_HUB_OFFLINE is set); pass a local directory "
-            "saved with save_pretrained instead"
-            if offline and where == "hub id"
-            else "pass a directory saved with save_pretrained, or a hub id such as 'nvidia/mit-b0'"
-        )
-        raise CheckpointError(
-            f"Could not load {what} weights from {where} `{argument}`='{pretrained}': "
-            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
-            hint=hint,
-        ) from exc
+    except (
+        pickle.UnpicklingError,
+        SafetensorError,
+        OSError,
+        ValueError,
+        KeyError,
+        RuntimeError,
+    ) as exc:
+        hidden = isinstance(exc, (pickle.UnpicklingError, SafetensorError))  # said in full
+        raise _load_error(exc, what, argument, pretrained, is_dir) from (None if hidden else exc)
     where = f"the {what} model `{argument}`='{pretrained}'"
     replaced = _replaced_head(info.get("mismatched_keys", ()), num_classes, where)
     return LoadedNetwork(net.float(), replaced)
