@@ -15,12 +15,13 @@ from plugin_fixture import install_broken_plugin
 from robustseg import ATTACKS, CORRUPTIONS, DATASETS, DEFENSES, DISTANCES, MODELS
 from robustseg.errors import ConfigError, DuplicateNameError, UnknownNameError
 from robustseg.registry import (
+    LOSSES,
     REGISTRIES,
     SPEC_ATTRIBUTE,
     Registry,
-    _bool_annotation,
     check_arguments,
 )
+from robustseg.registry.arguments import bool_annotation
 
 
 def make_registry() -> Registry:
@@ -46,6 +47,54 @@ def test_register_decorator_create_and_describe() -> None:
     assert 42 not in reg
     assert len(reg) == 1
     assert list(reg) == ["square"]
+
+
+def test_description_is_the_first_full_sentence_never_cut() -> None:
+    reg = make_registry()
+
+    class Trades:
+        """TRADES, Zhang et al. 2019, "Theoretically Principled Trade-off between
+        Robustness and Accuracy", applied per pixel. More text.
+
+        Args: none.
+        """
+
+    def no_sentence_end() -> None:
+        """Two lines of one paragraph
+        without a full stop"""
+
+    reg.register("trades", obj=Trades)
+    reg.register("plain", obj=no_sentence_end)
+    assert reg.describe("trades") == (
+        'TRADES, Zhang et al. 2019, "Theoretically Principled Trade-off between '
+        'Robustness and Accuracy", applied per pixel.'
+    )
+    assert reg.describe("plain") == "Two lines of one paragraph without a full stop"
+
+
+def test_description_attribute_wins_over_the_docstring_and_is_not_inherited() -> None:
+    reg = make_registry()
+
+    class Described:
+        """The docstring's sentence."""
+
+        description = "What robustseg list shows."
+
+    class Child(Described):
+        """The child's own sentence."""
+
+    def factory() -> None:
+        """A factory."""
+
+    factory.description = "A factory, described."  # type: ignore[attr-defined]
+    reg.register("described", obj=Described)
+    reg.register("child", obj=Child)
+    reg.register("factory", obj=factory)
+    reg.register("given", obj=Described, description="Given at registration.")
+    assert reg.describe("described") == "What robustseg list shows."
+    assert reg.describe("child") == "The child's own sentence."
+    assert reg.describe("factory") == "A factory, described."
+    assert reg.describe("given") == "Given at registration."
 
 
 def test_register_direct_and_default_name() -> None:
@@ -139,9 +188,9 @@ def test_unregister() -> None:
 
 def test_library_registries_are_exported() -> None:
     assert set(REGISTRIES) == {
-        "models", "datasets", "attacks", "defenses", "distances", "corruptions"
+        "models", "datasets", "attacks", "attack_losses", "defenses", "distances", "corruptions"
     }  # fmt: skip
-    for reg in (MODELS, DATASETS, ATTACKS, DEFENSES, DISTANCES, CORRUPTIONS):
+    for reg in (MODELS, DATASETS, ATTACKS, LOSSES, DEFENSES, DISTANCES, CORRUPTIONS):
         assert reg.group == f"robustseg.{reg.kind}"
 
 
@@ -235,15 +284,18 @@ def test_single_plugin_can_be_disabled(with_plugins: Path, monkeypatch: pytest.M
 
 # --------------------------------------------------------------------------- strict booleans
 def _bool_parameters() -> list[tuple[str, str, str]]:
-    """``(kind, name, parameter)`` for every boolean parameter of every registered entry."""
+    """``(kind, name, parameter)`` for every boolean parameter of every registered entry
+    that is created with arguments (attack losses are functions called, not created)."""
     found = []
     for kind, reg in REGISTRIES.items():
+        if reg is LOSSES:
+            continue
         for name in reg.list():
             try:
                 params = inspect.signature(reg.get(name)).parameters.values()
             except (TypeError, ValueError):
                 continue
-            found += [(kind, name, p.name) for p in params if _bool_annotation(p.annotation)[0]]
+            found += [(kind, name, p.name) for p in params if bool_annotation(p.annotation)[0]]
     return found
 
 
@@ -312,7 +364,7 @@ def test_unannotated_bool_defaults_and_string_annotations() -> None:
     def make(a="x", b=False, c: bool | None = None, d: bool = True, e: bool | str = "k"):  # type: ignore[no-untyped-def]
         return a, b, c, d, e
 
-    assert _bool_annotation("'bool'") == (True, False)  # a quoted annotation
+    assert bool_annotation("'bool'") == (True, False)  # a quoted annotation
 
     reg = make_registry()
     reg.register("make", obj=make)
@@ -325,8 +377,8 @@ def test_unannotated_bool_defaults_and_string_annotations() -> None:
     )
     with pytest.raises(ConfigError, match="`b`"):
         reg.create("make", b="maybe")
-    assert _bool_annotation("Optional[bool]") == (True, True)
-    assert _bool_annotation("list[bool]") == (False, False)
+    assert bool_annotation("Optional[bool]") == (True, True)
+    assert bool_annotation("list[bool]") == (False, False)
 
 
 def test_check_arguments_returns_parsed_arguments() -> None:

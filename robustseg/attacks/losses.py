@@ -43,7 +43,7 @@ and then ``ATTACKS.create("pgd", loss="ce-sum")``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import torch
@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robustseg.errors import ConfigError
-from robustseg.registry import Registry
+from robustseg.registry import LOSSES
 
 __all__ = [
     "LOSSES",
@@ -87,10 +87,6 @@ class AttackLoss(Protocol):
         targeted: bool,
         clean_logits: torch.Tensor | None = None,
     ) -> torch.Tensor: ...
-
-
-#: Attack losses by name; plugins add entries in group ``robustseg.attack_losses``.
-LOSSES: Registry[Callable[..., torch.Tensor]] = Registry("attack_losses", singular="attack loss")
 
 
 def _valid_count(labels: torch.Tensor, ignore_index: int) -> torch.Tensor:

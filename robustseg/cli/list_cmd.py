@@ -19,11 +19,13 @@ def list_components(
     ] = None,
     pattern: Annotated[str, typer.Argument(help="fnmatch pattern, e.g. '*pgd'.")] = "*",
 ) -> None:
-    """List models, datasets, attacks, defenses and distances."""
+    """List models, datasets, attacks, attack losses, defenses, distances and corruptions."""
     if kind is not None and kind not in REGISTRIES:
-        singular = {reg.singular: k for k, reg in REGISTRIES.items()}
-        if kind in singular:
-            kind = singular[kind]
+        # "attack", "attack loss" and "losses" name their kinds too.
+        aliases = {reg.singular: k for k, reg in REGISTRIES.items()}
+        aliases.update({k.rsplit("_", 1)[-1]: k for k in REGISTRIES})
+        if kind in aliases:
+            kind = aliases[kind]
         else:
             raise ConfigError(
                 f"Unknown kind '{kind}'", hint=f"choose one of: {', '.join(REGISTRIES)}"

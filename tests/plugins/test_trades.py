@@ -71,10 +71,11 @@ def test_listed_by_robustseg_plugins() -> None:
         env={**os.environ, "COLUMNS": "200"},
     )
     assert out.returncode == 0, out.stderr
-    line = next(line for line in out.stdout.splitlines() if "trades" in line)
-    assert "robustseg.defenses" in line
-    assert "robustseg-trades" in line
-    assert "loaded" in line
+    lines = {line.split()[1]: line for line in out.stdout.splitlines() if "trades" in line}
+    assert lines["trades"].startswith("robustseg.defenses")
+    assert lines["trades-kl"].startswith("robustseg.attack_losses")
+    for line in lines.values():
+        assert "robustseg-trades" in line and "loaded" in line
 
 
 def test_loss_terms_and_kl_attack(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
