@@ -18,6 +18,7 @@ from robustseg.defenses.at import AdversarialTraining
 from robustseg.defenses.base import (
     DEFAULT_TRAINING_ATTACK,
     Defense,
+    SampleIds,
     build_attack,
     check_batch,
     segmentation_ce,
@@ -38,6 +39,7 @@ __all__ = [
     "MixedAdversarialTraining",
     "NoDefense",
     "PatchAdversarialTraining",
+    "SampleIds",
     "build_attack",
     "check_batch",
     "distances",

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense
+from robustseg.defenses.base import Defense, SampleIds
 from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES
 
@@ -49,7 +49,13 @@ class AsIs(Defense):
         super().__init__(attack=attack)
 
     def objective(
-        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: SampleIds = None,
     ) -> dict[str, torch.Tensor]:
         """Refused: ``as-is`` has no training loss (so :meth:`loss` raises too).
 

@@ -1,9 +1,16 @@
 """The defense contract: :class:`Defense`, a training objective with its training attack.
 
-A defense turns one training batch into a loss: ``defense.loss(model, images, labels)``
-returns ``(loss, logs)`` where ``logs`` carries each loss term by name (``"ce_clean"``,
-``"ce_adv"``, ``"hidden"``, ``"total"``, ...). The engine owns optimisers, schedules, devices
-and checkpoints; a defense only computes the objective.
+A defense turns one training batch into a loss: ``defense.loss(model, images, labels,
+sample_ids=...)`` returns ``(loss, logs)`` where ``logs`` carries each loss term by name
+(``"ce_clean"``, ``"ce_adv"``, ``"hidden"``, ``"total"``, ...). The engine owns optimisers,
+schedules, devices and checkpoints; a defense only computes the objective.
+
+``loss`` is a template method that no defense overrides: a defense implements
+:meth:`Defense.objective`, which receives the model, the clean batch, the adversarial
+images and the batch's ``sample_ids`` (to seed noise per image), and, when it makes its
+adversarial examples its own way, passes its attack object (anything callable as
+``attack(model, images, labels, sample_ids=...)`` with a ``describe()``) as ``attack`` or
+overrides :meth:`Defense.adversarial`.
 
 Modes: adversarial examples are generated with the model in **eval** mode, so BatchNorm
 running statistics are not polluted by the attack's forward passes and dropout does not make
@@ -38,10 +45,14 @@ if TYPE_CHECKING:
 __all__ = [
     "DEFAULT_TRAINING_ATTACK",
     "Defense",
+    "SampleIds",
     "build_attack",
     "check_batch",
     "segmentation_ce",
 ]
+
+#: One id per image of a batch (``epoch * len(dataset) + index`` in the engine), or ``None``.
+SampleIds = Sequence[int] | torch.Tensor | None
 
 #: The training attack used when a defense is given ``attack=None``.
 DEFAULT_TRAINING_ATTACK: dict[str, Any] = {
@@ -135,12 +146,15 @@ def segmentation_ce(
 class Defense:
     """Base class of defenses (training objectives).
 
-    :meth:`loss` is the one implementation of the contract: it checks the batch and the
-    model (:meth:`check_model`), runs the training attack in eval mode (:meth:`adversarial`)
-    when :attr:`uses_attack`, and evaluates :meth:`objective` in train mode. A subclass
-    implements :meth:`objective` (the loss terms by name, ``"total"`` included) and extends
-    :meth:`params`; a defense with its own way of making adversarial examples overrides
-    :meth:`adversarial`. Use :meth:`eval_mode` around an attack of the defense's own.
+    :meth:`loss` is the one implementation of the contract (a template method: subclasses
+    do not override it): it checks the batch and the model (:meth:`check_model`), runs the
+    training attack in eval mode (:meth:`adversarial`) when :attr:`uses_attack`, and
+    evaluates :meth:`objective` in train mode. A subclass implements :meth:`objective` (the
+    loss terms by name, ``"total"`` included; it receives the batch's ``sample_ids``) and
+    extends :meth:`params`. A defense with its own way of making adversarial examples
+    passes that attack object as ``attack`` to ``Defense.__init__`` (TRADES' KL attack) or
+    overrides :meth:`adversarial` (``patch-at``). Use :meth:`eval_mode` around any other
+    attack of the defense's own.
 
     Args:
         attack: the training attack: an attack object, a registry name, a dict
@@ -179,7 +193,7 @@ class Defense:
         images: torch.Tensor,
         labels: torch.Tensor,
         *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
+        sample_ids: SampleIds = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """The training loss of one batch.
 
@@ -188,8 +202,9 @@ class Defense:
                 [0, 1] to logits).
             images: ``[B, 3, H, W]`` in [0, 1].
             labels: ``[B, H, W]`` int64.
-            sample_ids: one id per image, passed to the attack so that its random start is
-                reproducible per image (the engine passes ``epoch * len(dataset) + index``).
+            sample_ids: one id per image, passed to the attack and to :meth:`objective` so
+                that random starts and noise are reproducible per image (the engine passes
+                ``epoch * len(dataset) + index``).
 
         Returns:
             ``(loss, logs)``: a scalar tensor to back-propagate and a dict of floats with each
@@ -204,11 +219,17 @@ class Defense:
         if self.uses_attack:
             adv = self.adversarial(model, images, labels, sample_ids=sample_ids)
         with _modes.train_mode(model):
-            terms = self.objective(model, images, labels, adv)
+            terms = self.objective(model, images, labels, adv, sample_ids=sample_ids)
         return terms["total"], self.logs(terms)
 
     def objective(
-        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: SampleIds = None,
     ) -> dict[str, torch.Tensor]:
         """The loss terms of one checked batch, computed in train mode (subclasses).
 
@@ -218,9 +239,14 @@ class Defense:
             labels: their labels.
             adv: the adversarial images (detached); the clean images when the defense uses
                 no attack.
+            sample_ids: the ids :meth:`loss` was given (``None`` without), e.g. to draw
+                noise per image with :class:`robustseg.seeding.RandomSource`.
 
         Returns:
             Scalar tensors by name; ``"total"`` is the loss to back-propagate.
+
+        Raises:
+            NotImplementedError: the subclass does not implement it.
         """
         raise NotImplementedError
 
@@ -253,7 +279,7 @@ class Defense:
         images: torch.Tensor,
         labels: torch.Tensor,
         *,
-        sample_ids: Sequence[int] | torch.Tensor | None = None,
+        sample_ids: SampleIds = None,
     ) -> torch.Tensor:
         """Adversarial images from the training attack, generated in eval mode (detached).
 

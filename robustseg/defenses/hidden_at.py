@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense
+from robustseg.defenses.base import Defense, SampleIds
 from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES, DISTANCES
 from robustseg.validation import check_float, parse_bool
@@ -207,7 +207,13 @@ class HiddenAdversarialTraining(Defense):
         self.resolve(model)
 
     def objective(
-        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: SampleIds = None,
     ) -> dict[str, torch.Tensor]:
         """The terms ``ce_clean``, ``ce_adv``, ``hidden``, ``hidden/<layer>`` and ``total``.
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense
+from robustseg.defenses.base import Defense, SampleIds
 from robustseg.registry import DEFENSES
 from robustseg.validation import check_float
 
@@ -58,7 +58,13 @@ class MixedAdversarialTraining(Defense):
         return {"clean_weight": self.clean_weight, **super().params()}
 
     def objective(
-        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: SampleIds = None,
     ) -> dict[str, torch.Tensor]:
         """``w CE(clean) + (1-w) CE(adv)``; logs ``ce_clean``, ``ce_adv``, ``total``."""
         ce_clean = self.ce(model(images), labels)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from robustseg.defenses.base import Defense
+from robustseg.defenses.base import Defense, SampleIds
 from robustseg.registry import DEFENSES
 
 __all__ = ["NoDefense"]
@@ -33,7 +33,13 @@ class NoDefense(Defense):
     uses_attack = False
 
     def objective(
-        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: SampleIds = None,
     ) -> dict[str, torch.Tensor]:
         """``CE(f(x), y)``; logs ``ce_clean`` and ``total`` (see :meth:`Defense.loss`)."""
         ce_clean = self.ce(model(images), labels)

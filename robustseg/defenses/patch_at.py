@@ -252,7 +252,13 @@ class PatchAdversarialTraining(Defense):
         return scenes.detach()
 
     def objective(
-        self, model: nn.Module, images: Tensor, labels: Tensor, adv: Tensor
+        self,
+        model: nn.Module,
+        images: Tensor,
+        labels: Tensor,
+        adv: Tensor,
+        *,
+        sample_ids: _Ids = None,
     ) -> dict[str, Tensor]:
         """``w CE(clean) + (1-w) CE(patched)``; logs ``ce_adv``, ``total`` and, with
         ``w > 0``, ``ce_clean``."""

@@ -191,3 +191,6 @@ def test_loss_asking_for_clean_logits_gets_them_once_per_batch(name: str) -> Non
     model.calls = 0
     ATTACKS.create(name, eps=0.03, **steps)(model, images, labels)
     assert model.calls == steps.get("steps", 1)
+
+
+from robustseg.testing.contract_attack_losses import *  # noqa: E402, F403  (the contract)

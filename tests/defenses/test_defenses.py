@@ -1,9 +1,8 @@
-"""Defenses: the contract over every DEFENSES entry (plugins too), and each objective's maths."""
+"""Defenses: the contract (robustseg.testing.contract_defenses) over every DEFENSES entry,
+plugins too, and each objective's maths."""
 
 from __future__ import annotations
 
-import inspect
-import json
 from collections.abc import Iterator
 
 import pytest
@@ -11,13 +10,14 @@ import torch
 from torch import nn
 
 from robustseg import DATASETS, DEFENSES
+from robustseg.attacks.checks import check_sample_ids
 from robustseg.defenses import Defense, MixedAdversarialTraining
 from robustseg.engine import build_model
 from robustseg.errors import ConfigError, UnknownNameError
+from robustseg.seeding import RandomSource
+from robustseg.testing.contract_defenses import *  # noqa: F403  (the contract's tests)
+from robustseg.testing.contract_defenses import ALL, TRAINING
 
-ALL = DEFENSES.list()
-#: The defenses that are training objectives (``as-is`` is not: its model is not trained).
-TRAINING = [name for name in ALL if DEFENSES.create(name).trains]
 FAST_ATTACK = {"name": "pgd", "eps": 0.03, "steps": 2, "seed": 0}
 # No dropout / drop-path: train-mode forwards are deterministic, so losses can be compared.
 DETERMINISTIC = {"drop_path_rate": 0.0, "classifier_dropout_prob": 0.0}
@@ -79,35 +79,6 @@ def test_as_is_has_no_loss(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
     assert "prepare_as_is" in (info.value.hint or "")
     with pytest.raises(ConfigError, match="Unknown argument `lam` for defense 'as-is'"):
         DEFENSES.create("as-is", lam=1.0)
-
-
-@pytest.mark.parametrize("name", TRAINING)
-@pytest.mark.parametrize("start_training", [True, False])
-def test_contract(
-    name: str, start_training: bool, batch: tuple[torch.Tensor, torch.Tensor]
-) -> None:
-    images, labels = batch
-    model = tiny_model()
-    model.train(start_training)
-    # A submodule the user froze in eval mode must stay frozen.
-    frozen = model.net.decode_head.batch_norm
-    frozen.eval()
-    defense = DEFENSES.create(name)
-    assert defense.name == name
-    loss, logs = defense.loss(model, images, labels, sample_ids=[0, 1, 2])
-    assert loss.ndim == 0 and torch.isfinite(loss)
-    assert isinstance(logs, dict) and "total" in logs
-    assert all(isinstance(v, float) for v in logs.values())
-    assert logs["total"] == pytest.approx(float(loss.detach()), rel=1e-5)
-    assert model.training == start_training
-    assert not frozen.training
-    loss.backward()
-    grads = [p.grad for p in model.parameters() if p.requires_grad]
-    assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
-    assert all(g is None or bool(torch.isfinite(g).all()) for g in grads)
-    described = defense.describe()
-    assert described["name"] == name
-    json.dumps(described, allow_nan=False)
 
 
 @pytest.mark.parametrize("name", ["at", "mixed-at", "hidden-at"])
@@ -367,31 +338,6 @@ def test_string_booleans_are_parsed_strictly(text: str, value: bool) -> None:
     assert defense.detach_clean is value and defense.describe()["detach_clean"] is value
 
 
-# --------------------------------------------------------------------------- describe()
-def _keys(value: object) -> set[str]:
-    if isinstance(value, dict):
-        return set(value) | {k for v in value.values() for k in _keys(v)}
-    return set()
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_describe_names_every_argument_resolved(name: str) -> None:
-    """The bench keys its cache on describe(): every argument, defaults included, and the
-    training attack's own describe() must be in it."""
-    defense = DEFENSES.create(name)
-    described = defense.describe()
-    arguments = inspect.signature(type(defense).__init__).parameters
-    missing = [
-        a
-        for a in arguments
-        if a != "self" and not a.endswith("_kwargs") and a not in _keys(described)
-    ]
-    assert not missing, f"describe() of '{name}' lacks {missing}"
-    if defense.attack is not None:
-        assert described["attack"] == defense.attack.describe()
-    json.dumps(described, allow_nan=False)
-
-
 def test_describe_is_resolved_not_as_typed() -> None:
     from robustseg import ATTACKS
 
@@ -430,11 +376,40 @@ class ScaledCE(Defense):
     uses_attack = False
 
     def objective(
-        self, model: nn.Module, images: torch.Tensor, labels: torch.Tensor, adv: torch.Tensor
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: object = None,
     ) -> dict[str, torch.Tensor]:
         self.seen = (model.training, adv is images)
+        self.ids = sample_ids
         ce = self.ce(model(images), labels)
         return {"ce_clean": ce, "total": 2 * ce}
+
+
+class NoisyCE(Defense):
+    """A plugin-style defense that seeds Gaussian noise per image from ``sample_ids``."""
+
+    name = "noisy-ce"
+    uses_attack = False
+
+    def objective(
+        self,
+        model: nn.Module,
+        images: torch.Tensor,
+        labels: torch.Tensor,
+        adv: torch.Tensor,
+        *,
+        sample_ids: object = None,
+    ) -> dict[str, torch.Tensor]:
+        ids = check_sample_ids(sample_ids, images.shape[0])
+        noise = RandomSource(0, ids, images.device).normal_(torch.empty_like(images))
+        self.noisy = (images + 0.05 * noise).clamp(0, 1)
+        ce = self.ce(model(self.noisy), labels)
+        return {"ce_noisy": ce, "total": ce}
 
 
 def test_objective_is_all_a_defense_needs(batch: tuple[torch.Tensor, torch.Tensor]) -> None:
@@ -443,11 +418,28 @@ def test_objective_is_all_a_defense_needs(batch: tuple[torch.Tensor, torch.Tenso
     defense = ScaledCE()
     loss, logs = defense.loss(model, images, labels)
     assert defense.seen == (True, True)  # train mode inside; the clean images as `adv`
+    assert defense.ids is None
+    defense.loss(model, images, labels, sample_ids=[3, 4, 5])
+    assert defense.ids == [3, 4, 5]  # objective receives the batch's sample ids
     assert not model.training  # mode restored
     assert logs["total"] == pytest.approx(2 * logs["ce_clean"], rel=1e-6)
     assert float(loss.detach()) == pytest.approx(logs["total"], rel=1e-6)
     with pytest.raises(ConfigError, match="labels"):
         defense.loss(model, images, labels[:1])
+
+
+def test_objective_seeds_noise_per_image_from_sample_ids(
+    batch: tuple[torch.Tensor, torch.Tensor],
+) -> None:
+    """No defense needs to override ``loss`` to draw per-image noise."""
+    images, labels = batch
+    model = tiny_model()
+    defense = NoisyCE()
+    defense.loss(model, images, labels, sample_ids=[7, 8, 9])
+    pair = defense.noisy
+    defense.loss(model, images[1:2], labels[1:2], sample_ids=[8])
+    assert torch.equal(pair[1:2], defense.noisy)
+    assert "loss" not in vars(NoisyCE)
 
 
 def test_mode_helpers_restore_every_submodule() -> None:

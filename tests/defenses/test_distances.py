@@ -1,4 +1,5 @@
-"""Feature distances: contract over every DISTANCES entry, formulas against references."""
+"""Feature distances: the contract (robustseg.testing.contract_distances) over every
+DISTANCES entry, formulas against references."""
 
 from __future__ import annotations
 
@@ -8,71 +9,14 @@ import torch.nn.functional as F
 
 from robustseg import DISTANCES
 from robustseg.errors import ConfigError, UnknownNameError
+from robustseg.testing.contract_distances import *  # noqa: F403  (the contract's tests)
+from robustseg.testing.contract_distances import features
 
 ALL = DISTANCES.list()
 
 
-def features(seed: int, shape: tuple[int, ...] = (4, 6, 5, 5)) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(seed)
-    return torch.randn(shape, generator=generator)
-
-
 def test_builtins_are_registered() -> None:
     assert {"mse", "l1", "cosine", "kl", "infonce"} <= set(ALL)
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_identical_inputs(name: str) -> None:
-    distance = DISTANCES.create(name)
-    a, b = features(0), features(1)
-    same = float(distance(a, a.clone()))
-    other = float(distance(a, b))
-    if getattr(distance, "zero_on_identical", True):
-        assert same == pytest.approx(0.0, abs=1e-6)
-    assert same < other
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_positive_for_different_inputs(name: str) -> None:
-    distance = DISTANCES.create(name)
-    a = features(0)
-    for b in (features(1), a + 0.1 * features(2)):
-        value = distance(a, b)
-        assert value.ndim == 0
-        assert torch.isfinite(value)
-        assert float(value) > 0
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_symmetry(name: str) -> None:
-    distance = DISTANCES.create(name)
-    a, b = features(0), features(1)
-    forward, backward = float(distance(a, b)), float(distance(b, a))
-    if getattr(distance, "symmetric", True):
-        assert forward == pytest.approx(backward, rel=1e-5, abs=1e-7)
-    else:
-        assert forward != pytest.approx(backward, rel=1e-3)
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_gradients_reach_both_inputs(name: str) -> None:
-    distance = DISTANCES.create(name)
-    a = features(0).requires_grad_(True)
-    b = features(1).requires_grad_(True)
-    distance(a, b).backward()
-    assert a.grad is not None and float(a.grad.abs().sum()) > 0
-    assert b.grad is not None and float(b.grad.abs().sum()) > 0
-
-
-@pytest.mark.parametrize("name", ALL)
-def test_shape_errors(name: str) -> None:
-    distance = DISTANCES.create(name)
-    with pytest.raises(ConfigError, match="same shape"):
-        distance(features(0), features(1, (4, 6, 5, 4)))
-    with pytest.raises(ConfigError, match="batch dimension"):
-        distance(torch.ones(5), torch.ones(5))
-    with pytest.raises(ConfigError, match=r"torch\.Tensor"):
-        distance([1.0, 2.0], features(1))
 
 
 def test_mse_and_l1_formulas() -> None:

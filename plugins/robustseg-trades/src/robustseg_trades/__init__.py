@@ -5,7 +5,9 @@ This distribution adds the defense ``trades`` to robustseg's ``DEFENSES`` regist
 ``LOSSES`` (group ``robustseg.attack_losses``, so ``pgd`` can use it too). It is built
 only on robustseg's public building blocks: the step loop
 (:func:`robustseg.attacks.steps.iterate`), the random source
-(:class:`robustseg.seeding.RandomSource`), the input and argument checks. After
+(:class:`robustseg.seeding.RandomSource`), the input and argument checks, and the one
+defense contract: :class:`TradesDefense` implements ``objective`` and hands its KL attack
+(:class:`TradesKLAttack`) to :class:`~robustseg.defenses.Defense`, which runs it. After
 ``pip install robustseg-trades``::
 
     >>> from robustseg import DEFENSES
@@ -16,7 +18,7 @@ only on robustseg's public building blocks: the step loop
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -26,7 +28,7 @@ from torch import Tensor, nn
 from robustseg.attacks.checks import check_sample_ids
 from robustseg.attacks.pgd import default_alpha
 from robustseg.attacks.steps import iterate
-from robustseg.defenses import Defense, check_batch
+from robustseg.defenses import Defense, SampleIds
 from robustseg.errors import ConfigError
 from robustseg.seeding import RandomSource
 from robustseg.validation import (
@@ -36,7 +38,7 @@ from robustseg.validation import (
     check_positive_float,
 )
 
-__all__ = ["TradesDefense", "__version__", "trades_kl_loss"]
+__all__ = ["TradesDefense", "TradesKLAttack", "__version__", "trades_kl_loss"]
 
 __version__ = "0.2.0"
 
@@ -75,6 +77,76 @@ def trades_kl_loss(
     return -value if targeted else value
 
 
+class TradesKLAttack:
+    """TRADES' inner maximisation: L-inf PGD on :func:`trades_kl_loss` from a Gaussian start.
+
+    The start is ``x + init_std * N(0, 1)`` clipped to [0, 1] (as in the authors' code),
+    its noise drawn from a :class:`~robustseg.seeding.RandomSource`: per image from
+    ``(seed, sample_id)`` with sample ids, else from ``seed`` for the batch. The steps are
+    robustseg's (:func:`robustseg.attacks.steps.iterate`), with the clean prediction held
+    fixed. :class:`~robustseg.defenses.Defense` calls it in eval mode and detaches the
+    result.
+
+    Args:
+        eps: radius of the L-inf ball in pixel space.
+        steps: PGD iterations on the KL.
+        alpha: step size.
+        init_std: standard deviation of the Gaussian start.
+        seed: seed of the start's noise.
+        ignore_index: label of unlabeled pixels, left out of the KL.
+    """
+
+    name = "trades-kl-pgd"
+
+    def __init__(
+        self, *, eps: float, steps: int, alpha: float, init_std: float, seed: int, ignore_index: int
+    ) -> None:
+        self.eps, self.steps, self.alpha = eps, steps, alpha
+        self.init_std, self.seed, self.ignore_index = init_std, seed, ignore_index
+
+    def __call__(
+        self, model: nn.Module, images: Tensor, labels: Tensor, *, sample_ids: SampleIds = None
+    ) -> Tensor:
+        """The KL-maximising adversarial images, in the eps ball and in [0, 1].
+
+        Raises:
+            ConfigError: ``sample_ids`` of the wrong type or length.
+        """
+        images = images.detach()
+        ids = check_sample_ids(sample_ids, images.shape[0])
+        if self.eps == 0:
+            return images.clone()
+        noise = RandomSource(self.seed, ids, images.device).normal_(torch.empty_like(images))
+        start = noise.mul_(self.init_std).add_(images).clamp_(0.0, 1.0)
+        return iterate(
+            model,
+            trades_kl_loss,
+            images,
+            labels,
+            start,
+            eps=self.eps,
+            alpha=self.alpha,
+            steps=self.steps,
+            norm="linf",
+            ignore_index=self.ignore_index,
+        )
+
+    def describe(self) -> dict[str, Any]:
+        """The attack's parameters, with the plugin's version (a release that changes the
+        numbers retrains)."""
+        return {
+            "name": self.name,
+            "loss": "trades-kl",
+            "norm": "linf",
+            "eps": self.eps,
+            "steps": self.steps,
+            "alpha": self.alpha,
+            "init_std": self.init_std,
+            "seed": self.seed,
+            "version": __version__,
+        }
+
+
 class TradesDefense(Defense):
     """TRADES, Zhang et al. 2019, "Theoretically Principled Trade-off between Robustness and
     Accuracy", applied per pixel to segmentation.
@@ -82,10 +154,11 @@ class TradesDefense(Defense):
     ``L = CE(f(x), y) + beta * mean_pixels KL(p(x) || p(x_adv))`` where ``p`` is the softmax
     over classes at each pixel and the mean runs over the non-ignored pixels
     (:func:`trades_kl_loss`). The adversarial example maximises that KL divergence (not
-    the CE to the labels): robustseg's L-inf PGD steps in pixel space [0, 1] on
-    :func:`trades_kl_loss`, started at ``x + init_std * N(0, 1)`` as in the authors' code,
-    with the model in eval mode and the clean prediction ``p(x)`` held fixed during the
-    attack. The loss forward passes (clean and adversarial) then run in train mode.
+    the CE to the labels): :class:`TradesKLAttack`, robustseg's L-inf PGD in pixel space
+    [0, 1] on :func:`trades_kl_loss`, started at ``x + init_std * N(0, 1)`` as in the
+    authors' code, with the model in eval mode and the clean prediction ``p(x)`` held fixed
+    during the attack. The loss forward passes (clean and adversarial) then run in train
+    mode (:meth:`objective`, called by ``Defense.loss``).
 
     Norm: L-inf, radius ``eps`` (pixel space). The start's noise comes from a
     :class:`~robustseg.seeding.RandomSource`: per image from ``(seed, sample_id)`` with
@@ -107,7 +180,7 @@ class TradesDefense(Defense):
     """
 
     name = "trades"
-    uses_attack = False
+    description = "TRADES (Zhang et al. 2019): CE(clean) + beta * per-pixel KL(clean || adv)."
 
     def __init__(
         self,
@@ -127,46 +200,31 @@ class TradesDefense(Defense):
                 f"no `attack`, but got {attack!r}",
                 hint="set eps, steps and alpha of the trades defense instead",
             )
-        super().__init__(attack=None, ignore_index=ignore_index)
+        ignore = check_int("ignore_index", ignore_index)
         self.beta = check_nonnegative_float("beta", beta)
-        self.eps = check_eps(eps, norm="linf")
-        self.steps = check_int("steps", steps, minimum=1)
-        self.alpha = (
-            default_alpha(self.eps, self.steps)
-            if alpha is None
-            else check_positive_float("alpha", alpha)
+        checked_eps = check_eps(eps, norm="linf")
+        checked_steps = check_int("steps", steps, minimum=1)
+        kl_attack = TradesKLAttack(
+            eps=checked_eps,
+            steps=checked_steps,
+            alpha=(
+                default_alpha(checked_eps, checked_steps)
+                if alpha is None
+                else check_positive_float("alpha", alpha)
+            ),
+            init_std=check_nonnegative_float("init_std", init_std),
+            seed=check_int("seed", seed),
+            ignore_index=ignore,
         )
-        self.init_std = check_nonnegative_float("init_std", init_std)
-        self.seed = check_int("seed", seed)
+        super().__init__(attack=kl_attack, ignore_index=ignore)
+        self.kl_attack = kl_attack
 
     def params(self) -> dict[str, Any]:
         """``beta`` and ``ignore_index`` (the attack's parameters are under ``attack``)."""
         return {"beta": self.beta, **super().params()}
 
-    def describe(self) -> dict[str, Any]:
-        """Name, ``beta`` and the inner KL attack's parameters (with the plugin version)."""
-        return {
-            **super().describe(),
-            "attack": {
-                "name": "trades-kl-pgd",
-                "loss": "trades-kl",
-                "norm": "linf",
-                "eps": self.eps,
-                "steps": self.steps,
-                "alpha": self.alpha,
-                "init_std": self.init_std,
-                "seed": self.seed,
-                "version": __version__,
-            },
-        }
-
     def adversarial_kl(
-        self,
-        model: nn.Module,
-        images: Tensor,
-        labels: Tensor,
-        *,
-        sample_ids: Sequence[int] | Tensor | None = None,
+        self, model: nn.Module, images: Tensor, labels: Tensor, *, sample_ids: SampleIds = None
     ) -> Tensor:
         """The KL-maximising adversarial images (eval mode, detached, in the eps ball).
 
@@ -177,49 +235,39 @@ class TradesDefense(Defense):
             sample_ids: per-image ids seeding the start's noise.
 
         Returns:
-            The adversarial images.
+            The adversarial images (what ``Defense.adversarial`` makes with
+            :class:`TradesKLAttack`).
 
         Raises:
             ConfigError: ``sample_ids`` of the wrong type or length.
         """
-        images = images.detach()
-        ids = check_sample_ids(sample_ids, images.shape[0])
-        if self.eps == 0:
-            return images.clone()
-        noise = RandomSource(self.seed, ids, images.device).normal_(torch.empty_like(images))
-        start = noise.mul_(self.init_std).add_(images).clamp_(0.0, 1.0)
-        with self.eval_mode(model):
-            adv = iterate(
-                model,
-                trades_kl_loss,
-                images,
-                labels,
-                start,
-                eps=self.eps,
-                alpha=self.alpha,
-                steps=self.steps,
-                norm="linf",
-                ignore_index=self.ignore_index,
-            )
-        return adv.detach()
+        return self.adversarial(model, images, labels, sample_ids=sample_ids)
 
-    def loss(
+    def objective(
         self,
         model: nn.Module,
         images: Tensor,
         labels: Tensor,
+        adv: Tensor,
         *,
-        sample_ids: Sequence[int] | Tensor | None = None,
-    ) -> tuple[Tensor, dict[str, float]]:
-        """``CE(clean) + beta * KL(p_clean || p_adv)``; logs ``ce_clean``, ``kl``, ``total``."""
-        check_batch(images, labels)
-        adv = self.adversarial_kl(model, images, labels, sample_ids=sample_ids)
-        with self.train_mode(model):
-            logits_clean = model(images)
-            logits_adv = model(adv)
+        sample_ids: SampleIds = None,
+    ) -> dict[str, Tensor]:
+        """``CE(clean) + beta * KL(p_clean || p_adv)``; logs ``ce_clean``, ``kl``, ``total``.
+
+        Args:
+            model: the model, in train mode.
+            images: the clean images.
+            labels: their labels.
+            adv: the KL-maximising images (:class:`TradesKLAttack`).
+            sample_ids: unused (the start's noise was drawn from them already).
+
+        Returns:
+            The terms ``ce_clean``, ``kl`` and ``total``.
+        """
+        logits_clean = model(images)
+        logits_adv = model(adv)
         ce_clean = self.ce(logits_clean, labels)
         kl = trades_kl_loss(
             logits_adv, labels, clean_logits=logits_clean, ignore_index=self.ignore_index
         )
-        total = ce_clean + self.beta * kl
-        return total, self.logs({"ce_clean": ce_clean, "kl": kl, "total": total})
+        return {"ce_clean": ce_clean, "kl": kl, "total": ce_clean + self.beta * kl}
