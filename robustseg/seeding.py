@@ -7,9 +7,13 @@ the built-ins. The engine derives epoch and worker seeds with the same :func:`de
 
 from __future__ import annotations
 
+import hashlib
+import operator
 from collections.abc import Sequence
 
 import torch
+
+from robustseg.errors import ConfigError
 
 __all__ = ["RandomSource", "derive_seed"]
 
@@ -23,19 +27,51 @@ def _splitmix64(value: int) -> int:
     return value ^ (value >> 31)
 
 
-def derive_seed(seed: int, *parts: int) -> int:
-    """A 64-bit seed for the sub-stream ``parts`` (sample id, epoch, ...) of ``seed``.
+def _as_int(what: str, value: object) -> int:
+    """``value`` as an integer: an integer as it is (numpy's and 0-d tensors' too), a string
+    hashed stably (BLAKE2b)."""
+    if isinstance(value, str):
+        digest = hashlib.blake2b(value.encode("utf-8"), digest_size=8).digest()
+        return int.from_bytes(digest, "little")
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        return operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        raise ConfigError(
+            f"Expected {what} of derive_seed to be an int or a str, but got "
+            f"{type(value).__name__} {value!r}",
+            hint="derive_seed(seed, epoch, 'stream-name', sample_id)",
+        ) from None
+
+
+def derive_seed(seed: int | str, *parts: int | str) -> int:
+    """A 64-bit seed for the sub-stream ``parts`` (sample id, epoch, a name...) of ``seed``.
 
     A hash (splitmix64) folded over the seed and every part, so nearby seeds and parts
-    give unrelated streams.
+    give unrelated streams. A string (a stream's name, an image's file name) stands for
+    the 64-bit integer of its BLAKE2b digest, the same on every machine and run.
+
+    Args:
+        seed: the seed, an int or a str.
+        *parts: the sub-stream, ints or strs.
+
+    Returns:
+        A seed in ``0 .. 2**64 - 1``.
+
+    Raises:
+        ConfigError: a seed or part that is neither an int nor a str (a float, None, a
+            bool, a tensor), naming it.
 
     Example:
         >>> derive_seed(0, 1) == derive_seed(0, 1) != derive_seed(1, 0)
         True
+        >>> derive_seed(0, "noise") == derive_seed(0, "noise") != derive_seed(0, "start")
+        True
     """
-    value = _splitmix64(seed & _MASK64)
-    for part in parts:
-        value = _splitmix64(value ^ (part & _MASK64))
+    value = _splitmix64(_as_int("`seed`", seed) & _MASK64)
+    for index, part in enumerate(parts):
+        value = _splitmix64(value ^ (_as_int(f"part {index + 1}", part) & _MASK64))
     return value
 
 

@@ -6,7 +6,9 @@ A training is keyed on the resolved description of each component that determine
   applied, a content digest of any local file or directory argument (``pretrained=DIR``),
   and a digest of the source files that define it;
 - the data: the ``describe()`` of the built training and validation splits (dataset class,
-  size, transforms, augmentation, generator version, files...);
+  size, transforms, augmentation, generator version, files...) and, for a dataset defined
+  outside the shared pipeline (a plugin's), the digest of its source files (a built-in
+  dataset's source is part of the pipeline's digest);
 - the defense: its ``describe()`` (parameters with their defaults, the training attack's
   ``describe()``, the distance's) and the source files of the defense, its attack and its
   distance;
@@ -40,13 +42,14 @@ from robustseg._provenance import (
 from robustseg.bench.config import BenchConfig, ComponentSpec
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
-from robustseg.registry import DEFENSES, MODELS
+from robustseg.registry import DATASETS, DEFENSES, MODELS
 
 __all__ = [
     "UNHASHED_KEYS",
     "CacheKeys",
     "attack_identity",
     "config_hash",
+    "dataset_source",
     "defense_identity",
     "model_identity",
     "pipeline_digest",
@@ -116,6 +119,15 @@ def _sibling_imports(file: Path) -> tuple[Path, ...]:
 def _module_file(module: Any) -> Path | None:
     path = getattr(module, "__file__", None)
     return Path(path).resolve() if isinstance(path, str) else None
+
+
+def dataset_source(name: str) -> str | None:
+    """The digest of the source of dataset ``name`` outside the shared pipeline (a plugin's
+    files, and the robustseg modules they import from their own sub-package), or ``None``
+    when every file is in the pipeline's digest already (the built-ins)."""
+    pipeline = set(_pipeline_files())
+    files = [f for f in _files_of(DATASETS.get(name)) if f not in pipeline]
+    return source_digest(files) if files else None
 
 
 def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
@@ -265,6 +277,9 @@ class CacheKeys:
             "train": train_set.describe(),
             "val": val_set.describe() if val_set is not None else None,
         }
+        source = dataset_source(config.dataset)
+        if source is not None:  # a plugin's dataset: its own files determine the data
+            self.data_key["source"] = source
         self.test_key = test_set.describe()
         #: The test split (described, not loaded): its ignore index and free class.
         self.test_data = test_set

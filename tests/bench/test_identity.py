@@ -297,3 +297,48 @@ def test_json_files_are_standard_json(tmp_path: Path) -> None:
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"miou": None, "eps": [0.0, None]}
     assert json_ready({"p": Path("a") / "b"}) == {"p": "a/b"}
+
+
+DATASET_PLUGIN = textwrap.dedent(
+    '''
+    from robustseg.registry import DATASETS
+
+    NOTE = "first"
+
+
+    def scratch_data(**kwargs):
+        """The synthetic scenes under another name (a scratch dataset plugin)."""
+        return DATASETS.get("synthetic-indoor")(**kwargs)
+    '''
+)
+
+
+def test_editing_a_dataset_plugin_file_retrains_and_builtin_data_keys_stay(
+    tmp_path: Path,
+) -> None:
+    from robustseg.registry import DATASETS
+
+    file = tmp_path / "scratch_data.py"
+    config = keys_config(tmp_path / "out", dataset="scratch-data")
+    seen = []
+    try:
+        with DATASETS.scope():
+            for text in (DATASET_PLUGIN, DATASET_PLUGIN.replace('"first"', '"second"')):
+                file.write_text(text)
+                os.utime(file, ns=(file.stat().st_atime_ns, file.stat().st_mtime_ns + 10**6))
+                spec = importlib.util.spec_from_file_location("scratch_data", file)
+                assert spec is not None and spec.loader is not None
+                module = importlib.util.module_from_spec(spec)
+                sys.modules["scratch_data"] = module
+                spec.loader.exec_module(module)
+                DATASETS.register("scratch-data", obj=module.scratch_data, override=True)
+                prep = prepare(config)
+                assert "source" in prep.keys.data_key
+                seen.append(grid_keys(prep))
+    finally:
+        sys.modules.pop("scratch_data", None)
+    before, after = seen
+    trained = {f"{d}/train" for d in before}
+    assert trained <= changed(before, after)  # code only: describe() is the same
+    builtin = prepare(keys_config(tmp_path / "out"))
+    assert "source" not in builtin.keys.data_key  # its source is the pipeline's digest
