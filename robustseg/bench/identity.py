@@ -6,7 +6,9 @@ A training is keyed on the resolved description of each component that determine
   applied, a content digest of any local file or directory argument (``pretrained=DIR``),
   and a digest of the source files that define it;
 - the data: the ``describe()`` of the built training and validation splits (dataset class,
-  size, transforms, augmentation, generator version, files...);
+  size, transforms, augmentation, generator version, files...) and, for a dataset defined
+  outside the shared pipeline (a plugin's), the digest of its source files (a built-in
+  dataset's source is part of the pipeline's digest);
 - the defense: its ``describe()`` (parameters with their defaults, the training attack's
   ``describe()``, the distance's) and the source files of the defense, its attack and its
   distance;
@@ -44,7 +46,7 @@ from robustseg.bench.cache_format import CACHE_FORMAT
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.config import BenchConfig
 from robustseg.bench.families import PlannedCell, create_threat
-from robustseg.bench.source_files import component_files, pipeline_digest
+from robustseg.bench.source_files import component_files, dataset_source, pipeline_digest
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES, MODELS
@@ -215,6 +217,9 @@ class CacheKeys:
             "dataset_args": dict(config.dataset_args),
             "train": train_set.describe(),
             "val": val_set.describe() if val_set is not None else None,
+            # A plugin's dataset: its own files determine the data (None for built-ins,
+            # whose files are in the pipeline's digest).
+            "source": dataset_source(config.dataset),
         }
         self.test_key = test_set.describe()
         #: The test split (described, not loaded): its ignore index and free class.

@@ -17,7 +17,7 @@ from typing import Any
 
 from robustseg._provenance import defining_files, source_digest
 
-__all__ = ["component_files", "pipeline_digest"]
+__all__ = ["component_files", "dataset_source", "pipeline_digest"]
 
 _ROOT = Path(__file__).resolve().parents[1]
 #: The shared code every training and cell runs through (relative to the package).
@@ -81,3 +81,14 @@ def _sibling_imports(file: Path) -> tuple[Path, ...]:
 def _module_file(module: Any) -> Path | None:
     path = getattr(module, "__file__", None)
     return Path(path).resolve() if isinstance(path, str) else None
+
+
+def dataset_source(name: str) -> str | None:
+    """The digest of the source of dataset ``name`` outside the shared pipeline (a plugin's
+    files, and the robustseg modules they import from their own sub-package), or ``None``
+    when every file is in the pipeline's digest already (the built-ins)."""
+    from robustseg.registry import DATASETS
+
+    pipeline = set(_pipeline_files())
+    files = [f for f in component_files(DATASETS.get(name)) if f not in pipeline]
+    return source_digest(files) if files else None

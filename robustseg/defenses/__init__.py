@@ -18,6 +18,7 @@ from robustseg.defenses.at import AdversarialTraining
 from robustseg.defenses.base import (
     DEFAULT_TRAINING_ATTACK,
     Defense,
+    SampleIds,
     check_batch,
     segmentation_ce,
 )
@@ -37,6 +38,7 @@ __all__ = [
     "MixedAdversarialTraining",
     "NoDefense",
     "PatchAdversarialTraining",
+    "SampleIds",
     "check_batch",
     "distances",
     "segmentation_ce",
