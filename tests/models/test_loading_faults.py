@@ -9,38 +9,17 @@ import shutil
 from pathlib import Path
 
 import pytest
-import torch
+from hf_dirs import segformer_dir
 
 from robustseg import MODELS
 from robustseg.engine import prepare_as_is
 from robustseg.errors import CheckpointError, ConfigError
 
-LABELS = {0: "wall", 1: "floor", 2: "sky", 3: "road"}
-
 
 @pytest.fixture(scope="module")
 def hf_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 4-class SegFormer saved with save_pretrained, with its image processor."""
-    from transformers import (
-        SegformerConfig,
-        SegformerForSemanticSegmentation,
-        SegformerImageProcessor,
-    )
-
-    folder = tmp_path_factory.mktemp("segformer-4")
-    config = SegformerConfig(
-        hidden_sizes=[16, 32, 64, 128],
-        depths=[1, 1, 1, 1],
-        decoder_hidden_size=32,
-        num_attention_heads=[1, 1, 2, 2],
-        num_labels=4,
-        id2label=LABELS,
-        label2id={v: k for k, v in LABELS.items()},
-    )
-    torch.manual_seed(0)
-    SegformerForSemanticSegmentation(config).save_pretrained(folder)
-    SegformerImageProcessor().save_pretrained(folder)
-    return folder
+    return segformer_dir(tmp_path_factory.mktemp("segformer-4"))
 
 
 def _edited(hf_dir: Path, tmp_path: Path, **fields: object) -> Path:

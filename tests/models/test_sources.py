@@ -9,6 +9,7 @@ from typing import Any
 
 import pytest
 import torch
+from hf_dirs import PROC_MEAN, PROC_STD, segformer_dir
 from safetensors.torch import save_file
 from torch import nn
 
@@ -18,37 +19,10 @@ from robustseg.errors import CheckpointError, ConfigError
 from robustseg.models import ClassMap, SegModel
 from robustseg.models.transformers_auto import preprocessor_normalization
 
-LABELS = {0: "wall", 1: "floor", 2: "sky", 3: "road"}
-PROC_MEAN, PROC_STD = [0.5, 0.4, 0.3], [0.2, 0.25, 0.3]
-
-
-def _segformer_dir(folder: Path, *, processor: bool = True) -> Path:
-    """A SegFormer that is not b0 (hidden sizes 16/32/64/128), saved as transformers does."""
-    from transformers import (
-        SegformerConfig,
-        SegformerForSemanticSegmentation,
-        SegformerImageProcessor,
-    )
-
-    config = SegformerConfig(
-        hidden_sizes=[16, 32, 64, 128],
-        depths=[1, 1, 1, 1],
-        decoder_hidden_size=32,
-        num_attention_heads=[1, 1, 2, 2],
-        num_labels=4,
-        id2label=LABELS,
-        label2id={v: k for k, v in LABELS.items()},
-    )
-    torch.manual_seed(0)
-    SegformerForSemanticSegmentation(config).save_pretrained(folder)
-    if processor:
-        SegformerImageProcessor(image_mean=PROC_MEAN, image_std=PROC_STD).save_pretrained(folder)
-    return folder
-
 
 @pytest.fixture(scope="module")
 def hf_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _segformer_dir(tmp_path_factory.mktemp("segformer-16"))
+    return segformer_dir(tmp_path_factory.mktemp("segformer-16"))
 
 
 def _train_one_step(model: nn.Module) -> None:
@@ -127,7 +101,7 @@ def test_preprocessor_rescale_and_normalize_flags() -> None:
 
 
 def test_transformers_directory_problems(hf_dir: Path, tmp_path: Path) -> None:
-    bare = _segformer_dir(tmp_path / "no-processor", processor=False)
+    bare = segformer_dir(tmp_path / "no-processor", processor=False)
     with pytest.raises(ConfigError, match=r"preprocessor_config\.json") as err:
         MODELS.create("transformers", source=str(bare), num_classes=4)
     assert str(bare) in str(err.value) and "mean=" in (err.value.hint or "")
