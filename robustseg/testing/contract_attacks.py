@@ -23,6 +23,7 @@ import torch
 
 from robustseg import ATTACKS, MODELS
 from robustseg.attacks.fitted import FittedAttack
+from robustseg.attacks.traits import declared
 from robustseg.errors import ConfigError
 from robustseg.testing.expect import expect
 from robustseg.testing.selection import contract_names
@@ -66,7 +67,8 @@ def requires(name: str) -> None:
 
 
 def create_attack(name: str, **kwargs: Any) -> Any:
-    """``ATTACKS.create(name, **kwargs)`` with few steps where the attack takes ``steps``.
+    """``ATTACKS.create(name, **kwargs)`` with few iterations: 3 ``steps`` where the attack
+    takes them, 10 of another declared ``iteration_argument``.
 
     A :class:`~robustseg.attacks.fitted.FittedAttack` (``universal``, ``patch``) comes
     back fitted, on two training images of :func:`make_tiny` (other images than any test
@@ -75,8 +77,9 @@ def create_attack(name: str, **kwargs: Any) -> Any:
     check that needs ``eps = 0`` is skipped for it.
     """
     requires(name)
-    if name == "random-search":
-        kwargs = {"queries": 10, **kwargs}
+    argument = declared(name, "iteration_argument")
+    if argument is not None and argument != "steps":  # e.g. a gradient-free attack's queries
+        kwargs = {argument: 10, **kwargs}
     fixes_eps = "eps" in getattr(ATTACKS.get(name), "fixed_parameters", {})
     if fixes_eps and kwargs.pop("eps", None) == 0.0:
         pytest.skip(f"'{name}' fixes eps (it has no eps ball to shrink to zero)")
