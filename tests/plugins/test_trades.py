@@ -198,22 +198,23 @@ def test_same_numbers_as_an_independent_implementation(
     adv = defense.adversarial_kl(model, images, labels)
     torch.manual_seed(0)
     _, got = defense.loss(model, images, labels)
+    kl_attack = defense.kl_attack
     noise = RandomSource(0, None, "cpu").normal_(torch.empty_like(images))
-    start = (images + defense.init_std * noise).clamp(0.0, 1.0)
+    start = (images + kl_attack.init_std * noise).clamp(0.0, 1.0)
     ref_adv, expected = _reference_trades(
         reference,
         images,
         labels,
         start,
         beta=defense.beta,
-        eps=defense.eps,
-        steps=defense.steps,
-        alpha=defense.alpha,
+        eps=kl_attack.eps,
+        steps=kl_attack.steps,
+        alpha=kl_attack.alpha,
     )
-    assert (adv - images).abs().max() <= defense.eps + 1e-6
+    assert (adv - images).abs().max() <= kl_attack.eps + 1e-6
     agree = ((adv - images).sign() == (ref_adv - images).sign()).float().mean()
     assert agree >= 0.99, f"only {float(agree):.4f} of the perturbation agrees in sign"
-    assert float((adv - ref_adv).abs().mean()) <= 0.02 * defense.eps
+    assert float((adv - ref_adv).abs().mean()) <= 0.02 * kl_attack.eps
     assert got["ce_clean"] == pytest.approx(expected["ce_clean"], rel=1e-5)
     assert got["kl"] == pytest.approx(expected["kl"], rel=0.02)
     assert got["total"] == pytest.approx(expected["total"], rel=1e-3)
