@@ -4,6 +4,9 @@
   package needs is public, or lives with its one owner.
 - ``robustseg.models`` never imports ``robustseg.engine`` (model building and checkpoints
   live in models; the engine builds on them).
+- The packages stand on floors (:data:`FLOORS`): a package imports only from its own floor
+  or below, so no arrow runs up a floor and no two packages import each other. A new
+  package must be given its floor here.
 """
 
 from __future__ import annotations
@@ -29,6 +32,44 @@ def _imports() -> Iterator[tuple[str, int, str]]:
             elif isinstance(node, ast.Import):
                 for alias in node.names:
                     yield relative, node.lineno, alias.name
+
+
+#: robustseg's packages from the bottom up; floor 0 is the plumbing (the registry package
+#: and the top-level modules: errors, validation, seeding, metrics, ...).
+FLOORS = (
+    ("registry",),
+    ("datasets",),
+    ("models",),
+    ("attacks",),
+    ("defenses",),
+    ("engine",),
+    ("corruptions", "inspection", "rundir"),  # evaluate corruptions / single runs / run dirs
+    ("bench",),
+    ("report",),
+    ("cli", "testing"),
+)
+
+
+def _floor(package: str | None) -> int:
+    for level, packages in enumerate(FLOORS):
+        if package in packages:
+            return level
+    return 0
+
+
+def test_no_import_runs_up_a_floor() -> None:
+    subpackages = {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file()}
+    assert subpackages == {name for floor in FLOORS for name in floor}, "give it a floor"
+    found = []
+    for relative, line, module in _imports():
+        parts = module.split(".")
+        source = "cli" if relative == "__main__.py" else _package_of(relative)  # python -m
+        if parts[0] != "robustseg" or len(parts) < 2 or parts[1] == source:
+            continue
+        target = parts[1] if parts[1] in subpackages else None
+        if _floor(target) > _floor(source):
+            found.append(f"robustseg/{relative}:{line} imports {module}")
+    assert sorted(set(found)) == []
 
 
 def _package_of(relative: str) -> str | None:
