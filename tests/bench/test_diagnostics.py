@@ -160,6 +160,7 @@ def test_more_iterations_fire_when_the_attack_is_not_converged(
         attacks=(ComponentSpec("pgd", {"steps": 1, "alpha": 0.01, "random_start": False}),),
     )
     shutil.copytree(trained.out / "cache" / "train", config.out / "cache" / "train")
+    shutil.copy(trained.out / "cache" / "format.json", config.out / "cache" / "format.json")
     results = run_bench(config, progress=False)  # the trainings come from the cache
     check = by_check(results, "plain")["more-iterations"]
     assert not check["passed"] and check["value"] < check["reference"] - 0.005, check

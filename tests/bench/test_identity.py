@@ -341,4 +341,4 @@ def test_editing_a_dataset_plugin_file_retrains_and_builtin_data_keys_stay(
     trained = {f"{d}/train" for d in before}
     assert trained <= changed(before, after)  # code only: describe() is the same
     builtin = prepare(keys_config(tmp_path / "out"))
-    assert "source" not in builtin.keys.data_key  # its source is the pipeline's digest
+    assert builtin.keys.data_key["source"] is None  # its source is the pipeline's digest
