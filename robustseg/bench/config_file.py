@@ -13,6 +13,9 @@ from robustseg.errors import ConfigError
 
 __all__ = ["load_config"]
 
+#: Keys whose TOML value is an array (the CLI's comma-separated text is for flags only).
+_ARRAY_KEYS = ("eps", "patch_areas", "severities")
+
 
 def _read_toml(file: Path) -> dict[str, Any]:
     try:
@@ -45,6 +48,13 @@ def load_config(path: str | Path, overrides: Mapping[str, Any] | None = None) ->
     """
     file = Path(path)
     data = _read_toml(file)
+    for key in _ARRAY_KEYS:
+        if isinstance(data.get(key), str):
+            raise ConfigError(
+                f"{file}: Expected `{key}` to be a TOML array of numbers, but got the text "
+                f"{data[key]!r}",
+                hint=f"write {key} = [{data[key]}] (brackets, no quotes)",
+            )
     try:
         config = from_mapping(data)
         return from_mapping(dict(overrides or {}), base=config) if overrides else config

@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from robustseg.attacks.creation import create_attack
 from robustseg.attacks.traits import declared, strong_entries
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.config import BenchConfig
+from robustseg.errors import ConfigError
 
 __all__ = ["strong_attacks", "with_strong"]
 
@@ -42,12 +44,39 @@ def strong_attacks(config: BenchConfig, num_classes: int) -> tuple[ComponentSpec
         The entries :func:`~robustseg.attacks.traits.strong_entries` gives (``sea`` with
         ``strong_steps``, the usable ``advlib:*`` entries), less those the config already
         lists.
+
+    Raises:
+        ConfigError: ``strong_steps`` without ``strong`` (it would be ignored), or a
+            ``strong_steps`` that an added attack refuses (named with its own reason).
     """
     if not config.strong:
+        if config.strong_steps is not None:
+            raise ConfigError(
+                f"`strong_steps` = {config.strong_steps} sets the iterations of the strong "
+                "evaluation, but `strong` is off, so it would be ignored",
+                hint="add --strong (strong = true), or leave out --strong-steps",
+            )
         return ()
     taken = {a.name for a in config.attacks} | {a.display for a in config.attacks}
     candidates = [_strong_spec(name, config.strong_steps) for name in strong_entries(num_classes)]
-    return tuple(spec for spec in candidates if spec.name not in taken)
+    added = tuple(spec for spec in candidates if spec.name not in taken)
+    for spec in added:
+        _check_budget(spec, config.strong_steps)
+    return added
+
+
+def _check_budget(spec: ComponentSpec, strong_steps: int | None) -> None:
+    """Create ``spec`` once, so that a ``strong_steps`` it refuses is said up front."""
+    if strong_steps is None or not spec.args:
+        return
+    try:
+        create_attack(spec)
+    except ConfigError as exc:
+        raise ConfigError(
+            f"Expected `strong_steps` to be a budget every strong attack takes, but "
+            f"'{spec.name}' refuses {strong_steps}: {exc.message}",
+            hint="raise --strong-steps",
+        ) from None
 
 
 def with_strong(config: BenchConfig, num_classes: int) -> BenchConfig:

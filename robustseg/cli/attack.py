@@ -113,7 +113,10 @@ def attack_command(
     image_size: opt.ImageSizeOption = None,
     attack: Annotated[str, typer.Option(help="ATTACKS name, e.g. pgd, segpgd, ta:PGD.")] = "pgd",
     attack_arg: opt.AttackArgOption = None,
-    eps: Annotated[float, typer.Option(help="Radius in pixel space [0, 1].")] = 0.01,
+    eps: Annotated[
+        float | None,
+        typer.Option(help="Radius in pixel space [0, 1] (default 0.01; a --fitted state's own)."),
+    ] = None,
     steps: opt.StepsOption = None,
     target: opt.TargetOption = None,
     num_images: Annotated[int, typer.Option(help="Attack the first N items of the split.")] = 8,
@@ -190,6 +193,10 @@ def _fit_record(adversary: Any, fit: dict[str, Any] | None) -> dict[str, Any]:
     return {} if fit is None else {"fit": {**fit, **applied_summary(adversary)}}
 
 
+#: ``--eps`` when neither it nor ``--fitted`` is given.
+_DEFAULT_EPS = 0.01
+
+
 def _adversary(
     attack: str,
     data: Any,
@@ -204,7 +211,9 @@ def _adversary(
     from robustseg.cli._attack_fitted import load_saved
 
     if fitted is None:
-        return attack_for(attack, data.dataset, args=attack_args, **settings)
+        eps = settings.pop("eps")
+        eps = _DEFAULT_EPS if eps is None else eps
+        return attack_for(attack, data.dataset, args=attack_args, eps=eps, **settings)
     if not is_fitted(attack):
         raise ConfigError(
             f"Expected --fitted only with a fitted attack (threat family universal or patch), "
@@ -215,7 +224,16 @@ def _adversary(
             "Expected no --attack-arg / --target with --fitted: the saved state was fitted "
             "with its own arguments (its .json sidecar lists them)"
         )
-    return load_saved(fitted, attack)
+    loaded = load_saved(fitted, attack)
+    eps = settings.get("eps")
+    if eps is not None and eps != getattr(loaded, "eps", None):
+        raise ConfigError(
+            f"Expected no --eps with --fitted other than the state's own "
+            f"({getattr(loaded, 'eps', None)}), but got --eps {eps:g}: the state was fitted "
+            "at its eps and runs at it",
+            hint="leave out --eps, or fit again at the new eps (without --fitted)",
+        )
+    return loaded
 
 
 def _print_fit(console: Console, adversary: Any, fit: dict[str, Any] | None) -> None:

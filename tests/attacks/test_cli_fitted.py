@@ -89,6 +89,7 @@ def test_the_fit_leaves_the_model_as_it_was(tmp_path: Path) -> None:
             ["--attack", "patch", "--fitted", "{state}", "--attack-arg", "area=0.2"],
             "no --attack-arg",
         ),
+        (["--attack", "patch", "--fitted", "{state}", "--eps", "0.03"], "no --eps with --fitted"),
         (["--attack", "patch", "--fitted", "{missing}"], "Cannot read the sidecar"),
         (["--attack", "patch", "--fit-images", "0"], "--fit-images"),
     ],

@@ -303,3 +303,13 @@ def test_cli_unknown_train_key_is_one_error_line(
         f"Error: {path}: [train] unknown key `batchsize`. Did you mean `batch_size`?\n"
     )
     assert "Traceback" not in err and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("key", "text"), [("eps", '"0.01"'), ("patch_areas", '"0.05,0.1"')])
+def test_a_toml_text_for_an_array_key_is_refused(tmp_path: Path, key: str, text: str) -> None:
+    """``eps = "0.01"`` was read as ``[0.01]``: in a file the value is an array (the
+    comma-separated text is the CLI flags' form)."""
+    path = tmp_path / "bench.toml"
+    path.write_text(f"{key} = {text}\n")
+    with pytest.raises(ConfigError, match=rf"bench.toml: Expected `{key}` to be a TOML array"):
+        load_config(path)

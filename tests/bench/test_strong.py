@@ -19,6 +19,7 @@ from robustseg.bench.grid import prepare
 from robustseg.bench.strong import strong_attacks, with_strong
 from robustseg.bench.train_and_evaluate import bench_attack, load_trained
 from robustseg.cli import main
+from robustseg.errors import ConfigError
 from robustseg.metrics import per_image_confusion
 from robustseg.rundir.records import WORST_CASE
 from robustseg.rundir.results import BenchResults
@@ -79,6 +80,25 @@ def test_strong_keys_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[s
         assert info.value.code == 1
         assert message in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_strong_steps_without_strong_or_below_sea_minimum_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--strong-steps without --strong was ignored without a word; a budget SEA refuses was
+    accepted up front and then named SEA's `schedule` and `steps`."""
+    with pytest.raises(ConfigError, match="`strong` is off"):
+        strong_attacks(BenchConfig(strong_steps=5), 2)
+    with pytest.raises(ConfigError, match=r"`strong_steps`.*'sea' refuses 2"):
+        strong_attacks(BenchConfig(strong=True, strong_steps=2), 2)
+    assert strong_attacks(BenchConfig(strong=True, strong_steps=3), 2)[0].args == {"steps": 3}
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as info:
+        main(["bench", "--out", str(out), "--no-progress", "--quick", "--strong-steps", "5"])
+    assert info.value.code == 1
+    err = capsys.readouterr().err
+    assert err.startswith("Error: `strong_steps` = 5") and "--strong" in err, err
+    assert not (out / "results.json").exists()
 
 
 @pytest.fixture(scope="module")
