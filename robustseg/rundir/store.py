@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import io
 import json
+import logging
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,8 @@ from robustseg._atomic import atomic_write, atomic_write_json, json_ready
 from robustseg.errors import ConfigError
 from robustseg.rundir.layout import RunDir
 from robustseg.rundir.results import BenchResults, run_independent
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["BenchStore"]
 
@@ -101,8 +105,27 @@ class BenchStore(RunDir):
 
     # ------------------------------------------------------------------ trainings
     def training_record(self, train_hash: str) -> dict[str, Any] | None:
-        """The record of a finished training, or ``None``."""
-        return _read_json(self.training_done(train_hash))
+        """The record of a finished training, or ``None``: also when its checkpoint (or its
+        metadata sidecar) is gone, so that the training is done again (a warning says so)."""
+        record = _read_json(self.training_done(train_hash))
+        checkpoint = None if record is None else record.get("checkpoint")
+        if isinstance(checkpoint, str):
+            path = self.root / checkpoint
+            missing = [p for p in (path, path.with_suffix(".json")) if not p.is_file()]
+            if missing:
+                logger.warning(
+                    "training %s: %s is missing, so it is trained again",
+                    train_hash,
+                    missing[0].relative_to(self.root).as_posix(),
+                )
+                return None
+        return record
+
+    def discard_stale_training(self, train_hash: str) -> None:
+        """Remove the folder of a training marked finished whose checkpoint is gone, so that
+        it is trained again from the start (not resumed from its last state)."""
+        if self.training_done(train_hash).is_file():
+            shutil.rmtree(self.train_dir(train_hash))
 
     def finish_training(self, train_hash: str, record: dict[str, Any]) -> None:
         """Mark a training finished (after its checkpoint is written)."""
