@@ -74,9 +74,7 @@ def train_one(
     config = prep.config
     train_hash = prep.keys.train_hash(model_spec, defense_spec)
     console.print(f"[bold]train[/bold] {model_spec.display} / {defense_spec.display}")
-    if _dist.is_main():
-        store.discard_stale_training(train_hash)  # finished once, its checkpoint since lost
-    _dist.barrier()
+    _dist.run_on_main(lambda: store.discard_stale_training(train_hash))  # checkpoint lost
     t0 = time.perf_counter()
     # Seeded initialisation: the same training in any process gives the same model.
     model = build_model(

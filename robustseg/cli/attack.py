@@ -41,6 +41,10 @@ _DatasetOption = Annotated[
         help="DATASETS name (default: the checkpoint's training data, else synthetic-indoor)."
     ),
 ]
+_EpsOption = Annotated[
+    float | None,
+    typer.Option(help="Radius in pixel space [0, 1] (default 0.01; a --fitted state's own)."),
+]
 _FittedOption = Annotated[
     Path | None,
     typer.Option(
@@ -113,10 +117,7 @@ def attack_command(
     image_size: opt.ImageSizeOption = None,
     attack: Annotated[str, typer.Option(help="ATTACKS name, e.g. pgd, segpgd, ta:PGD.")] = "pgd",
     attack_arg: opt.AttackArgOption = None,
-    eps: Annotated[
-        float | None,
-        typer.Option(help="Radius in pixel space [0, 1] (default 0.01; a --fitted state's own)."),
-    ] = None,
+    eps: _EpsOption = None,
     steps: opt.StepsOption = None,
     target: opt.TargetOption = None,
     num_images: Annotated[int, typer.Option(help="Attack the first N items of the split.")] = 8,
