@@ -14,8 +14,7 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from fnmatch import fnmatchcase
-from importlib import metadata
-from typing import Any, Generic, TypeVar, overload
+from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 
 from robustseg.errors import ConfigError, DuplicateNameError, UnknownNameError
 from robustseg.registry.arguments import check_arguments
@@ -24,6 +23,9 @@ from robustseg.registry.discovery import load_entry_point, read_entry_points
 from robustseg.registry.entries import PluginStatus, RegistryEntry
 from robustseg.registry.specs import record_spec
 from robustseg.registry.suggestions import natural_key, unknown_name
+
+if TYPE_CHECKING:
+    from importlib import metadata
 
 __all__ = ["Registry"]
 

@@ -15,10 +15,12 @@ import logging
 import os
 import traceback
 from collections.abc import Callable
-from importlib import metadata
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robustseg.registry.entries import PluginStatus
+
+if TYPE_CHECKING:
+    from importlib import metadata
 
 __all__ = [
     "DISABLE_PLUGINS_ENV",
@@ -78,6 +80,8 @@ def read_entry_points(
     disabled = disabled_entry_points()
     statuses: dict[str, PluginStatus] = {}
     pending: dict[str, metadata.EntryPoint] = {}
+    from importlib import metadata  # at first use: its import is a third of the CLI's start-up
+
     for ep in metadata.entry_points(group=group):
         status = _status(group, ep)
         if all_off or ep.name in disabled or f"{group}:{ep.name}" in disabled:
