@@ -91,7 +91,7 @@ def test_quick_preset_is_small() -> None:
     [
         ("epoch = 3\n", "Unknown bench config key `epoch`. Did you mean `epochs`?"),
         ("eps = [-0.1]\n", "in [0, 1]"),
-        ("eps = 'a,b'\n", "comma-separated list of numbers"),
+        ("eps = 'a,b'\n", "Expected `eps` to be a TOML array of numbers"),
         ("epochs = 0\n", "Expected argument `epochs` to be an int >= 1, but got 0"),
         ("image_size = 4\n", "image_size"),
         ("defenses = []\n", "non-empty list"),
