@@ -15,7 +15,7 @@ from robustseg.bench.splits import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.strong import with_strong
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import distributed as _dist
-from robustseg.registry import MODELS, check_arguments
+from robustseg.registry import DEFENSES, MODELS, check_arguments
 from robustseg.rundir.gallery import main_eps
 
 __all__ = ["PreparedGrid", "prepare"]
@@ -83,6 +83,21 @@ class PreparedGrid:
         )
 
 
+def _note_untrained_rows(config: BenchConfig) -> None:
+    """Say that ``[train]`` settings (``freeze``, ``lr`` ...) do nothing for the rows of a
+    defense that does not train (``as-is``): those rows are the model as it is."""
+    untrained = [
+        d.display for d in config.defenses if not getattr(DEFENSES.get(d.name), "trains", True)
+    ]
+    if untrained and config.train:
+        logger.warning(
+            "the [train] settings %s are unused by the %s row(s): that model is evaluated "
+            "as it is, untrained",
+            ", ".join(sorted(config.train)),
+            ", ".join(untrained),
+        )
+
+
 def prepare(config: BenchConfig) -> PreparedGrid:
     """Check names and arguments, build the splits and the cache keys of a bench config.
 
@@ -112,6 +127,7 @@ def prepare(config: BenchConfig) -> PreparedGrid:
         )
     test_split = build_split(config, config.test_split, train=False)
     check_threats(config)
+    _note_untrained_rows(config)
     given_hash = config_hash(config)  # of the config as given: bench.json's
     config = with_strong(config, test_split.num_classes)  # strong: sea (+ adv-lib) attacks
     keys = CacheKeys(config, train_set, val_set, test_split)

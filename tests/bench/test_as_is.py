@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 from pathlib import Path
 
+import pytest
 import torch
 from bench_helpers import tiny_config
 
@@ -51,3 +53,16 @@ def test_training_settings_do_not_key_an_untrained_row(tmp_path: Path) -> None:
     model, as_is, none = first.config.models[0], *first.config.defenses
     assert first.keys.train_hash(model, as_is) == second.keys.train_hash(model, as_is)
     assert first.keys.train_hash(model, none) != second.keys.train_hash(model, none)
+
+
+def test_train_settings_are_said_to_be_unused_by_as_is_rows(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """`as-is` with [train] settings (freeze) ran without a word that they do nothing there."""
+    with caplog.at_level(logging.WARNING):
+        prepare(_config(tmp_path / "out", train={"batch_size": 4, "freeze": ["encoder.stage1"]}))
+    assert "the [train] settings batch_size, freeze are unused by the as-is row(s)" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        prepare(_config(tmp_path / "out", defenses=(ComponentSpec("none"),)))
+    assert "unused by" not in caplog.text
