@@ -331,7 +331,7 @@ class AdvLibAttack(Attack):
             raise ConfigError(
                 f"Expected a model with at least {needed} classes for the {mode} attack "
                 f"'{self.name}', but the model predicts {num_classes}: {entry.classes_reason}",
-                hint="on such models use advlib:pdpgd, advlib:dag or robustseg's own attacks",
+                hint="on such models use robustseg's own attacks (pgd, apgd, sea)",
             )
 
     def _call_kwargs(self) -> dict[str, Any]:

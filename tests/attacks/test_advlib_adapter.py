@@ -158,6 +158,8 @@ def test_class_counts_refused_at_the_first_forward() -> None:
         "'advlib:alma_prox', but the model predicts 2: its DLR loss takes the top 3 logits "
         "(top 4 when targeted)"
     )
+    # The hint names no adv-lib entry: DAG raised the mIoU of a 2-class model (issue probe).
+    assert info.value.hint == "on such models use robustseg's own attacks (pgd, apgd, sea)"
     with pytest.raises(ConfigError, match="at least 4 classes for the targeted attack"):
         _create("advlib:alma_prox", target="obstacle-to-free")(make_tiny(), images, labels)
     for name in ("advlib:dag", "advlib:pdgd", "advlib:pdpgd", "advlib:asma"):
