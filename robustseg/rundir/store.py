@@ -106,26 +106,32 @@ class BenchStore(RunDir):
     # ------------------------------------------------------------------ trainings
     def training_record(self, train_hash: str) -> dict[str, Any] | None:
         """The record of a finished training, or ``None``: also when its checkpoint (or its
-        metadata sidecar) is gone, so that the training is done again (a warning says so)."""
+        metadata sidecar) is gone, so that the training is done again."""
         record = _read_json(self.training_done(train_hash))
-        checkpoint = None if record is None else record.get("checkpoint")
-        if isinstance(checkpoint, str):
-            path = self.root / checkpoint
-            missing = [p for p in (path, path.with_suffix(".json")) if not p.is_file()]
-            if missing:
-                logger.warning(
-                    "training %s: %s is missing, so it is trained again",
-                    train_hash,
-                    missing[0].relative_to(self.root).as_posix(),
-                )
-                return None
+        if record is None or self._lost_checkpoint(record) is not None:
+            return None
         return record
 
     def discard_stale_training(self, train_hash: str) -> None:
-        """Remove the folder of a training marked finished whose checkpoint is gone, so that
-        it is trained again from the start (not resumed from its last state)."""
-        if self.training_done(train_hash).is_file():
+        """Remove the folder of a training marked finished whose checkpoint is gone (saying
+        which file was missing), so that it is trained again from the start, not resumed
+        from its last state. A folder of an unfinished or intact training is kept."""
+        record = _read_json(self.training_done(train_hash))
+        lost = None if record is None else self._lost_checkpoint(record)
+        if lost is not None:
+            logger.warning("training %s: %s is missing, so it is trained again", train_hash, lost)
             shutil.rmtree(self.train_dir(train_hash))
+
+    def _lost_checkpoint(self, record: dict[str, Any]) -> str | None:
+        """The first missing file (relative path) of ``record``'s checkpoint, or ``None``."""
+        checkpoint = record.get("checkpoint")
+        if not isinstance(checkpoint, str):
+            return None
+        path = self.root / checkpoint
+        for file in (path, path.with_suffix(".json")):
+            if not file.is_file():
+                return file.relative_to(self.root).as_posix()
+        return None
 
     def finish_training(self, train_hash: str, record: dict[str, Any]) -> None:
         """Mark a training finished (after its checkpoint is written)."""
