@@ -59,11 +59,11 @@ def _require(module: str, install: str) -> None:
 
 
 def requires(name: str) -> None:
-    """torchattacks for ``ta:*`` entries, adv-lib for ``advlib:*`` ones."""
-    if name.startswith("ta:"):
-        _require("torchattacks", "pip install --no-deps torchattacks")
-    if name.startswith("advlib:"):
-        _require("adv_lib", "pip install 'robustseg[advlib]'")
+    """The optional module the attack declares it needs (``requires``: torchattacks for
+    ``ta:*`` entries, adv-lib for ``advlib:*`` ones)."""
+    module = declared(name, "requires")
+    if module is not None:
+        _require(module, f"the attack '{name}' needs it: see docs/install.md")
 
 
 def create_attack(name: str, **kwargs: Any) -> Any:
