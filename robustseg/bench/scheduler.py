@@ -185,8 +185,17 @@ class Scheduler:
         """Evaluate the uncached cells of a training; ``True`` while some are another's."""
         model: torch.nn.Module | None = None
         waiting = False
+        clean_hash = self.prep.keys.cell_hash(record["train_hash"], None, 0.0)
         for cell in self.prep.cell_plan():
             cell_hash = self.prep.cell_hash(record["train_hash"], cell)
+            if self.prep.is_gallery_cell(cell) and not _dist.run_on_main(
+                partial(self._cell_done, clean_hash)
+            ):
+                # The gallery is chosen against the clean cell (clean first in the plan):
+                # while another worker still computes it, come back later rather than
+                # cache this cell without its gallery and capture it again afterwards.
+                waiting = True
+                continue
             if self._claim(f"cell-{cell_hash}", partial(self._cell_done, cell_hash)):
                 model = model or load_trained(self.prep, self.store, record)
                 with self._released_on_error(f"cell-{cell_hash}"):

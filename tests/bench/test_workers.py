@@ -21,11 +21,15 @@ import pytest
 from typer.testing import CliRunner
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
+from robustseg.bench.cache_format import open_cache
 from robustseg.bench.claims import ClaimBoard, process_alive
+from robustseg.bench.grid import prepare
+from robustseg.bench.scheduler import Scheduler
 from robustseg.bench.workers import parse_shard, run_worker, run_workers
 from robustseg.cli.app import app
 from robustseg.errors import ConfigError
 from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 
 def grid(out: Path) -> BenchConfig:
@@ -102,6 +106,35 @@ def test_two_worker_processes_compute_each_unit_once(
     assert_each_unit_once(out, {"wa", "wb"})
     assert list((out / "cache" / "claims").glob("*.claim")) == []  # all released
     assert_same_as_reference(out, reference)
+
+
+def test_the_gallery_cell_waits_for_a_clean_cell_another_worker_computes(tmp_path: Path) -> None:
+    """Computed before its clean cell, the gallery cell would be cached without its gallery
+    and the gallery captured again later: it waits for the clean cell instead."""
+    config = grid(tmp_path / "out")
+    prep = prepare(config)
+    store = BenchStore(config.out)
+    open_cache(store.root)
+    store.claim(config.to_dict(), prep.config_hash, overwrite=False)
+    training = prep.trainings()[:1]
+    plan = prep.cell_plan()
+    gallery_cell = next(c for c in plan if prep.is_gallery_cell(c))
+    other = ClaimBoard(store.claims, worker="other")
+    mine = ClaimBoard(store.claims, worker="mine")
+    scheduler = Scheduler(prep, store, mine, worker="mine", trainings=training, progress=False)
+    train_hash = prep.keys.train_hash(*training[0])
+    clean_hash = prep.keys.cell_hash(train_hash, None, 0.0)
+    assert other.try_claim(f"cell-{clean_hash}")  # the clean cell is another's
+    waiting, worked = scheduler.walk()  # trains, then evaluates what it may
+    assert waiting and worked
+    gallery_hash = prep.cell_hash(train_hash, gallery_cell)
+    assert not store.has_cell(gallery_hash) and not store.has_cell(clean_hash)
+    assert len(scheduler.summary.cells) == len(plan) - 2  # everything but clean and gallery
+    other.close()  # the other worker gave up: this one computes the rest
+    summary = scheduler.run(poll_s=0.01)
+    assert store.has_cell(gallery_hash) and store.gallery(gallery_hash).is_file()
+    assert summary.galleries == []  # the gallery came with its cell, not as a unit of its own
+    assert Counter(e["unit"] for e in unit_log(config.out)) == {"train": 1, "cell": len(plan)}
 
 
 VICTIM = """
