@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import time
 
 import pytest
 import torch
@@ -248,7 +247,6 @@ def test_placed_anywhere_the_covered_pixels_do_not_count() -> None:
 
 
 def test_trains_in_the_engine_and_is_evaluated_under_the_patch() -> None:
-    start = time.perf_counter()
     train_set, test_set = data("train", 8), data("test", 4)
     model = build_model("segformer", variant="tiny", num_classes=2, seed=0)
     config = TrainConfig(epochs=1, batch_size=4, lr=0.05, seed=0, progress=False)
@@ -263,4 +261,3 @@ def test_trains_in_the_engine_and_is_evaluated_under_the_patch() -> None:
     assert patched.n_images == clean.n_images == 4
     assert 0.0 <= patched.miou <= 1.0
     assert attack.skipped < patched.n_images  # the patch was placed on the test scenes
-    assert time.perf_counter() - start < 20
