@@ -19,6 +19,7 @@ from robustseg.errors import ConfigError, UnknownNameError
 
 __all__ = [
     "NORMS",
+    "SEED_RANGE",
     "check_bool",
     "check_eps",
     "check_int",
@@ -26,12 +27,15 @@ __all__ = [
     "check_norm",
     "check_positive_float",
     "check_positive_int",
+    "check_seed",
     "close_names",
     "parse_bool",
     "unknown_choice",
 ]
 
 NORMS = ("linf", "l2")
+#: The seeds torch's generators take (``torch.manual_seed``): 64-bit; a negative one from -2**63.
+SEED_RANGE = (-(2**63), 2**64 - 1)
 _NORM_ALIASES = {"linf": "linf", "inf": "linf", "l-inf": "linf", "l_inf": "linf", "l2": "l2"}
 
 
@@ -119,6 +123,21 @@ def check_int(name: str, value: Any, *, minimum: int | None = None) -> int:
         raise ConfigError(f"Expected argument `{name}` to be an int, but got {value!r}")
     if minimum is not None and value < minimum:
         raise ConfigError(f"Expected argument `{name}` to be an int >= {minimum}, but got {value}")
+    return value
+
+
+def check_seed(name: str, value: Any, *, minimum: int = SEED_RANGE[0]) -> int:
+    """``value`` as a seed: an int (not a bool) in ``[minimum, 2**64 - 1]``, the range of
+    torch's generators (a larger one is refused here, not by ``torch.manual_seed`` later).
+
+    Raises:
+        ConfigError: naming ``name`` and the value.
+    """
+    value = check_int(name, value, minimum=max(minimum, SEED_RANGE[0]))
+    if value > SEED_RANGE[1]:
+        raise ConfigError(
+            f"Expected argument `{name}` to be an int <= 2**64 - 1 (a 64-bit seed), but got {value}"
+        )
     return value
 
 

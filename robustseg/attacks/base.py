@@ -46,7 +46,7 @@ from robustseg.attacks.forward import CheckedForward, attack_guard, no_valid_pix
 from robustseg.attacks.targets import check_target, make_target
 from robustseg.errors import AttackError, ConfigError
 from robustseg.seeding import RandomSource
-from robustseg.validation import NORMS, check_bool, check_eps, check_int, check_norm
+from robustseg.validation import NORMS, check_bool, check_eps, check_int, check_norm, check_seed
 
 __all__ = ["Attack", "declared_iterations"]
 
@@ -171,7 +171,7 @@ class Attack(ABC):
         self.norm = check_norm(norm, choices=self.norms)
         self.eps = check_eps(eps, norm=self.norm)
         self.ignore_index = check_int("ignore_index", ignore_index)
-        self.seed = check_int("seed", seed)
+        self.seed = check_seed("seed", seed)
         self.target = check_target(target)
         self.targeted = check_bool("targeted", targeted) or self.target is not None
         self.free_class = check_int("free_class", free_class, minimum=0)

@@ -64,7 +64,14 @@ from robustseg.bench._config_values import (
     parse_val_fraction,
 )
 from robustseg.bench.components import ComponentSpec
-from robustseg.validation import check_int, check_str, config_errors, field_check, parse_bool
+from robustseg.validation import (
+    check_int,
+    check_seed,
+    check_str,
+    config_errors,
+    field_check,
+    parse_bool,
+)
 
 __all__ = ["DEFAULT_EPS", "BenchConfig", "from_mapping"]
 
@@ -155,7 +162,7 @@ class BenchConfig:
     eval_batch_size: _Count = 32
     max_memory: Annotated[int | str | None, field_check(parse_max_memory)] = None
     device: _Name = "auto"
-    seed: _Limit = 0
+    seed: Annotated[int, field_check(check_seed, minimum=0)] = 0
     strong: Annotated[bool, field_check(parse_bool)] = False
     strong_steps: Annotated[int | None, field_check(check_int, optional=True, minimum=1)] = None
     diagnostics: Annotated[bool | None, field_check(parse_bool, optional=True)] = None

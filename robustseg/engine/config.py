@@ -14,6 +14,7 @@ from robustseg.validation import (
     check_float,
     check_int,
     check_positive_float,
+    check_seed,
     check_str,
     config_errors,
     field_check,
@@ -134,7 +135,7 @@ class TrainConfig:
     amp: _Flag = False
     channels_last: _Flag = False
     compile: _Flag = False
-    seed: _Index = 0
+    seed: Annotated[int, field_check(check_seed, minimum=0)] = 0
     num_workers: _Index = 0
     log_every: _Count = 10
     steps_per_epoch: Annotated[int | None, field_check(check_int, minimum=1, optional=True)] = None

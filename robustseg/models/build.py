@@ -11,6 +11,7 @@ from torch import nn
 
 from robustseg.errors import ConfigError
 from robustseg.registry import MODELS, SPEC_ATTRIBUTE
+from robustseg.validation import check_seed
 
 __all__ = ["SPEC_ATTRIBUTE", "build_model", "model_spec"]
 
@@ -38,7 +39,7 @@ def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.M
 
     Raises:
         UnknownNameError: unknown model name.
-        ConfigError: arguments the factory does not accept, or a seed that is not an int.
+        ConfigError: arguments the factory does not accept, or a seed that is not an int of 64 bits.
 
     Example:
         >>> from robustseg.models.build import build_model, model_spec
@@ -52,7 +53,7 @@ def build_model(name: str, /, *, seed: int | None = None, **kwargs: Any) -> nn.M
         model = MODELS.create(name, **kwargs)
     else:
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+            torch.manual_seed(check_seed("seed", seed))  # 64 bits, else one clear error
             model = MODELS.create(name, **kwargs)
     if model_spec(model) is None:
         logger.warning(
