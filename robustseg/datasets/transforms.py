@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from robustseg.errors import ConfigError
 
 __all__ = [
+    "MAX_SIDE",
     "NATIVE",
     "ColorJitter",
     "Compose",
@@ -52,6 +53,9 @@ _AUGMENT_STREAM = 0x5E6A
 
 #: The size argument that keeps every image at its own size (like ``None``).
 NATIVE = "native"
+#: The largest side a size argument may ask for (a float32 RGB image of 4096 x 4096 is
+#: 192 MiB): a larger one is a typo, which would otherwise fail allocating memory.
+MAX_SIDE = 4096
 
 
 def parse_size(
@@ -59,10 +63,12 @@ def parse_size(
 ) -> tuple[int, int] | None:
     """Normalise a size argument: ``int`` -> ``(s, s)``, ``(H, W)`` kept, ``None`` kept.
 
-    ``"native"`` (any case) is ``None``: every image keeps its own size.
+    ``"native"`` (any case) is ``None``: every image keeps its own size. Sides are at most
+    :data:`MAX_SIDE`.
 
     Raises:
-        ConfigError: not a positive int, a pair of positive ints, ``"native"`` or ``None``.
+        ConfigError: not a positive int, a pair of positive ints up to :data:`MAX_SIDE`,
+            ``"native"`` or ``None``.
     """
     if size is None or (isinstance(size, str) and size.strip().lower() == NATIVE):
         return None
@@ -77,6 +83,11 @@ def parse_size(
         )
     if not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in pair):
         raise ConfigError(f"Expected argument `{name}` to hold positive ints, but got {size!r}")
+    if max(pair) > MAX_SIDE:
+        raise ConfigError(
+            f"Expected argument `{name}` to hold sides <= {MAX_SIDE}, but got {size!r}",
+            hint="keep each image at its own size with 'native'",
+        )
     return int(pair[0]), int(pair[1])
 
 
