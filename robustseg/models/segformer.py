@@ -286,10 +286,33 @@ class SegFormer(SegModel):
         return cast(Any, self.net).config
 
     def predict(self, x_normalized: torch.Tensor) -> torch.Tensor:
-        """Logits ``[B, C, ceil(H/4), ceil(W/4)]`` of normalised images."""
+        """Logits ``[B, C, ceil(H/4), ceil(W/4)]`` of normalised images.
+
+        Raises:
+            ConfigError: images too small for the network (naming the smallest size).
+        """
+        self._check_size(int(x_normalized.shape[-2]), int(x_normalized.shape[-1]))
         output = self.net(pixel_values=x_normalized, return_dict=True)
         logits: torch.Tensor = output.logits
         return logits
+
+    def _check_size(self, height: int, width: int) -> None:
+        """Refuse images on which a stage's spatial-reduction attention (a ``sr_ratio`` x
+        ``sr_ratio`` convolution of the stage's feature map) would not fit."""
+        if self._fits(height, width):
+            return
+        side = next(n for n in range(1, 1 << 16) if self._fits(n, n))
+        raise ConfigError(
+            f"Expected images of at least {side}x{side} pixels for SegFormer (its attention "
+            f"reduces the stages by {list(self.hf_config.sr_ratios)}), but got "
+            f"{height}x{width}",
+            hint=f"use an image size of {side} or more",
+        )
+
+    def _fits(self, height: int, width: int) -> bool:
+        cfg = self.hf_config
+        stages = stage_sizes(height, width, list(cfg.patch_sizes), list(cfg.strides))
+        return all(min(h, w) >= r for (h, w), r in zip(stages, cfg.sr_ratios, strict=True))
 
     def layer_aliases(self) -> dict[str, LayerTap]:
         """``encoder.stage1`` .. ``encoder.stage4`` and ``decoder`` (see the class docstring)."""

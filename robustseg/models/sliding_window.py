@@ -193,7 +193,7 @@ class SlidingWindow(SegModel):
         try:
             with torch.no_grad():
                 self.model.predict(probe)
-        except RuntimeError as exc:
+        except (RuntimeError, ConfigError) as exc:  # a torch error, or the model's own check
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise ConfigError(
                 f"The model cannot predict a {crop} window of `{option}`: {first}",
