@@ -15,6 +15,7 @@ from robustseg.bench.splits import InMemoryDataset, build_split, build_train_val
 from robustseg.bench.strong import with_strong
 from robustseg.datasets.base import SegDataset
 from robustseg.engine import distributed as _dist
+from robustseg.errors import ConfigError
 from robustseg.registry import DEFENSES, MODELS, check_arguments
 from robustseg.rundir.gallery import main_eps
 
@@ -98,6 +99,20 @@ def _note_untrained_rows(config: BenchConfig) -> None:
         )
 
 
+def _check_num_classes(config: BenchConfig, num_classes: int) -> None:
+    """Refuse model ``args`` that set another ``num_classes`` than the dataset's: the bench
+    builds every model for the dataset's classes."""
+    for spec in config.models:
+        given = spec.args.get("num_classes", num_classes)
+        if isinstance(given, bool) or given != num_classes:
+            raise ConfigError(
+                f"Expected the `models` entry '{spec.display}' to leave out `num_classes` "
+                f"(the dataset's {num_classes}), but its args set num_classes={given!r}",
+                hint=f"dataset '{config.dataset}' has {num_classes} classes: remove "
+                "num_classes from the model's args",
+            )
+
+
 def prepare(config: BenchConfig) -> PreparedGrid:
     """Check names and arguments, build the splits and the cache keys of a bench config.
 
@@ -118,6 +133,7 @@ def prepare(config: BenchConfig) -> PreparedGrid:
         kwargs = {"num_classes": 2, **spec.args}  # the dataset's num_classes comes later
         check_arguments(MODELS.get(spec.name), kwargs, what=f"model '{spec.name}'")
     train_set, val_set = build_train_val(config)
+    _check_num_classes(config, train_set.num_classes)
     if val_set is None and config.val_split:
         logger.warning(
             "dataset %s has no split '%s' and val_fraction is 0: training without "

@@ -77,9 +77,8 @@ def train_one(
     _dist.run_on_main(lambda: store.discard_stale_training(train_hash))  # checkpoint lost
     t0 = time.perf_counter()
     # Seeded initialisation: the same training in any process gives the same model.
-    model = build_model(
-        model_spec.name, num_classes=prep.train_set.num_classes, seed=config.seed, **model_spec.args
-    )
+    model_args = {**model_spec.args, "num_classes": prep.train_set.num_classes}  # as checked
+    model = build_model(model_spec.name, seed=config.seed, **model_args)
     settings = {"epochs": config.epochs, "seed": config.seed, "device": str(prep.device)}
     defense = DEFENSES.create(defense_spec.name, **defense_spec.args)
     if not defense.trains:  # as-is: the given model is the row's checkpoint
