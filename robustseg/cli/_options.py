@@ -30,6 +30,7 @@ __all__ = [
     "TargetOption",
     "check_count",
     "dataset_overrides",
+    "model_args",
     "parse_assignments",
     "parse_attack_args",
     "parse_eps",
@@ -196,6 +197,33 @@ def parse_attack_args(items: list[str] | None) -> dict[str, Any]:
                 hint=f"use {option} for {key}",
             )
     return parsed
+
+
+def model_args(items: list[str] | None, num_classes: int) -> dict[str, Any]:
+    """The arguments of a fresh model: ``--model-arg`` items, ``num_classes`` the dataset's.
+
+    A ``num_classes`` of another value is refused before the model is built (the model
+    could not be trained or attacked on the data, and a huge one would exhaust memory).
+
+    Args:
+        items: the ``--model-arg`` values as typed, or ``None``.
+        num_classes: the dataset's number of classes.
+
+    Returns:
+        The arguments, with ``num_classes``.
+
+    Raises:
+        ConfigError: a bad item, or a ``num_classes`` that is not the dataset's.
+    """
+    kwargs = parse_assignments(items, option="--model-arg")
+    given = kwargs.setdefault("num_classes", num_classes)
+    if isinstance(given, bool) or given != num_classes:
+        raise ConfigError(
+            f"Expected `--model-arg num_classes` to be the dataset's number of classes "
+            f"({num_classes}), but got {given!r}",
+            hint="leave out num_classes: a fresh model gets the dataset's",
+        )
+    return kwargs
 
 
 def dataset_overrides(

@@ -97,8 +97,7 @@ def _model_and_data(
         metadata, split=split, dataset=dataset, overrides=overrides, default="synthetic-indoor"
     )
     if net is None:
-        kwargs = opt.parse_assignments(model_arg, option="--model-arg")
-        kwargs.setdefault("num_classes", data.dataset.num_classes)
+        kwargs = opt.model_args(model_arg, data.dataset.num_classes)
         net = build_model(name, seed=seed, **kwargs)
         info = {"fresh": {"name": name, "kwargs": kwargs, "seed": seed}}
     data.check_model(net, hint=_FRESH_HINT)

@@ -144,8 +144,7 @@ def _model(
     and its arguments."""
     from robustseg.engine import build_model
 
-    kwargs = opt.parse_assignments(model_arg, option="--model-arg")
-    kwargs.setdefault("num_classes", num_classes)
+    kwargs = opt.model_args(model_arg, num_classes)
     return build_model(name, seed=seed, **kwargs), kwargs
 
 

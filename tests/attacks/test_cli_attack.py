@@ -102,7 +102,9 @@ def test_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert run([*FRESH, "--num-images", "0", "--out", out]) == 1
     assert "--num-images" in capsys.readouterr().err
     assert run([*FRESH, "--model-arg", "num_classes=5", "--out", out]) == 1
-    assert "predicts 5 classes" in capsys.readouterr().err
+    assert "`--model-arg num_classes` to be the dataset's number of classes (2), but got 5" in (
+        capsys.readouterr().err
+    )
     assert run([*FRESH, "--attack-arg", "eps=0.5", "--out", out]) == 1  # the same in eval
     err = capsys.readouterr().err
     assert "Expected `eps` through `--eps`" in err and "Hint: use --eps for eps" in err
