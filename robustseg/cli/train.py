@@ -164,10 +164,18 @@ def _datasets(
     seed: int,
 ) -> tuple[Any, Any]:
     """The training split and the validation split (``None`` without one): the dataset's
-    own, else (``auto``) ``val_fraction`` of the training split held out by scene."""
+    own, else (``auto``) ``val_fraction`` of the training split held out by scene.
+
+    ``--val-fraction`` is checked even where the dataset's own split makes it unused.
+    """
     from robustseg.datasets.val_split import carve_validation
     from robustseg.registry import DATASETS
 
+    if not 0 <= val_fraction < 1:  # NaN too
+        raise ConfigError(
+            f"Expected `--val-fraction` to be a float in [0, 1), but got {val_fraction}",
+            hint="the share of the training split held out for validation, e.g. 0.1",
+        )
     train_split, val_split = splits
     train_set = DATASETS.create(dataset, split=train_split, **kwargs)
     plain_kwargs = {**kwargs, **({"augment": False} if "augment" in kwargs else {})}
@@ -190,6 +198,12 @@ def _objective(
     defense_kwargs = opt.parse_assignments(defense_arg, option="--defense-arg")
     attack_kwargs = opt.parse_assignments(attack_arg, option="--attack-arg")
     if attack is not None or attack_kwargs:
+        if not getattr(DEFENSES.get(defense), "uses_attack", True):  # it would be ignored
+            raise ConfigError(
+                f"Expected --attack / --attack-arg only with a defense that trains on "
+                f"adversarial images, but --defense '{defense}' uses no attack",
+                hint="choose a defense such as at, mixed-at or hidden-at, or leave out --attack",
+            )
         if "attack" in defense_kwargs:
             raise ConfigError("Give the training attack either with --attack or --defense-arg")
         name = attack or DEFAULT_TRAINING_ATTACK["name"]
