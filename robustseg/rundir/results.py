@@ -246,7 +246,7 @@ class BenchResults:
             raise ConfigError(
                 f"No bench results at {file}", hint="run `robustseg bench --out DIR` first"
             ) from None
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ConfigError(f"Cannot read bench results {file}: {exc}") from None
         return cls.from_dict(data, source=str(file))
 
