@@ -84,14 +84,15 @@ def make_attack(name: str, norm: str, eps: float, targeted: bool, steps: int, da
         args["target"] = TARGET
     attack = create_attack({"name": name, **args}, eps=eps, data=data)
     if isinstance(attack, AdvLibAttack):  # measure what the refusal would hide
-        attack.entry = dataclasses.replace(attack.entry, min_classes=1, min_classes_targeted=1)
+        attack.entry = dataclasses.replace(
+            attack.entry, min_classes=1, min_classes_targeted=1, norm_min_classes=()
+        )
     return attack
 
 
-def refused(name: str, targeted: bool, num_classes: int) -> bool:
+def refused(name: str, norm: str, targeted: bool, num_classes: int) -> bool:
     """Whether the adapter refuses the run on a model with ``num_classes`` classes."""
-    entry = ENTRIES[name]
-    return num_classes < (entry.min_classes_targeted if targeted else entry.min_classes)
+    return num_classes < ENTRIES[name].needed_classes(norm, targeted)
 
 
 def distance(result: EvalResult, clean: EvalResult, norm: str) -> float:
@@ -158,7 +159,9 @@ def print_row(row: dict[str, Any], classes: int) -> None:
 
     drop = f"{num('drop', '+.3f')} ± {num('se')}" if "drop" in row else "-"
     mode = "targeted" if row["targeted"] else "untargeted"
-    is_refused = row["name"] in ENTRIES and refused(row["name"], row["targeted"], classes)
+    is_refused = row["name"] in ENTRIES and refused(
+        row["name"], row["norm"], row["targeted"], classes
+    )
     print(FORMAT.format(classes=classes, entry=row["name"], norm=row["norm"], mode=mode,
                         eps=row["eps"], clean=num("clean"), attacked=num("attacked"), drop=drop,
                         dist=num("dist", ".4g"), refused="yes" if is_refused else "no",

@@ -14,9 +14,10 @@ robustness inside a fixed ``eps`` ball. The adapter
 - projects the attack's result onto the ``eps`` ball of the entry's norm and clips it to
   [0, 1], so it joins the matrix and the worst case like any robustseg attack (the
   projection of a minimal-norm point is a heuristic eps-bounded attack, not a bound);
-- refuses models with fewer classes than the entry supports (:data:`ENTRIES`), checked
-  at the first forward of a call: ALMA prox's DLR loss takes the top 3 logits (4 when
-  targeted);
+- refuses models with fewer classes than the entry (in its norm) supports
+  (:data:`ENTRIES`), checked at the first forward of a call: ALMA prox's DLR loss takes
+  the top 3 logits (4 when targeted); in L2, PDGD, PDPGD and DAG were measured to fool
+  nothing on 2 classes (``benchmarks/advlib_classes.py``);
 - passes ignored pixels (``ignore_index``) to adv-lib as its ``masks`` and relabels them
   ``num_classes`` (adv-lib's own convention for void pixels);
 - maps robustseg's ``steps`` to the function's ``num_steps`` / ``max_iter`` and its
@@ -78,6 +79,12 @@ ASMA_DEFAULT_TARGET = "obstacle-to-free"
 
 
 _TWO = "a one-class model has nothing to misclassify"
+# Why the L2 runs are refused on 2 classes (measured by benchmarks/advlib_classes.py).
+_L2_TWO = (
+    "in L2 it was measured to fool nothing on 2 classes: its minimal-norm point flips 99 % "
+    "of the pixels (on 2 classes, every pixel to the other class), far outside the eps "
+    "ball, and shrunk onto the ball it keeps too little of the attack"
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +97,8 @@ class AdvLibEntry:
         description: one line for ``ATTACKS`` listings.
         min_classes: the fewest classes an untargeted run supports.
         min_classes_targeted: the fewest classes a targeted run supports.
+        norm_min_classes: per norm, the fewest classes a run in that norm supports (both
+            modes), where it is more than the above.
         classes_reason: why fewer classes are refused.
         steps_argument: the function's name for robustseg's ``steps``.
         couples_batch: whether its steps depend on the other images of the batch.
@@ -101,14 +110,30 @@ class AdvLibEntry:
     description: str
     min_classes: int = 2
     min_classes_targeted: int = 2
+    norm_min_classes: tuple[tuple[str, int], ...] = ()
     classes_reason: str = _TWO
     steps_argument: str = "num_steps"
     couples_batch: bool = False
     targeted_only: bool = False
 
+    def needed_classes(self, norm: str, targeted: bool) -> int:
+        """The fewest classes a run in ``norm`` (targeted or not) supports."""
+        least = self.min_classes_targeted if targeted else self.min_classes
+        return max(least, dict(self.norm_min_classes).get(norm, least))
 
-#: The fewest test classes on which ``strong`` adds adv-lib entries: on 2 classes the
-#: minimal-norm attacks were measured to fool nothing (and ALMA prox cannot run).
+    def classes_text(self) -> str:
+        """The class counts it supports, for listings (``>= 2 (L2: >= 3)``)."""
+        text = f">= {self.min_classes}"
+        if self.min_classes_targeted != self.min_classes:
+            text += f" (targeted: >= {self.min_classes_targeted})"
+        for norm, least in self.norm_min_classes:
+            text += f" ({norm}: >= {least})"
+        return text
+
+
+#: The fewest test classes on which ``strong`` adds adv-lib entries: on 2 classes ALMA
+#: prox cannot run, and DAG and PDPGD (L-inf) were measured to lower the mIoU less than
+#: ``pgd`` (docs/concepts.md).
 STRONG_MIN_CLASSES = 3
 
 #: The registered entries by name.
@@ -130,15 +155,27 @@ ENTRIES: dict[str, AdvLibEntry] = {
         targeted_only=True,
     ),
     "advlib:dag": AdvLibEntry(
-        "dag", ("linf", "l2"), "DAG (Xie et al. 2017), L-inf or L2 steps", steps_argument="max_iter"
+        "dag",
+        ("linf", "l2"),
+        "DAG (Xie et al. 2017), L-inf or L2 steps",
+        norm_min_classes=(("l2", 3),),
+        classes_reason=_L2_TWO,
+        steps_argument="max_iter",
     ),
     "advlib:pdgd": AdvLibEntry(
-        "pdgd", ("l2",), "primal-dual gradient descent (Matyasko & Chau 2021), minimal L2 norm"
+        "pdgd",
+        ("l2",),
+        "primal-dual gradient descent (Matyasko & Chau 2021), minimal L2 norm",
+        min_classes=3,
+        min_classes_targeted=3,
+        classes_reason=_L2_TWO,
     ),
     "advlib:pdpgd": AdvLibEntry(
         "pdpgd",
         ("linf", "l2"),
         "primal-dual proximal gradient descent (Matyasko & Chau 2021), L-inf or L2",
+        norm_min_classes=(("l2", 3),),
+        classes_reason=_L2_TWO,
     ),
 }
 
@@ -323,14 +360,16 @@ class AdvLibAttack(Attack):
         return {"steps": self.steps, "compile": self.compile, "kwargs": dict(self.kwargs)}
 
     def _check_classes(self, num_classes: int) -> None:
-        """Refuse a model with fewer classes than the entry supports."""
+        """Refuse a model with fewer classes than the entry supports (in its norm)."""
         entry = self.entry
-        needed = entry.min_classes_targeted if self.targeted else entry.min_classes
+        needed = entry.needed_classes(self.norm, self.targeted)
         if num_classes < needed:
             mode = "targeted" if self.targeted else "untargeted"
+            norm = "L-inf" if self.norm == "linf" else "L2"
             raise ConfigError(
-                f"Expected a model with at least {needed} classes for the {mode} attack "
-                f"'{self.name}', but the model predicts {num_classes}: {entry.classes_reason}",
+                f"Expected a model with at least {needed} classes for the {mode} {norm} "
+                f"attack '{self.name}', but the model predicts {num_classes}: "
+                f"{entry.classes_reason}",
                 hint="on such models use robustseg's own attacks (pgd, apgd, sea)",
             )
 
@@ -415,7 +454,7 @@ def _factory(name: str, entry: AdvLibEntry) -> Callable[..., AdvLibAttack]:
     create.__doc__ = (
         f"adv_lib.attacks.segmentation.{entry.function}: {entry.description}, projected "
         f"onto the eps ball (see AdvLibAttack).\n\nNorms: {', '.join(entry.norms)}; "
-        f"classes: >= {entry.min_classes} (targeted: >= {entry.min_classes_targeted}).\n"
+        f"classes: {entry.classes_text()}.\n"
         "Keyword arguments: AdvLibAttack's (steps, compile), Attack's (eps, norm, seed ...)\n"
         "and the function's own."
     )
@@ -426,6 +465,6 @@ for _name, _entry in ENTRIES.items():
     ATTACKS.register(
         _name,
         description=f"adv-lib {_entry.description}; projected onto the eps ball "
-        f"(>= {_entry.min_classes} classes).",
+        f"({_entry.classes_text()} classes).",
         obj=_factory(_name, _entry),
     )

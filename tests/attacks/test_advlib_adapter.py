@@ -154,17 +154,55 @@ def test_class_counts_refused_at_the_first_forward() -> None:
     with pytest.raises(ConfigError) as info:
         attack(two, images, labels2)
     assert info.value.message == (
-        "Expected a model with at least 3 classes for the untargeted attack "
+        "Expected a model with at least 3 classes for the untargeted L-inf attack "
         "'advlib:alma_prox', but the model predicts 2: its DLR loss takes the top 3 logits "
         "(top 4 when targeted)"
     )
     # The hint names no adv-lib entry: DAG raised the mIoU of a 2-class model (issue probe).
     assert info.value.hint == "on such models use robustseg's own attacks (pgd, apgd, sea)"
-    with pytest.raises(ConfigError, match="at least 4 classes for the targeted attack"):
+    with pytest.raises(ConfigError, match="at least 4 classes for the targeted L-inf attack"):
         _create("advlib:alma_prox", target="obstacle-to-free")(make_tiny(), images, labels)
-    for name in ("advlib:dag", "advlib:pdgd", "advlib:pdpgd", "advlib:asma"):
+    for name in ("advlib:dag", "advlib:pdpgd", "advlib:asma"):  # in their default norm
         adv = _create(name)(two, images, labels2)
         assert float((adv - images).abs().max()) > 0.0, name
+
+
+@pytest.mark.parametrize("targeted", [False, True])
+@pytest.mark.parametrize("name", ["advlib:pdgd", "advlib:dag", "advlib:pdpgd"])
+def test_l2_runs_refused_on_two_classes(name: str, targeted: bool) -> None:
+    """In L2 these fool nothing on 2 classes (benchmarks/advlib_classes.py): one clear
+    refusal naming the entry, the norm, the class count and the reason; 3 classes run."""
+    images, labels = make_batch(2)
+    target = {"target": "obstacle-to-free"} if targeted else {}
+    attack = _create(name, norm="l2", eps=0.5, **target)
+    with pytest.raises(ConfigError) as info:
+        attack(make_tiny(num_classes=2), images, labels.masked_fill(labels == 2, 1))
+    mode = "targeted" if targeted else "untargeted"
+    assert info.value.message == (
+        f"Expected a model with at least 3 classes for the {mode} L2 attack '{name}', but the "
+        "model predicts 2: in L2 it was measured to fool nothing on 2 classes: its minimal-norm "
+        "point flips 99 % of the pixels (on 2 classes, every pixel to the other class), far "
+        "outside the eps ball, and shrunk onto the ball it keeps too little of the attack"
+    )
+    adv = attack(make_tiny(), images, labels)  # 3 classes: accepted (no refusal)
+    assert adv.shape == images.shape and float(_distance(adv, images, "l2").max()) <= 0.5 + TOL
+
+
+def test_entries_declare_their_class_counts_per_norm() -> None:
+    needed = {
+        (name, norm, targeted): entry.needed_classes(norm, targeted)
+        for name, entry in ENTRIES.items()
+        for norm in entry.norms
+        for targeted in (False, True)
+    }
+    assert {key: n for key, n in needed.items() if n > 2} == {
+        ("advlib:alma_prox", "linf", False): 3,
+        ("advlib:alma_prox", "linf", True): 4,
+        **{(name, "l2", t): 3 for name in ("advlib:dag", "advlib:pdgd", "advlib:pdpgd")
+           for t in (False, True)},
+    }  # fmt: skip
+    assert ENTRIES["advlib:dag"].classes_text() == ">= 2 (l2: >= 3)"
+    assert ENTRIES["advlib:alma_prox"].classes_text() == ">= 3 (targeted: >= 4)"
 
 
 # ------------------------------------------------------------------ the contract
