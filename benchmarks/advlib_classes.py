@@ -1,5 +1,5 @@
 """Which ``advlib:*`` entries work on a model's class count, measured (docs/concepts.md,
-"Minimal-norm attacks (adv-lib)").
+"Which entries work on 2 classes (measured)").
 
 For every checkpoint (its test split: the dataset it was trained on, rebuilt by
 ``checkpoint_data``, or ``--dataset``), every entry of
