@@ -29,6 +29,7 @@ from robustseg.errors import (
 )
 from robustseg.registry import (
     ATTACKS,
+    CERTIFIERS,
     CORRUPTIONS,
     DATASETS,
     DEFENSES,
@@ -47,6 +48,7 @@ _LAZY = {
 
 __all__ = [
     "ATTACKS",
+    "CERTIFIERS",
     "CORRUPTIONS",
     "DATASETS",
     "DEFENSES",

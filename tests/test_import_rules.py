@@ -43,7 +43,8 @@ FLOORS = (
     ("attacks",),
     ("defenses",),
     ("engine",),
-    ("corruptions", "inspection", "rundir"),  # evaluate corruptions / single runs / run dirs
+    # certificates / evaluate corruptions / single runs / run dirs
+    ("certify", "corruptions", "inspection", "rundir"),
     ("bench",),
     ("report",),
     ("cli", "testing"),

@@ -12,7 +12,7 @@ import pytest
 import torch
 from plugin_fixture import install_broken_plugin
 
-from robustseg import ATTACKS, CORRUPTIONS, DATASETS, DEFENSES, DISTANCES, MODELS
+from robustseg import ATTACKS, CERTIFIERS, CORRUPTIONS, DATASETS, DEFENSES, DISTANCES, MODELS
 from robustseg.errors import ConfigError, DuplicateNameError, UnknownNameError
 from robustseg.registry import (
     LOSSES,
@@ -188,9 +188,10 @@ def test_unregister() -> None:
 
 def test_library_registries_are_exported() -> None:
     assert set(REGISTRIES) == {
-        "models", "datasets", "attacks", "attack_losses", "defenses", "distances", "corruptions"
+        "models", "datasets", "attacks", "attack_losses", "defenses", "distances", "corruptions",
+        "certifiers",
     }  # fmt: skip
-    for reg in (MODELS, DATASETS, ATTACKS, LOSSES, DEFENSES, DISTANCES, CORRUPTIONS):
+    for reg in (MODELS, DATASETS, ATTACKS, LOSSES, DEFENSES, DISTANCES, CORRUPTIONS, CERTIFIERS):
         assert reg.group == f"robustseg.{reg.kind}"
 
 

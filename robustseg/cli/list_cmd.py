@@ -19,7 +19,7 @@ def list_components(
     ] = None,
     pattern: Annotated[str, typer.Argument(help="fnmatch pattern, e.g. '*pgd'.")] = "*",
 ) -> None:
-    """List models, datasets, attacks, attack losses, defenses, distances and corruptions."""
+    """List the models, datasets, attacks, losses, defenses, distances, corruptions, certifiers."""
     if kind is not None and kind not in REGISTRIES:
         # "attack", "attack loss" and "losses" name their kinds too.
         aliases = {reg.singular: k for k, reg in REGISTRIES.items()}

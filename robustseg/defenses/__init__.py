@@ -2,14 +2,15 @@
 
 Built-in defenses: ``none``, ``at`` (Madry et al. 2018), ``mixed-at`` (Goodfellow et al.
 2015 / Kannan et al. 2018), ``hidden-at`` (An et al. 2024), ``patch-at`` (universal
-adversarial training against a floor patch, Shafahi et al. 2020) and ``as-is`` (no
-training: the given model as it is). Built-in distances for ``hidden-at``: ``mse``, ``l1``,
+adversarial training against a floor patch, Shafahi et al. 2020), ``gaussian`` (Gaussian
+data augmentation for randomized smoothing, Cohen et al. 2019) and ``as-is`` (no training:
+the given model as it is). Built-in distances for ``hidden-at``: ``mse``, ``l1``,
 ``cosine``, ``kl``, ``infonce``.
 
 Example:
     >>> from robustseg import DEFENSES
     >>> DEFENSES.list()[:5]
-    ['as-is', 'at', 'hidden-at', 'mixed-at', 'none']
+    ['as-is', 'at', 'gaussian', 'hidden-at', 'mixed-at']
 """
 
 from robustseg.defenses import distances
@@ -23,6 +24,7 @@ from robustseg.defenses.base import (
     segmentation_ce,
 )
 from robustseg.defenses.distances import Distance
+from robustseg.defenses.gaussian import GaussianAugmentation
 from robustseg.defenses.hidden_at import HiddenAdversarialTraining
 from robustseg.defenses.mixed_at import MixedAdversarialTraining
 from robustseg.defenses.none import NoDefense
@@ -34,6 +36,7 @@ __all__ = [
     "AsIs",
     "Defense",
     "Distance",
+    "GaussianAugmentation",
     "HiddenAdversarialTraining",
     "MixedAdversarialTraining",
     "NoDefense",

@@ -14,7 +14,14 @@ spec, ``model_spec``) and :mod:`robustseg.models.checkpoint` (``save_model``, ``
 """
 
 from robustseg.models import checkpoint_entry, factory, torchscript
-from robustseg.models.base import IMAGENET_MEAN, IMAGENET_STD, LayerTap, SegModel, check_images
+from robustseg.models.base import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    LayerTap,
+    SegModel,
+    check_images,
+    unchecked_inputs,
+)
 from robustseg.models.class_map import ClassMap
 from robustseg.models.segformer import SEGFORMER_VARIANTS, SegFormer
 from robustseg.models.smp_models import DeepLabV3, PSPNet, SMPModel
@@ -38,5 +45,6 @@ __all__ = [
     "checkpoint_entry",
     "factory",
     "torchscript",
+    "unchecked_inputs",
     "wrap_module",
 ]

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import fnmatch
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,7 +15,14 @@ from torch import nn
 from robustseg.errors import ConfigError
 from robustseg.validation import parse_bool
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "LayerTap", "SegModel", "check_images"]
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "LayerTap",
+    "SegModel",
+    "check_images",
+    "unchecked_inputs",
+]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -53,6 +61,25 @@ def check_images(x: Any, *, name: str = "images") -> torch.Tensor:
                 hint="robustseg models normalise internally; pass unnormalised images",
             )
     return x
+
+
+@contextmanager
+def unchecked_inputs(model: nn.Module) -> Iterator[None]:
+    """Switch the [0, 1] input checks of every :class:`SegModel` in ``model`` off for the
+    block, and back on after.
+
+    For inputs that leave pixel space on purpose: Gaussian noise for randomized smoothing
+    (``gaussian`` training, :mod:`robustseg.certify`) is added without clipping, as in
+    Cohen et al. 2019. Check the clean images with :func:`check_images` first.
+    """
+    checked = [m for m in model.modules() if isinstance(m, SegModel) and m.check_inputs]
+    for module in checked:
+        module.check_inputs = False
+    try:
+        yield
+    finally:
+        for module in checked:
+            module.check_inputs = True
 
 
 @dataclass(frozen=True)

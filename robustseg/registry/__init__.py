@@ -12,6 +12,7 @@ registry                  entry-point group             what it holds
 :data:`DEFENSES`          ``robustseg.defenses``        defenses (``defense.loss(...)``)
 :data:`DISTANCES`         ``robustseg.distances``       feature distances ``d(a, b)``
 :data:`CORRUPTIONS`       ``robustseg.corruptions``     corruptions (``c(x, severity)``)
+:data:`CERTIFIERS`        ``robustseg.certifiers``      certifiers (``c(model, x, radius=)``)
 ========================  ============================  ================================
 
 Built-in entries register with the :meth:`Registry.register` decorator when their module is
@@ -52,6 +53,7 @@ from robustseg.registry.discovery import DISABLE_PLUGINS_ENV, NO_PLUGINS_ENV, pl
 from robustseg.registry.entries import BUILTIN_SOURCE, PluginStatus, RegistryEntry
 from robustseg.registry.kinds import (
     ATTACKS,
+    CERTIFIERS,
     CORRUPTIONS,
     DATASETS,
     DEFENSES,
@@ -65,6 +67,7 @@ from robustseg.registry.specs import SPEC_ATTRIBUTE, keeps_created_spec
 __all__ = [
     "ATTACKS",
     "BUILTIN_SOURCE",
+    "CERTIFIERS",
     "CORRUPTIONS",
     "DATASETS",
     "DEFENSES",

@@ -9,6 +9,7 @@ from robustseg.registry.core import Registry
 
 __all__ = [
     "ATTACKS",
+    "CERTIFIERS",
     "CORRUPTIONS",
     "DATASETS",
     "DEFENSES",
@@ -42,9 +43,14 @@ CORRUPTIONS: Registry[Callable[..., Any]] = Registry(
     singular="corruption",
     builtins=("robustseg.corruptions.common", "robustseg.corruptions.robot"),
 )
+#: Certifiers (:mod:`robustseg.certify`): per-pixel certificates of a model's prediction.
+CERTIFIERS: Registry[Callable[..., Any]] = Registry(
+    "certifiers", singular="certifier", builtins=("robustseg.certify.segcertify",)
+)
 
 #: Every registry by its kind name, as used by ``robustseg list KIND`` and listed by
 #: ``robustseg plugins``.
 REGISTRIES: dict[str, Registry[Callable[..., Any]]] = {
-    reg.kind: reg for reg in (MODELS, DATASETS, ATTACKS, LOSSES, DEFENSES, DISTANCES, CORRUPTIONS)
+    reg.kind: reg
+    for reg in (MODELS, DATASETS, ATTACKS, LOSSES, DEFENSES, DISTANCES, CORRUPTIONS, CERTIFIERS)
 }
