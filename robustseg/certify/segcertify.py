@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -92,6 +92,8 @@ class SegCertify(Certifier):
     """
 
     name = "segcertify"
+    #: Small sample counts for the contract tests (robustseg.testing.contract_certifiers).
+    tiny_kwargs: ClassVar[dict[str, Any]] = {"n0": 4, "n": 48, "alpha": 0.01}
 
     def __init__(
         self,

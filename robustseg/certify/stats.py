@@ -70,6 +70,7 @@ def binomial_tail_table(n: int, z: float) -> torch.Tensor:
     log_pmf = log_choose + k * log_tau + failures
     # Tails from the top: logcumsumexp over the reversed pmf.
     tails = torch.logcumsumexp(log_pmf.flip(0), dim=0).flip(0)
+    tails[0] = 0.0  # P[X >= 0] = 1 exactly
     return tails.clamp_max(0.0)  # log P <= 0; rounding could leave it a hair above
 
 

@@ -10,7 +10,7 @@ from robustseg.registry import BUILTIN_SOURCE, REGISTRIES, RegistryEntry
 __all__ = ["KINDS", "contract_names", "entry_sources", "select_sources", "selected_sources"]
 
 #: The kinds with a contract, by their ``REGISTRIES`` key.
-KINDS = ("attacks", "attack_losses", "defenses", "distances", "datasets", "models")
+KINDS = ("attacks", "attack_losses", "defenses", "distances", "datasets", "models", "certifiers")
 
 _selected: set[str] | None = None
 
