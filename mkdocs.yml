@@ -29,6 +29,7 @@ nav:
   - Writing a plugin: plugins.md
   - Library use: library.md
   - Corruptions: corruptions.md
+  - Certified segmentation: certify.md
   - Reliability and security: reliability.md
   - Distributed and workers: distributed.md
   - Reference:

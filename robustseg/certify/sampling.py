@@ -12,10 +12,12 @@ estimation samples ``j = n0 .. n0 + n - 1``.
 :class:`Sampler` runs the samples of one image in batches of ``batch_size`` forward
 passes, each split into micro-batches under a memory budget
 (:class:`robustseg.engine.microbatch.MicroBatcher`), and counts the predicted classes per
-pixel with one ``bincount`` per batch.
+pixel with one ``bincount`` per batch and group of samples.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -98,28 +100,44 @@ class Sampler:
         self.num_classes: int | None = None
         self._generator: torch.Generator | None = None
 
-    def counts(self, image: torch.Tensor, sample_id: int, first: int, count: int) -> torch.Tensor:
-        """Per-pixel class counts ``[C, H * W]`` (int64) of samples ``first .. first + count - 1``.
+    def counts(
+        self, image: torch.Tensor, sample_id: int, groups: Sequence[int]
+    ) -> list[torch.Tensor]:
+        """Per-pixel class counts ``[C, H * W]`` (int64) of consecutive groups of samples.
+
+        Samples ``0 .. sum(groups) - 1`` run in batches of ``batch_size`` whatever the
+        groups (SegCertify's ``(n0, n)``: a batch may hold the last selection samples and
+        the first estimation ones); group ``g`` counts the ``groups[g]`` samples after the
+        earlier groups'.
 
         Raises:
             NumericalError: the model returned NaN or infinite logits on a noisy sample.
         """
         pixels = image.shape[-2] * image.shape[-1]
-        total: list[torch.Tensor] = []
-        for start in range(first, first + count, self.batch_size):
-            size = min(self.batch_size, first + count - start)
+        bounds = [sum(groups[:g]) for g in range(len(groups) + 1)]
+        totals: list[torch.Tensor | None] = [None] * len(groups)
+        for start in range(0, bounds[-1], self.batch_size):
+            size = min(self.batch_size, bounds[-1] - start)
 
             def step(a: int, b: int, start: int = start) -> None:
-                found = self._count(image, sample_id, start + a, b - a)
-                if total:
-                    total[0] += found
-                else:
-                    total.append(found)
+                index = self._classify(image, sample_id, start + a, b - a)
+                found = {}
+                for g in range(len(groups)):  # the batch's rows of each group
+                    rows = index[max(bounds[g] - start - a, 0) : max(bounds[g + 1] - start - a, 0)]
+                    if rows.numel():
+                        length = int(self.num_classes or 0) * pixels
+                        found[g] = torch.bincount(rows.reshape(-1), minlength=length)
+                for g, counted in found.items():  # only once the whole slice succeeded
+                    previous = totals[g]
+                    totals[g] = counted if previous is None else previous + counted
 
             self.batcher.run(size, pixels, step)
-        return total[0]
+        empty = torch.zeros(int(self.num_classes or 0) * pixels, dtype=torch.long)
+        return [(empty if t is None else t).view(-1, pixels) for t in totals]
 
-    def _count(self, image: torch.Tensor, sample_id: int, first: int, size: int) -> torch.Tensor:
+    def _classify(self, image: torch.Tensor, sample_id: int, first: int, size: int) -> torch.Tensor:
+        """``class * pixels + pixel`` of each pixel's prediction on samples
+        ``first .. first + size - 1``: ``[size, H * W]``."""
         if self._generator is None or self._generator.device != image.device:
             self._generator = torch.Generator(device=image.device)
         noise = torch.empty((size, *image.shape), device=image.device, dtype=image.dtype)
@@ -148,5 +166,4 @@ class Sampler:
             )
         pixels = logits.shape[-2] * logits.shape[-1]
         where = torch.arange(pixels, device=logits.device)
-        index = logits.argmax(dim=1).view(size, pixels) * pixels + where
-        return torch.bincount(index.view(-1), minlength=classes * pixels).view(classes, pixels)
+        return logits.argmax(dim=1).view(size, pixels) * pixels + where

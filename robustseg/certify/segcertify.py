@@ -206,7 +206,7 @@ class SegCertify(Certifier):
         if batch_size is not None:
             size = check_int("batch_size", batch_size, minimum=1)
         else:
-            size = max(self.n0, self.n) if budget is not None else DEFAULT_BATCH_SIZE
+            size = self.n0 + self.n if budget is not None else DEFAULT_BATCH_SIZE
         probed: list[int] = []
 
         def estimate(start: int, stop: int) -> int:  # off CUDA, once: one sample's bytes
@@ -224,9 +224,8 @@ class SegCertify(Certifier):
         """Per image: the mode of the ``n0`` selection samples and its count among ``n``."""
         majority, counts = [], []
         for image, sample_id in zip(images, ids, strict=True):
-            selection = sampler.counts(image, sample_id, 0, self.n0)
+            selection, estimation = sampler.counts(image, sample_id, (self.n0, self.n))
             mode = selection.argmax(dim=0)  # ties: the lowest class, as numpy's argmax
-            estimation = sampler.counts(image, sample_id, self.n0, self.n)
             majority.append(mode)
             counts.append(estimation.gather(0, mode[None])[0])
         return torch.stack(majority), torch.stack(counts)

@@ -52,7 +52,7 @@ def test_micro_batches_under_max_memory_give_the_same_certificates(
     tight = certify(model, images, **ARGS, sample_ids=[0, 1], max_memory="300KiB")
     assert torch.equal(tight.predictions, plain.predictions)
     assert torch.equal(tight.pvalues, plain.pvalues)
-    assert max(batchers[0].sizes) == 40  # no budget: all n at once (default batch 64)
+    assert batchers[0].sizes == [46, 46]  # no budget: n0 + n = 46 at once (default batch 64)
     assert 1 < max(batchers[1].sizes) < 10  # the budget splits the batches
 
 
