@@ -8,7 +8,10 @@ them) against ``n0 + n`` forward passes of the same model on noisy images in the
 batches, and prints the ratio, the seconds per image and, under a ``max_memory`` budget,
 the micro-batch sizes and the peak memory (CUDA: measured; elsewhere: the estimate the
 micro-batches are sized from). Each timing is the best of ``--repeats`` runs, taken in
-alternation, so a busy machine slows both sides alike.
+alternation. On a busy machine forward passes vary from run to run more than the
+overhead; the share of ``certify``'s time spent outside the model's forward passes (noise,
+counting, tests, the two passes of the determinism check are forward passes) is measured
+within each run and is the robust number.
 
 Usage::
 
@@ -57,6 +60,23 @@ def _forwards(model: torch.nn.Module, images: torch.Tensor, total: int, batch: i
                 model(noisy).argmax(dim=1)
 
 
+class ForwardClock:
+    """Seconds spent inside the model's forward passes (hooks on the top module)."""
+
+    def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
+        self.seconds, self.device, self._start = 0.0, device, 0.0
+        model.register_forward_pre_hook(lambda *_: self._begin())
+        model.register_forward_hook(lambda *_: self._end())
+
+    def _begin(self) -> None:
+        _sync(self.device)
+        self._start = time.perf_counter()
+
+    def _end(self) -> None:
+        _sync(self.device)
+        self.seconds += time.perf_counter() - self._start
+
+
 def _memory(model: Any, images: torch.Tensor, args: argparse.Namespace, n: int) -> str:
     """Micro-batch sizes and peak memory of one certification under ``--max-memory``."""
     batchers: list[MicroBatcher] = []
@@ -98,8 +118,15 @@ def bench(size: int, n: int, args: argparse.Namespace, device: torch.device) -> 
     }
     total = args.n0 + n
 
+    clock = ForwardClock(model, device)
+    outside: list[float] = []
+
     def run_certify() -> None:
-        certify(model, images, batch_size=args.batch_size, **kwargs)
+        before = clock.seconds
+        seconds = _timed(
+            lambda: certify(model, images, batch_size=args.batch_size, **kwargs), device
+        )
+        outside.append((seconds - (clock.seconds - before)) / seconds)
 
     def run_forwards() -> None:
         _forwards(model, images, total, args.batch_size)
@@ -109,8 +136,10 @@ def bench(size: int, n: int, args: argparse.Namespace, device: torch.device) -> 
     for _ in range(args.repeats):
         times["forwards"].append(_timed(run_forwards, device))
         times["certify"].append(_timed(run_certify, device))
+    times["outside"] = outside
     best = {k: min(v) for k, v in times.items()}
     memory = _memory(model, images, args, n) if args.max_memory else ""
+    best["outside"] = sum(outside) / len(outside)  # a share, robust to a busy machine
     ratio = best["certify"] / best["forwards"]
     return {"size": size, "n": n, **best, "ratio": ratio, "memory": memory}
 
@@ -133,13 +162,15 @@ def main() -> None:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(f"device {name}, threads {torch.get_num_threads()}, SegFormer-B0, n0 {args.n0}, "
           f"batch {args.batch_size}, {args.images} images, best of {args.repeats}")  # fmt: skip
-    print("| size | n | n0+n forwards s/img | certify s/img | ratio | under max_memory |")
-    print("|---|---|---|---|---|---|")
+    print("| size | n | n0+n forwards s/img | certify s/img | ratio | certify outside forwards |"
+          " under max_memory |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for n in args.n:
         for size in args.sizes:
             row = bench(size, n, args, device)
             per = {k: row[k] / args.images for k in ("forwards", "certify")}
-            cells = [f"{per['forwards']:.3f}", f"{per['certify']:.3f}", f"{row['ratio']:.3f}x"]
+            cells = [f"{per['forwards']:.3f}", f"{per['certify']:.3f}", f"{row['ratio']:.3f}x",
+                     f"{100 * row['outside']:.1f} %"]  # fmt: skip
             memory = f"{args.max_memory}: {row['memory']}"
             print(f"| {size} | {n} | {' | '.join(cells)} | {memory} |", flush=True)
 

@@ -22,6 +22,9 @@ MODULES = [
     "robustseg.models.activation_checkpointing",
     "robustseg.engine.train_api",
     "robustseg.defenses.as_is",
+    "robustseg.defenses.gaussian",
+    "robustseg.certify",
+    "robustseg.certify.segcertify",
 ]
 
 

@@ -88,7 +88,7 @@ class SegCertify(Certifier):
         >>> from robustseg import CERTIFIERS
         >>> certifier = CERTIFIERS.create("segcertify", sigma=0.25, n0=10, n=100, alpha=0.001)
         >>> round(certifier.max_radius(pixels=1), 3)  # sigma * PhiInv(alpha ** (1 / n))
-        0.418
+        0.375
     """
 
     name = "segcertify"
