@@ -213,10 +213,14 @@ def _run(
 
 def _publish(settings: BenchConfig, results: BenchResults) -> None:
     """Write the reports (unless current) and print the matrices."""
-    from robustseg.report import print_matrices, publish_report
+    from robustseg.report import print_results, publish_report
 
     publish_report(results, settings.out)
-    print_matrices(results)
+    print_results(
+        results,
+        hint=f"A large grid: this is its summary. `robustseg show {settings.out} --all` prints "
+        "every table; `--model`, `--defense`, `--attack` print a part.",
+    )
     if results.missing:
         typer.echo(f"Missing (not cached): {len(results.missing)} cells, e.g. {results.missing[0]}")
     typer.echo(

@@ -1,11 +1,14 @@
 """``robustseg show DIR [DIR2]``: print a finished or partial bench result again.
 
-One directory: its matrices (the ``worst-case`` one as the robust mIoU, naming the attacks it
-is the worst case of), aAcc / mAcc / mean per-image mIoU beside mIoU, one group of tables per
-further threat family (universal by eps, patches by area, corruptions by severity), the
-sanity checks and the gradient-masking diagnostics, as ``robustseg bench`` prints them. Two:
-the mIoU matrices and the threat-family tables side by side with their difference, and the
-failed checks of each.
+One directory: a large grid (more tables than fit a few screens) as a summary (its shape,
+the headline, each model's robust matrix, the mean per defense, the worst cells, the checks
+grouped); ``--all`` or a smaller grid: its matrices (the ``worst-case`` one as the robust
+mIoU, naming the attacks it is the worst case of), aAcc / mAcc / mean per-image mIoU beside
+mIoU, one group of tables per further threat family (universal by eps, patches by area,
+corruptions by severity), the sanity checks and the gradient-masking diagnostics, as
+``robustseg bench`` prints them; ``--model/--defense/--attack``: every table of that part.
+Two: the mIoU matrices and the threat-family tables side by side with their difference, and
+the failed checks of each.
 """
 
 from __future__ import annotations
@@ -20,6 +23,16 @@ from rich.table import Table
 
 if TYPE_CHECKING:
     from robustseg.rundir.results import BenchResults
+
+
+_Filter = Annotated[
+    str | None,
+    typer.Option(help="Comma-separated labels: print every table of these only (a part)."),
+]
+
+
+def _names(text: str | None) -> list[str]:
+    return [] if text is None else [n.strip() for n in text.split(",") if n.strip()]
 
 
 def _side_by_side(
@@ -85,17 +98,31 @@ def show(
     other: Annotated[
         Path | None, typer.Argument(help="A second directory to compare with (side by side).")
     ] = None,
+    show_all: Annotated[
+        bool,
+        typer.Option("--all", help="Every table, also of a large grid (default: its summary)."),
+    ] = False,
+    model: _Filter = None,
+    defense: _Filter = None,
+    attack: _Filter = None,
 ) -> None:
     """Print the matrices of a bench result; with two directories, the difference."""
-    from robustseg.report import print_matrices
+    from robustseg.report import print_results
     from robustseg.report.masking_panel import warning_messages
+    from robustseg.report.selection import select
     from robustseg.rundir.results import BenchResults
 
+    names = {"models": _names(model), "defenses": _names(defense), "attacks": _names(attack)}
+    chosen = any(names.values())
     results = BenchResults.load(directory)
+    if chosen:
+        results = select(results, **names)
     if other is None:
-        print_matrices(results)
+        print_results(results, full=show_all or chosen)
         return
     right = BenchResults.load(other)
+    if chosen:
+        right = select(right, **names)
     console = Console()
     for table in _compare(results, right, f"{directory} | {other} (diff)"):
         console.print(table)

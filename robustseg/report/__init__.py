@@ -21,6 +21,7 @@ from robustseg.report.html import render_html
 from robustseg.report.markdown import matrix_csv, matrix_markdown
 from robustseg.report.publish import publish_report
 from robustseg.report.terminal import print_matrices
+from robustseg.report.terminal_summary import print_results, print_summary
 from robustseg.report.writer import REPORT_FILES, load_results, rebuild_report, write_report
 
 __all__ = [
@@ -32,6 +33,8 @@ __all__ = [
     "matrix_csv",
     "matrix_markdown",
     "print_matrices",
+    "print_results",
+    "print_summary",
     "publish_report",
     "rebuild_report",
     "render_html",

@@ -26,12 +26,12 @@ from robustseg.rundir.gallery import main_eps
 from robustseg.rundir.labels import eps_label, format_value
 from robustseg.rundir.results import BenchResults
 
-__all__ = ["print_matrices"]
+__all__ = ["green_best", "print_matrices", "print_title"]
 
 _LEVEL_STYLES = {"warning": "bold yellow", "ok": "green"}
 
 
-def _green_best(header: list[str], rows: list[MarkedRow]) -> Table:
+def green_best(header: list[str], rows: list[MarkedRow]) -> Table:
     """A table of defense rows, the best value of each column in green."""
     table = Table()
     table.add_column("defense", style="bold")
@@ -45,7 +45,7 @@ def _green_best(header: list[str], rows: list[MarkedRow]) -> Table:
 
 def _matrix(results: BenchResults, model: str, attack: str, metric: str) -> Table:
     header = [eps_label(eps) for eps in results.eps]
-    return _green_best(header, marked_matrix(results, model, attack, metric))
+    return green_best(header, marked_matrix(results, model, attack, metric))
 
 
 def _scores_table(results: BenchResults, model: str, eps: float) -> Table:
@@ -69,7 +69,7 @@ def _family_table(table: FamilyTable) -> Table:
         (defense, list(zip(row, flags, strict=True)))
         for (defense, row), flags in zip(table.rows, marks, strict=True)
     ]
-    return _green_best(list(table.header), rows)
+    return green_best(list(table.header), rows)
 
 
 def print_families(results: BenchResults, console: Console) -> None:
@@ -79,11 +79,11 @@ def print_families(results: BenchResults, console: Console) -> None:
         if tables:
             console.print(f"[bold]{escape(FAMILY_TITLES[family])}[/bold]")
         for table in tables:
-            _title(console, table.title)
+            print_title(console, table.title)
             console.print(_family_table(table))
 
 
-def _title(console: Console, title: str) -> None:
+def print_title(console: Console, title: str) -> None:
     """A table's title on its own line (a title inside a narrow table would wrap)."""
     console.print(f"[italic]{escape(title)}[/italic]")
 
@@ -106,7 +106,7 @@ def _print_checks(results: BenchResults, console: Console) -> None:
     for cells, passed, _ in diagnostic_rows(results):
         result = "[green]passed[/green]" if passed else "[bold red]FAILED[/bold red]"
         table.add_row(*map(escape, cells[:-1]), result)
-    _title(console, "Gradient-masking diagnostics")
+    print_title(console, "Gradient-masking diagnostics")
     console.print(table)
     for sentence in failed_diagnostics(results):
         console.print(f"[bold red]warning: {escape(sentence)}[/bold red]")
@@ -130,14 +130,16 @@ def print_matrices(results: BenchResults, console: Console | None = None) -> Non
     for model in results.models:
         levels = dataset_level_attacks(results, model)
         for attack in results.attacks:
-            _title(console, matrix_title(results, model, attack))
+            print_title(console, matrix_title(results, model, attack))
             console.print(_matrix(results, model, attack, "miou"))
             if attack in levels:
-                _title(console, f"{model} / {attack}: {DATASET_LEVEL[1]} (greedy over its runs)")
+                print_title(
+                    console, f"{model} / {attack}: {DATASET_LEVEL[1]} (greedy over its runs)"
+                )
                 console.print(_matrix(results, model, attack, DATASET_LEVEL[0]))
         eps = main_eps(results.eps)
         if eps is not None and results.cells:
-            _title(console, score_title(results, model, eps))
+            print_title(console, score_title(results, model, eps))
             console.print(_scores_table(results, model, eps))
     print_families(results, console)
     if not results.complete:
