@@ -12,6 +12,7 @@ from robustseg.report.masking_panel import (
     diagnostic_rows,
     failed_diagnostics,
 )
+from robustseg.report.overview import defense_means, is_large, shape_line, worst_cells
 from robustseg.report.scores import (
     DATASET_LEVEL,
     has_score,
@@ -70,7 +71,7 @@ def _bold_best(defense: str, cells: list[tuple[float | None, bool]]) -> list[str
     return [defense, *[f"**{format_value(v)}**" if best else format_value(v) for v, best in cells]]
 
 
-def _table(results: BenchResults, model: str, attack: str) -> list[str]:
+def _table(results: BenchResults, model: str, attack: str, level: str = "##") -> list[str]:
     """The mIoU matrix of (model, attack), then each further score's matrix that applies."""
     tables = [("miou", matrix_title(results, model, attack), False)]
     for metric, title, lower in _METRICS:
@@ -81,11 +82,11 @@ def _table(results: BenchResults, model: str, attack: str) -> list[str]:
     for metric, title, lower in tables:
         rows = marked_matrix(results, model, attack, metric, lower_is_better=lower)
         body = [_bold_best(defense, cells) for defense, cells in rows]
-        lines += ["", f"## {title}", "", *_rows(header, body, _right(1, len(results.eps)))]
+        lines += ["", f"{level} {title}", "", *_rows(header, body, _right(1, len(results.eps)))]
     return lines
 
 
-def _scores(results: BenchResults, model: str) -> list[str]:
+def _scores(results: BenchResults, model: str, level: str = "##") -> list[str]:
     """mIoU beside aAcc, mAcc and the mean per-image mIoU at the main eps, clean rows first."""
     eps = main_eps(results.eps)
     if eps is None or not results.cells:
@@ -95,7 +96,7 @@ def _scores(results: BenchResults, model: str) -> list[str]:
     aligns = _right(2, len(columns))
     return [
         "",
-        f"## {score_title(results, model, eps)}",
+        f"{level} {score_title(results, model, eps)}",
         "",
         *_rows(["row", "defense", *columns], body, aligns),
     ]
@@ -160,6 +161,20 @@ def matrix_markdown(results: BenchResults) -> str:
     Returns:
         The Markdown text.
     """
+    lines = _intro(results)
+    if is_large(results):
+        return "\n".join([*lines, *sectioned(results), *_checks(results), ""])
+    for model in results.models:
+        for attack in results.attacks:
+            lines += _table(results, model, attack)
+        lines += _scores(results, model)
+    lines += _families(results)
+    lines += [*_checks(results), ""]
+    return "\n".join(lines)
+
+
+def _intro(results: BenchResults) -> list[str]:
+    """The title, the run in one line, the partial-run note, the headlines and warnings."""
     cfg = results.config
     lines = [
         "# robustseg bench results",
@@ -171,10 +186,58 @@ def matrix_markdown(results: BenchResults) -> str:
         lines.append(f"\n**Partial run**: {len(results.missing)} cells missing.")
     lines += ["", *[headline(results, model) for model in results.models]]
     lines += [f"\n**Warning: {sentence}**" for sentence in failed_diagnostics(results)]
+    return lines
+
+
+def sectioned(results: BenchResults) -> list[str]:
+    """The body of a large grid's matrix.md: a table of contents, the summary (the grid's
+    shape, the mean per defense, the worst cells), one section per model with every one of
+    its tables, one section per further threat family (the checks follow)."""
+    sections = [
+        ("Summary", []),
+        *[(f"Model {m}", _model_titles(results, m)) for m in results.models],
+    ]
+    sections += [(FAMILY_TITLES[f], []) for f in results.families if f != "lp"]
+    sections.append(("Sanity checks", []))
+    lines = ["", "## Contents", ""]
+    for title, subtitles in sections:
+        lines.append(f"- [{title}](#{_slug(title)})")
+        lines += [f"  - [{sub}](#{_slug(sub)})" for sub in subtitles]
+    lines += ["", "## Summary", "", shape_line(results) + ".", "", *_means(results)]
+    lines += _worst(results)
     for model in results.models:
+        lines += ["", f"## Model {model}"]
         for attack in results.attacks:
-            lines += _table(results, model, attack)
-        lines += _scores(results, model)
-    lines += _families(results)
-    lines += [*_checks(results), ""]
-    return "\n".join(lines)
+            lines += _table(results, model, attack, level="###")
+        lines += _scores(results, model, level="###")
+    return lines + _families(results)
+
+
+def _model_titles(results: BenchResults, model: str) -> list[str]:
+    return [matrix_title(results, model, attack) for attack in results.attacks]
+
+
+def _slug(title: str) -> str:
+    """The anchor a Markdown renderer (GitHub's rule) gives a heading."""
+    kept = "".join(ch for ch in title.lower() if ch.isalnum() or ch in " -_")
+    return kept.replace(" ", "-")
+
+
+def _means(results: BenchResults) -> list[str]:
+    means = defense_means(results)
+    body = [[d, *map(format_value, values)] for d, values in means.rows]
+    header = ["defense", *means.header]
+    lines = ["Mean mIoU per defense, over the models:", ""]
+    return lines + _rows(header, body, _right(1, len(means.header)))
+
+
+def _worst(results: BenchResults) -> list[str]:
+    cells = worst_cells(results)
+    if not cells:
+        return []
+    body = [
+        [f"`{c.key}`", format_value(c.miou), format_value(c.clean), format_value(c.drop)]
+        for c in cells
+    ]
+    lines = ["", f"The {len(cells)} attacked cells of lowest mIoU:", ""]
+    return lines + _rows(["cell", "mIoU", "clean", "drop"], body, _right(1, 3))
