@@ -35,9 +35,11 @@ from robustseg.report.masking_panel import (
     failed_diagnostics,
     warning_messages,
 )
+from robustseg.report.overview import defense_means, is_large, shape_line, worst_cells
 from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, dataset_level_attacks, has_score
 from robustseg.report.threat_panels import threat_panels
 from robustseg.report.training_curves import build_training
+from robustseg.rundir.labels import format_value
 from robustseg.rundir.records import WORST_CASE, cell_key
 from robustseg.rundir.results import BenchResults
 from robustseg.validation import check_int
@@ -74,15 +76,37 @@ def grid_charts(results: BenchResults) -> dict[str, tuple[plots.Chart, bytes]]:
     if not results.cells or not plots.available():
         return {}
     drawn = {}
-    for name, draw, alt in (
-        ("heatmap.png", plots.heatmap_figure, "heatmap of mIoU, defense by eps"),
-        ("curves.png", plots.curves_figure, "mIoU against eps, one line per defense"),
-    ):
+    for name, draw, alt in _chart_kinds(results):
         fig = draw(results)
         chart = plots.chart(fig, f"{alt} (the values are in the tables)")
         fig.set_layout_engine("none")  # keep the layout of the SVG: not computed twice
         drawn[name] = (chart, plots.png_bytes(fig))
     return drawn
+
+
+def _chart_kinds(results: BenchResults) -> list[tuple[str, Any, str]]:
+    """``(file name, draw, alt text)`` of the two grid charts: per (model, attack), or for a
+    large grid per model (:mod:`robustseg.report.plots_summary`)."""
+    if not is_large(results):
+        return [
+            ("heatmap.png", plots.heatmap_figure, "heatmap of mIoU, defense by eps"),
+            ("curves.png", plots.curves_figure, "mIoU against eps, one line per defense"),
+        ]
+    from robustseg.report import plots_summary
+
+    return [
+        (
+            "heatmap.png",
+            plots_summary.robust_heatmap_figure,
+            "heatmap of the robust mIoU, defense by eps, one panel per model",
+        ),
+        (
+            "curves.png",
+            plots_summary.envelope_figure,
+            "robust mIoU against eps, one line per defense and a band over the single "
+            "attacks, one panel per model",
+        ),
+    ]
 
 
 def _attack_names(results: BenchResults) -> str:
@@ -191,6 +215,24 @@ def _safety(results: BenchResults, colours: bool) -> dict[str, Any]:
         for metric, what in rates
     ]
     return {"has_rates": has_rates, "tables": tables}
+
+
+def _overview(results: BenchResults) -> dict[str, Any] | None:
+    """The overview section of a large grid (``None`` for a smaller one): its shape, the
+    mean per defense and the worst cells, as text."""
+    if not is_large(results):
+        return None
+    means = defense_means(results)
+    worst = [
+        [c.key, format_value(c.miou), format_value(c.clean), format_value(c.drop)]
+        for c in worst_cells(results)
+    ]
+    rows = [(d, [format_value(v) for v in values]) for d, values in means.rows]
+    return {
+        "shape": shape_line(results),
+        "means": {"header": means.header, "rows": rows},
+        "worst": worst,
+    }
 
 
 def _component(spec: dict[str, Any]) -> str:
@@ -313,5 +355,6 @@ def render_html(
         "gallery_columns": COLUMNS,
         "training": build_training(Path(out), results, charts=drawing),
         "run": _run(results),
+        "overview": _overview(results),
     }
     return _environment().get_template("report.html.j2").render(context)
