@@ -155,6 +155,10 @@ def matrix_markdown(results: BenchResults) -> str:
     patches by area, corruptions by severity and per corruption); the sanity checks
     (warnings in bold) and the diagnostics table last.
 
+    A large grid (:func:`~robustseg.report.overview.is_large`) gets, after the headline, a
+    table of contents, a summary (its shape, the mean per defense, the worst cells) and one
+    section per model and per further threat family; every table is still there.
+
     Args:
         results: the bench results.
 
