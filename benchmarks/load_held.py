@@ -185,10 +185,7 @@ def interrupted_run(
         spent, done = _kill_at(args, out, threshold)
         seconds += spent
         log.append({"threshold": threshold, "cells_done": done, "after_s": round(spent, 2)})
-        say(
-            f"  kill {len(log)}: SIGKILL at {done} of {total} cached cells, {spent:.1f} s in",
-            flush=True,
-        )
+        say(f"  kill {len(log)}: SIGKILL at {done} of {total} cached cells, {spent:.1f} s in")
     spent, _ = run_cli("bench", str(config), "--out", str(out), "--no-progress")
     return seconds + spent, log
 
