@@ -19,6 +19,7 @@ Usage::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/load_held.py               # the full grid
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/load_held.py --small       # about 300 cells
     .venv/bin/python benchmarks/load_held.py --root /tmp/lh --seed 3 --json out.json
+    .venv/bin/python benchmarks/load_held.py --readability /tmp/lh/b   # step 5 only
 """
 
 from __future__ import annotations
@@ -258,7 +259,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the kill moments")
     parser.add_argument("--kills", type=int, default=3)
     parser.add_argument("--json", type=Path, help="also write the numbers here")
+    parser.add_argument(
+        "--readability", type=Path, metavar="OUT", help="only time show and report on OUT"
+    )
     args = parser.parse_args()
+    if args.readability is not None:
+        say(json.dumps(readability(args.readability), indent=2))
+        return
     root = args.root
     if root.exists() and any(root.iterdir()):
         raise SystemExit(f"--root {root} is not empty: give a new directory")

@@ -42,6 +42,8 @@ __all__ = [
 FULL_LINES_LIMIT = 200
 #: The rows computed from other rows: never a "worst cell" of their own.
 _SUMMARY_ROWS = (WORST_CASE, PATCH_WORST, CORRUPTION_WORST, MEAN_CORRUPTION)
+#: What the columns of each further family are.
+_COLUMN_NAMES = {"universal": "eps", "patch": "areas", "corruption": "severities"}
 #: Lines of a printed table besides its rows: its title and four rules.
 _TABLE_LINES = 5
 
@@ -79,7 +81,8 @@ def shape_line(results: BenchResults) -> str:
     for family in results.families:
         if family != "lp":
             count = len(results.threats.get(family, []))
-            parts.append(f"{count} {family} x {len(results.columns(family))} columns")
+            columns = f"{len(results.columns(family))} {_COLUMN_NAMES[family]}"
+            parts.append(f"{count} {family} attacks x {columns}")
     state = "complete" if results.complete else f"{len(results.missing)} missing"
     return "; ".join(parts) + f": {len(results.cells)} cells ({state})"
 
@@ -103,13 +106,13 @@ def _columns(results: BenchResults) -> list[tuple[str, str, str, float | None]]:
     columns: list[tuple[str, str, str, float | None]] = [("clean", "lp", "clean", 0.0)]
     attack, eps = robust_attack(results), main_eps(results.eps)
     if attack is not None and eps is not None:
-        columns.append((f"{attack} @ eps {eps:g}", "lp", attack, eps))
-        columns.append(("mean over L-p attacks and eps", "lp", "*", None))
+        columns.append((f"{attack} @ {eps:g}", "lp", attack, eps))
+        columns.append(("L-p mean", "lp", "*", None))
     for family in results.families:
         if family == "corruption":
-            columns.append(("mean corruption", family, MEAN_CORRUPTION, 0.0))
+            columns.append(("corruption mean", family, MEAN_CORRUPTION, 0.0))
         elif family != "lp":
-            columns.append((f"mean {family}", family, "*", None))
+            columns.append((f"{family} mean", family, "*", None))
     return columns
 
 
@@ -125,8 +128,9 @@ def _matches(cell: CellResult, family: str, row: str, column: float | None) -> b
 
 def defense_means(results: BenchResults) -> DefenseMeans:
     """Per defense: clean mIoU, the robust row at the main eps, the mean over every L-p
-    attack and eps, and the mean of each further family, each averaged over the models
-    (a training's clean cell counts once)."""
+    attack and eps (``L-p mean``), and the mean of each further family (for corruptions the
+    ``mean-corruption`` row over every severity), each averaged over the models (a
+    training's clean cell counts once)."""
     columns = _columns(results)
     values: dict[tuple[str, int], list[float]] = defaultdict(list)
     seen_clean: set[tuple[str, str]] = set()

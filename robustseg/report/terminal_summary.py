@@ -52,7 +52,9 @@ def _robust_matrix(results: BenchResults, model: str, attack: str, width: int) -
         (defense, [cells[i] for i in shown])
         for defense, cells in marked_matrix(results, model, attack)
     ]
-    return green_best([eps_label(results.eps[i]) for i in shown], rows)
+    table = green_best([eps_label(results.eps[i]) for i in shown], rows)
+    table.columns[0].overflow = "fold"  # a label is never cut
+    return table
 
 
 def _print_robust(results: BenchResults, console: Console) -> None:
@@ -71,7 +73,7 @@ def _print_means(results: BenchResults, console: Console) -> None:
     means = defense_means(results)
     print_title(console, "Mean mIoU per defense, over the models")
     table = Table()
-    table.add_column("defense", style="bold")
+    table.add_column("defense", style="bold", overflow="fold")  # a label is never cut
     for name in means.header:
         table.add_column(escape(name), justify="right")
     for defense, values in means.rows:
@@ -86,7 +88,8 @@ def _print_worst(results: BenchResults, console: Console) -> None:
     print_title(console, f"The {len(cells)} attacked cells of lowest mIoU")
     table = Table()
     for name in ("cell (model/defense/attack/column)", "mIoU", "clean", "drop"):
-        table.add_column(name, justify="left" if name.startswith("cell") else "right")
+        left = name.startswith("cell")
+        table.add_column(name, justify="left" if left else "right", overflow="fold")
     for cell in cells:
         table.add_row(
             escape(cell.key),

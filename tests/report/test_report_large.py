@@ -10,6 +10,7 @@ import io
 import json
 import re
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,13 @@ from rich.console import Console
 from robustseg.cli import main
 from robustseg.errors import UnknownNameError
 from robustseg.report import markdown, matrix_markdown, print_matrices, print_results
-from robustseg.report.overview import FULL_LINES_LIMIT, eps_columns, is_large, worst_cells
+from robustseg.report.overview import (
+    FULL_LINES_LIMIT,
+    defense_means,
+    eps_columns,
+    is_large,
+    worst_cells,
+)
 from robustseg.report.selection import select
 from robustseg.rundir.results import BenchResults
 
@@ -170,7 +177,7 @@ def test_markdown_of_a_large_grid_has_contents_sections_and_every_table(
     assert "## Contents" in headings and "## Summary" in headings
     assert [f"## Model {m}" for m in MODELS] == [h for h in headings if h.startswith("## Model")]
     assert anchors and anchors <= slugs  # every entry of the contents links to a heading
-    assert "| defense | clean | worst-case @ eps 0.01 |" in text
+    assert "| defense | clean | worst-case @ 0.01 | L-p mean |" in text
     # Nothing lost: every table line of the flat rendering is in the sectioned one.
     monkeypatch.setattr(markdown, "is_large", lambda _: False)
     flat = matrix_markdown(results)
@@ -212,3 +219,21 @@ def test_report_html_of_a_large_grid_has_an_overview_and_collapses(tmp_path: Pat
     for model in MODELS:
         for attack in ATTACKS[:-1]:
             assert f'data-model="{model}" data-attack="{attack}"' in large
+
+
+def test_corruptions_are_in_the_shape_and_the_mean_per_defense() -> None:
+    results = large_results()
+    results.config["severities"] = [1, 3]
+    results.threats = {"lp": list(ATTACKS[:-1]), "corruption": ["fog"]}
+    template = results.cells[0]
+    for model in MODELS:
+        for d, defense in enumerate(DEFENSES):
+            for attack, column, kind in (("fog", 1.0, "attack"), ("fog", 3.0, "attack"),
+                                         ("mean-corruption", 0.0, "mean")):  # fmt: skip
+                cell = replace(template, model=model, defense=defense, attack=attack, kind=kind)
+                cell.family, cell.column, cell.miou = "corruption", column, 0.5 - 0.01 * d
+                results.cells.append(cell)
+    assert "1 corruption attacks x 2 severities" in _printed(results, width=200)
+    means = defense_means(results)
+    assert means.header[-1] == "corruption mean"
+    assert [row[-1] for _, row in means.rows] == pytest.approx([0.5 - 0.01 * d for d in range(6)])
