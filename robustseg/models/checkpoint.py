@@ -9,6 +9,13 @@ the versions of robustseg, torch, transformers and segmentation-models-pytorch, 
 the caller adds (the engine adds the defense, datasets, train config, its hash, the epoch and
 the best metric). Files are written atomically (temporary file + ``os.replace``).
 
+Both files carry digests (:mod:`robustseg._digest`): the header records the checkpoint's
+content digest (:func:`~robustseg.models.safetensors_file.content_digest`), checked every
+time the checkpoint is read, so a damaged or edited checkpoint is refused even when it was
+handed over alone; the sidecar records the same digest (``content_sha256``) and its own
+(``record_sha256``), which :func:`checkpoint_verdict` checks for a caller that owns both
+files (the bench's cache). A checkpoint written before digests were recorded loads as before.
+
 Example:
     >>> import tempfile, torch
     >>> from pathlib import Path
@@ -24,6 +31,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -33,16 +41,23 @@ import torch
 from torch import nn
 
 from robustseg._atomic import atomic_write_text, json_ready, json_text
+from robustseg._digest import Verdict, record_verdict, sign
 from robustseg._provenance import library_versions
 from robustseg._version import __version__
 from robustseg.errors import CheckpointError, RobustSegError
 from robustseg.models._weights import state_problems
 from robustseg.models.build import SPEC_ATTRIBUTE, model_spec
-from robustseg.models.safetensors_file import read_safetensors, write_safetensors
+from robustseg.models.safetensors_file import (
+    read_safetensors,
+    recorded_digest,
+    safetensors_verdict,
+    write_safetensors,
+)
 from robustseg.registry import MODELS
 
 __all__ = [
     "FORMAT",
+    "checkpoint_verdict",
     "load_model",
     "load_state",
     "model_metadata",
@@ -123,9 +138,40 @@ def save_model(
         "versions": versions(),
         **dict(metadata or {}),
     }
-    write_safetensors(path, model.state_dict(), meta)
-    atomic_write_text(path.with_suffix(".json"), json_text(meta, indent=2) + "\n")
+    digest = write_safetensors(path, model.state_dict(), meta)
+    sidecar = sign({**meta, "content_sha256": digest})
+    atomic_write_text(path.with_suffix(".json"), json_text(sidecar, indent=2) + "\n")
     return path
+
+
+def checkpoint_verdict(path: str | Path) -> tuple[Path, Verdict]:
+    """Whether a checkpoint and its sidecar are the files :func:`save_model` wrote.
+
+    The sidecar must match its own digest and name the checkpoint's content digest, and
+    the checkpoint must match the digest in its header.
+
+    Args:
+        path: the ``.safetensors`` checkpoint (its sidecar ``.json`` beside it).
+
+    Returns:
+        The first of the two files that is not intact and its verdict, or ``(path,
+        Verdict.INTACT)``.
+
+    Raises:
+        CheckpointError: the checkpoint is missing or not a safetensors file.
+    """
+    path = Path(path)
+    sidecar = path.with_suffix(".json")
+    try:
+        record = json.loads(sidecar.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return sidecar, Verdict.MISMATCH
+    verdict = record_verdict(record) if isinstance(record, dict) else Verdict.MISMATCH
+    if verdict is not Verdict.INTACT:
+        return sidecar, verdict
+    if record.get("content_sha256") != recorded_digest(path):
+        return sidecar, Verdict.MISMATCH  # the sidecar of another checkpoint
+    return path, safetensors_verdict(path)
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:

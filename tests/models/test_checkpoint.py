@@ -19,6 +19,7 @@ from robustseg.engine import (
     save_model,
 )
 from robustseg.errors import CheckpointError, ConfigError
+from robustseg.models.safetensors_file import recorded_digest
 
 
 @pytest.mark.parametrize("name", ["segformer", "deeplabv3"])
@@ -49,6 +50,9 @@ def test_reload_gives_identical_predictions(name: str, tmp_path: Path) -> None:
     with torch.no_grad():
         assert torch.equal(model(x), again(x))
     sidecar = json.loads(path.with_suffix(".json").read_text())
+    # The sidecar is the metadata, with the checkpoint's content digest and its own.
+    assert sidecar.pop("content_sha256") == recorded_digest(path)
+    assert set(sidecar.pop("record_sha256")) <= set("0123456789abcdef")
     assert sidecar == read_metadata(path)
     # The sidecar path works as well.
     assert torch.equal(load_model(path.with_suffix(".json"))[0](x), again(x))

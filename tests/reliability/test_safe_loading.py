@@ -22,12 +22,14 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import save_file
 
 from robustseg import DATASETS, DEFENSES, MODELS
 from robustseg.engine import TrainConfig, build_model, train
 from robustseg.errors import CheckpointError, ConfigError
 from robustseg.models.checkpoint import load_model, load_state, read_metadata, save_model
+from robustseg.models.safetensors_file import DIGEST_META_KEY, content_digest
 from robustseg.rundir.store import BenchStore
 
 PY = sys.executable
@@ -206,11 +208,23 @@ def _write_header(path: Path, header: dict[str, Any], body: bytes) -> None:
     path.write_bytes(struct.pack("<Q", len(text)) + text + body)
 
 
+def _forge_digest(path: Path) -> None:
+    """Record the digest of the file's content as it now is, as a forger can (a digest
+    detects damage, not forgery): the checks behind the digest must refuse the file."""
+    header, body = _header(path)
+    with safe_open(str(path), framework="pt") as handle:
+        pairs = [(key, handle.get_tensor(key)) for key in sorted(handle.keys())]
+    meta = header["__metadata__"]
+    meta[DIGEST_META_KEY] = content_digest(meta.get("robustseg"), pairs)
+    _write_header(path, header, body)
+
+
 def _tamper_metadata(path: Path, change: Any) -> None:
     header, body = _header(path)
     meta = json.loads(header["__metadata__"]["robustseg"])
     header["__metadata__"]["robustseg"] = json.dumps(change(meta))
     _write_header(path, header, body)
+    _forge_digest(path)
 
 
 def test_truncated_and_garbled_files(tmp_path: Path) -> None:
@@ -273,6 +287,7 @@ def test_tampered_metadata_is_refused_by_name(tmp_path: Path) -> None:
     header, body = _header(path)
     header["__metadata__"]["robustseg"] = "{'model': 1"
     _write_header(path, header, body)
+    _forge_digest(path)
     with pytest.raises(CheckpointError, match=r"model\.safetensors.*corrupt metadata"):
         load_model(path)
 
