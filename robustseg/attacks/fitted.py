@@ -53,7 +53,6 @@ rebuilds an attack from the files (:mod:`robustseg.attacks.fitted_files`).
 
 from __future__ import annotations
 
-import hashlib
 import os
 from abc import abstractmethod
 from collections.abc import Iterable, Mapping, Sequence
@@ -67,7 +66,7 @@ from robustseg._precision import amp_context
 from robustseg.attacks._fit_batches import cycle_batches, model_device, unpack_batch
 from robustseg.attacks.base import Attack
 from robustseg.attacks.checks import check_attack_images, check_labels
-from robustseg.attacks.fitted_files import load_state, save_state
+from robustseg.attacks.fitted_files import load_state, save_state, state_digest
 from robustseg.attacks.forward import CheckedForward, attack_guard
 from robustseg.errors import ConfigError
 from robustseg.seeding import RandomSource
@@ -286,13 +285,7 @@ class FittedAttack(Attack):
         Raises:
             ConfigError: not fitted.
         """
-        state = self.require_state("fit_digest")
-        digest = hashlib.sha256()
-        for key in sorted(state):
-            tensor = state[key].detach().cpu().contiguous()
-            digest.update(f"{key}:{tensor.dtype}:{list(tensor.shape)};".encode())
-            digest.update(tensor.view(torch.uint8).numpy().tobytes())
-        return digest.hexdigest()
+        return state_digest(self.require_state("fit_digest"))
 
     def require_state(self, what: str) -> dict[str, Tensor]:
         """The learnt state, for ``what`` (words for the error: ``"apply"``, ...).

@@ -3,23 +3,32 @@
 :meth:`FittedAttack.save <robustseg.attacks.fitted.FittedAttack.save>` writes two files::
 
     NAME.safetensors   the learnt state (every tensor of FittedAttack.state)
-    NAME.json          its sidecar: describe(), the fit (fit_info) and fit_digest()
+    NAME.json          its sidecar: describe(), the fit (fit_info), fit_digest() (the
+                       digest of the state, :func:`state_digest`) and its own digest
 
 :meth:`FittedAttack.load <robustseg.attacks.fitted.FittedAttack.load>` reads them into an
 attack described the same way; :func:`load_fitted` rebuilds the attack from the sidecar.
+Both check the digests (:func:`state_verdict`): a sidecar that does not match its own
+digest, or a state that does not match the sidecar's ``fit_digest``, is refused (damaged or
+edited); a sidecar written before sidecars recorded their own digest is read as before.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from robustseg._atomic import atomic_write, atomic_write_json
+from robustseg._digest import Verdict, record_verdict, sign
 from robustseg.errors import ConfigError
 
 if TYPE_CHECKING:
+    import torch
+
     from robustseg.attacks.fitted import FittedAttack
 
 __all__ = [
@@ -29,6 +38,8 @@ __all__ = [
     "read_sidecar",
     "save_state",
     "sidecar_path",
+    "state_digest",
+    "state_verdict",
 ]
 
 #: The version of the sidecar's layout.
@@ -43,6 +54,18 @@ def sidecar_path(path: str | os.PathLike[str]) -> Path:
         'runs/universal.json'
     """
     return Path(path).with_suffix(".json")
+
+
+def state_digest(state: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 of a learnt state: every entry's name, dtype, shape and bytes, in name order."""
+    import torch
+
+    digest = hashlib.sha256()
+    for key in sorted(state):
+        tensor = state[key].detach().cpu().contiguous()
+        digest.update(f"{key}:{tensor.dtype}:{list(tensor.shape)};".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def save_state(attack: FittedAttack, path: str | os.PathLike[str]) -> Path:
@@ -72,7 +95,7 @@ def save_state(attack: FittedAttack, path: str | os.PathLike[str]) -> Path:
         "fit": attack.fit_info,
         "fit_digest": attack.fit_digest(),
     }
-    atomic_write_json(sidecar_path(target), sidecar)
+    atomic_write_json(sidecar_path(target), sign(sidecar))
     return target
 
 
@@ -84,7 +107,7 @@ def load_state(attack: FittedAttack, path: str | os.PathLike[str]) -> None:
             from the attack's (naming the parameters), or tensors whose digest is not the
             sidecar's.
     """
-    sidecar = read_sidecar(path)
+    sidecar = _checked_sidecar(path)
     mine, theirs = attack.describe(), sidecar.get("attack", {})
     differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
     if differ:
@@ -96,27 +119,59 @@ def load_state(attack: FittedAttack, path: str | os.PathLike[str]) -> None:
     _load_tensors(attack, path, sidecar)
 
 
-def _load_tensors(
-    attack: FittedAttack, path: str | os.PathLike[str], sidecar: dict[str, Any]
-) -> None:
+def _read_tensors(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    from robustseg.attacks.fitted import PERTURBATION
-
     try:
-        tensors = load_file(str(path))
+        return load_file(str(path))
     except (OSError, SafetensorError) as exc:
         raise ConfigError(f"Cannot read the fitted state {path}: {exc}") from exc
-    previous, attack.state = attack.state, tensors
-    if PERTURBATION not in tensors or attack.fit_digest() != sidecar.get("fit_digest"):
-        attack.state = previous
+
+
+def _load_tensors(
+    attack: FittedAttack, path: str | os.PathLike[str], sidecar: dict[str, Any]
+) -> None:
+    from robustseg.attacks.fitted import PERTURBATION
+
+    tensors = _read_tensors(path)
+    if PERTURBATION not in tensors or state_digest(tensors) != sidecar.get("fit_digest"):
         raise ConfigError(
-            f"The fitted state {path} does not match its sidecar {sidecar_path(path)} "
-            "(fit_digest differs)",
-            hint="the files were changed or come from different saves; save again",
+            f"The fitted state {path} does not match the digest its sidecar "
+            f"{sidecar_path(path)} records (fit_digest differs: the files were damaged or "
+            "edited, or come from different saves)",
+            hint="restore both files from a copy, or fit and save the attack again",
         )
+    attack.state = tensors
     attack.fit_info = sidecar.get("fit")
+
+
+def state_verdict(path: str | os.PathLike[str]) -> Verdict:
+    """Whether the fitted state saved at ``path`` and its sidecar are the files
+    :func:`save_state` wrote: the sidecar matches its own digest (``UNRECORDED`` when it
+    records none) and the state matches the sidecar's ``fit_digest``.
+
+    Raises:
+        ConfigError: a missing or unreadable file, naming it.
+    """
+    sidecar = read_sidecar(path)
+    verdict = record_verdict(sidecar)
+    if verdict is Verdict.MISMATCH:
+        return verdict
+    intact = state_digest(_read_tensors(path)) == sidecar.get("fit_digest")
+    return verdict if intact else Verdict.MISMATCH
+
+
+def _checked_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The sidecar of ``path``, refused when it does not match its own digest."""
+    sidecar = read_sidecar(path)
+    if record_verdict(sidecar) is Verdict.MISMATCH:
+        raise ConfigError(
+            f"The sidecar {sidecar_path(path)} of the fitted state {path} "
+            f"{Verdict.MISMATCH.describe()}",
+            hint="restore both files from a copy, or fit and save the attack again",
+        )
+    return sidecar
 
 
 def read_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -151,7 +206,7 @@ def load_fitted(path: str | os.PathLike[str]) -> FittedAttack:
     from robustseg.attacks.fitted import FittedAttack
     from robustseg.registry import ATTACKS
 
-    described = dict(read_sidecar(path).get("attack", {}))
+    described = dict(_checked_sidecar(path).get("attack", {}))
     name = described.pop("name", None)
     if isinstance(described.get("target"), dict):
         raise ConfigError(

@@ -115,11 +115,16 @@ def test_load_refuses_another_attack_or_changed_files(name: str, tmp_path: Path)
     with pytest.raises(ConfigError, match=r"steps=3 \(here 4\)"):
         ATTACKS.create(name, steps=4, seed=2).load(path)
     other = create_attack(name, seed=5).save(tmp_path / "other.safetensors")
-    sidecar_path(path).write_text(sidecar_path(other).read_text().replace('"seed": 5', '"seed": 2'))
+    saved = path.read_bytes()
+    path.write_bytes(other.read_bytes())  # the state of another save
     target = _unfitted(name, seed=2)
     with pytest.raises(ConfigError, match="fit_digest differs"):
         target.load(path)
     assert not target.is_fitted  # a failed load leaves the attack as it was
+    path.write_bytes(saved)
+    sidecar_path(path).write_text(sidecar_path(other).read_text().replace('"seed": 5', '"seed": 2'))
+    with pytest.raises(ConfigError, match="fitted.json of the fitted state .* does not match"):
+        target.load(path)  # a hand-edited sidecar
     sidecar_path(path).unlink()
     with pytest.raises(ConfigError, match=r"Cannot read the sidecar .*fitted.json"):
         target.load(path)
