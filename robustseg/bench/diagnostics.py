@@ -208,7 +208,7 @@ def run_diagnostics(
         return models[train_hash]
 
     for probe in probes:
-        if _dist.run_on_main(lambda p=probe: store.has_cell(p.key)):  # type: ignore[misc]
+        if _dist.run_on_main(lambda p=probe: store.cell_intact(p.key)):  # type: ignore[misc]
             continue
         target = trained(probe.model, probe.defense)
         source = trained(probe.model, probe.source) if probe.source is not None else None

@@ -15,16 +15,23 @@ cell itself, so an interrupted run loads it instead of fitting again::
 
 from __future__ import annotations
 
+import logging
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
 from robustseg._atomic import atomic_write
+from robustseg._digest import Verdict, warn_once
+from robustseg.attacks.fitted_files import state_verdict
 from robustseg.bench.grid import PreparedGrid
+from robustseg.errors import ConfigError
 from robustseg.rundir.store import BenchStore
 
-__all__ = ["SCENES", "fit_or_load", "save_patch_images"]
+__all__ = ["SCENES", "fit_or_load", "save_patch_images", "saved_state_intact"]
+
+logger = logging.getLogger(__name__)
 
 
 #: How many test scenes the scenes image shows.
@@ -54,7 +61,7 @@ def fit_or_load(
         Whether it was fitted (``False``: loaded).
     """
     path = store.fitted_path(cell_hash)
-    if path.is_file() and path.with_suffix(".json").is_file():
+    if saved_state_intact(store.root, path):
         attack.load(path)
         return False
     # The augmentation (if any) of the first epoch, whatever epoch a training left it at:
@@ -65,6 +72,22 @@ def fit_or_load(
         path.parent.mkdir(parents=True, exist_ok=True)
         attack.save(path)
     return True
+
+
+def saved_state_intact(root: Path, path: Path) -> bool:
+    """Whether the fitted state cached at ``path`` (and its sidecar) can be loaded: both
+    files there and matching their digests. One that cannot is warned about, once."""
+    if not (path.is_file() and path.with_suffix(".json").is_file()):
+        return False
+    try:
+        verdict, said = state_verdict(path), ""
+    except ConfigError as exc:
+        verdict, said = Verdict.MISMATCH, f" ({exc.message})"
+    if verdict is not Verdict.INTACT:
+        where = path.relative_to(root).as_posix()
+        what = "cannot be read" + said if said else verdict.describe()
+        warn_once(logger, path, f"fitted state {where} {what}, so it is fitted again")
+    return verdict is Verdict.INTACT
 
 
 def save_patch_images(prep: PreparedGrid, store: BenchStore, attack: Any, cell_hash: str) -> None:

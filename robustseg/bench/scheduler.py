@@ -3,7 +3,9 @@
 :class:`Scheduler` walks ``trainings() x cell_plan()`` and computes whatever is neither cached
 nor claimed: a training first (its cells wait until it is done, by whichever worker trains
 it), then its cells; the gallery of the gallery cell comes with that cell (and is added to
-a cached cell that lacks it). Every unit is claimed on a board before it is computed and
+a cached cell that lacks it). A unit is cached when its files match their recorded digests
+(:mod:`robustseg.rundir.store`, :mod:`robustseg.rundir.gallery`): one that does not is
+warned about and computed again. Every unit is claimed on a board before it is computed and
 its result is in the cache before the claim is released:
 
 - :class:`SingleProcessClaims` for a single process (``run_bench``): every claim succeeds
@@ -30,10 +32,12 @@ from typing import Any, Protocol
 import torch
 from rich.console import Console
 
+from robustseg._digest import Verdict
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.train_and_evaluate import capture_gallery, eval_cell, load_trained, train_one
 from robustseg.engine import distributed as _dist
+from robustseg.rundir.gallery import gallery_verdict
 from robustseg.rundir.store import BenchStore
 
 __all__ = ["ComputedWork", "Scheduler", "SingleProcessClaims", "WorkClaims"]
@@ -241,10 +245,12 @@ class Scheduler:
 
     # ------------------------------------------------------------------ claims
     def _cell_done(self, cell_hash: str) -> bool | None:
-        return True if self.store.has_cell(cell_hash) else None
+        # Verified: a cell whose files do not match their digests is computed again.
+        return True if self.store.cell_intact(cell_hash) else None
 
     def _has_gallery(self, cell_hash: str) -> bool | None:
-        return True if self.store.gallery(cell_hash).is_file() else None
+        intact = gallery_verdict(self.store.root, cell_hash) is Verdict.INTACT
+        return True if intact else None
 
     def _claim(self, key: str, done: Callable[[], Any]) -> bool:
         """The main rank claims ``key`` unless ``done()``; every rank gets the decision."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -166,14 +167,16 @@ def eval_cell(
     if worker is not None:
         info["worker"] = worker
     if _dist.is_main():
+        images: list[Path] = []  # the cell's images: their digests go in its record
         if cell.family == "patch":
             save_patch_images(prep, store, attack, cell_hash)
+            images = [store.patch_png(cell_hash), store.scenes_png(cell_hash)]
         elif cell.family == "universal":
-            attack.save_image(store.universal_png(cell_hash))
+            images = [attack.save_image(store.universal_png(cell_hash))]
         # The gallery first: a cell in the cache always has its gallery with it.
         if prep.is_gallery_cell(cell) and cell.attack is not None:
             capture_gallery(prep, store, record, model, cell.attack, cell.column, matrices)
-        store.write_cell(cell_hash, info, matrices)
+        store.write_cell(cell_hash, info, matrices, images)
     _dist.barrier()
     return info, matrices
 

@@ -5,7 +5,8 @@ each with its tables (:mod:`robustseg.report.threats`). The patch panel shows, f
 model (the first) and the ``none`` defense (else the first), each patch attack's patch as
 printed and the first test scenes with it placed, at the largest area, read from the cache
 (``cache/cells/<cell-hash>.patch.png`` / ``.scenes.png``); the universal panel each
-universal perturbation at the largest eps, amplified (``.universal.png``); the corruption
+universal perturbation at the largest eps, amplified (``.universal.png``); an image that
+does not match the digest its cell records is left out (with a warning). The corruption
 panel draws the mIoU per corruption as bars (with matplotlib).
 """
 
@@ -18,7 +19,7 @@ from pathlib import Path
 from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, family_matrix_table
 from robustseg.report.threats import FAMILY_TITLES, family_tables
-from robustseg.rundir.layout import RunDir
+from robustseg.rundir.store import BenchStore
 from robustseg.rundir.results import BenchResults
 
 __all__ = ["PatchImage", "ThreatPanel", "cached_images", "threat_panels"]
@@ -67,7 +68,7 @@ def cached_images(results: BenchResults, out: Path, family: str) -> list[PatchIm
     row = _main_row(results)
     if row is None or not columns:
         return []
-    cache, (model, defense) = RunDir(out), row
+    cache, (model, defense) = BenchStore(out), row
     column = "area" if family == "patch" else "eps"
     images = []
     for attack in results.threats.get(family, []):
@@ -90,7 +91,8 @@ def cached_images(results: BenchResults, out: Path, family: str) -> list[PatchIm
             ]
         )
         for path, alt, css in files:
-            uri = _uri(path)
+            intact = cache.cell_file(cell.cell_hash, path)  # listed by the cell, verified
+            uri = None if intact is None else _uri(intact)
             if uri is not None:
                 images.append(PatchImage(uri, alt, css))
     return images

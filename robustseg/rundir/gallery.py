@@ -5,24 +5,38 @@ eps hurt most. The bench picks them from the cell's per-image confusion matrices
 the cell is evaluated, keeps the clean and adversarial images and both predictions, and
 writes them next to the cell (``RunDir.gallery``). The report only draws what is stored, so
 a report of a finished grid never runs a model again.
+
+A gallery can be captured for a cell cached earlier, so it carries its own digest rather
+than one in the cell's record: the member ``content_sha256`` of the ``.npz`` is the SHA-256
+of every other member's name, dtype, shape and bytes (:func:`gallery_verdict`). A gallery
+that does not match it, or has none, is not used (one warning per file) and the bench
+captures it again.
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import math
-from collections.abc import Sequence
+import zipfile
+import zlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from robustseg._atomic import atomic_write
+from robustseg._digest import Verdict, once_per_version, warn_once
 from robustseg.rundir.layout import RunDir
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "GALLERY_SIZE",
     "MAIN_EPS_TARGET",
     "GalleryData",
+    "gallery_verdict",
     "load_gallery",
     "main_eps",
     "save_gallery",
@@ -78,12 +92,27 @@ def main_eps(eps: Sequence[float]) -> float | None:
     return min(positive, key=lambda e: (abs(e - MAIN_EPS_TARGET), e))
 
 
+#: The member of a gallery file that holds the digest of the others.
+_DIGEST = "content_sha256"
+
+
+def _arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
+    """The SHA-256 of ``arrays``: each one's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        array = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}:{array.dtype.str}:{list(array.shape)};".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
 def save_gallery(root: Path, cell_hash: str, data: GalleryData) -> None:
-    """Write ``data`` atomically as the gallery of cell ``cell_hash``."""
+    """Write ``data`` atomically as the gallery of cell ``cell_hash``, with its digest."""
 
     arrays: dict[str, np.ndarray] = {name: np.asarray(getattr(data, name)) for name in _ARRAYS}
     arrays["attack"] = np.array(data.attack)
     arrays["eps"] = np.array(data.eps, dtype=np.float64)
+    arrays[_DIGEST] = np.array(_arrays_digest(arrays))
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as handle:
@@ -92,20 +121,60 @@ def save_gallery(root: Path, cell_hash: str, data: GalleryData) -> None:
     atomic_write(RunDir(root).gallery(cell_hash), write)
 
 
-def load_gallery(root: Path, cell_hash: str) -> GalleryData | None:
-    """The cached gallery of cell ``cell_hash``, or ``None`` when there is none (or unreadable)."""
+def _read(path: Path) -> tuple[dict[str, np.ndarray], Verdict]:
+    """The arrays of a gallery file and whether they match its digest (an unreadable file:
+    no arrays, a mismatch)."""
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            arrays = {name: stored[name] for name in stored.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error):
+        return {}, Verdict.MISMATCH
+    recorded = arrays.pop(_DIGEST, None)
+    if recorded is None:
+        return arrays, Verdict.UNRECORDED
+    intact = str(recorded) == _arrays_digest(arrays)
+    return arrays, Verdict.INTACT if intact else Verdict.MISMATCH
+
+
+def _warn(root: Path, path: Path, verdict: Verdict) -> None:
+    where = path.relative_to(Path(root)).as_posix()
+    message = (
+        f"gallery {where} {verdict.describe()}, so it is not used (the bench captures it again)"
+    )
+    warn_once(logger, path, message)
+
+
+def gallery_verdict(root: Path, cell_hash: str) -> Verdict | None:
+    """Whether the gallery of cell ``cell_hash`` matches its digest (``None``: no gallery;
+    computed once per version of the file). One that does not, or cannot be read, is
+    warned about once."""
     path = RunDir(root).gallery(cell_hash)
     if not path.is_file():
         return None
+    verdict = once_per_version(path, "gallery", lambda: _read(path)[1])
+    if verdict is not Verdict.INTACT:
+        _warn(root, path, verdict)
+    return verdict
+
+
+def load_gallery(root: Path, cell_hash: str) -> GalleryData | None:
+    """The cached gallery of cell ``cell_hash``, or ``None`` when there is none, or it is
+    unreadable or does not match its digest (warned about once, see :func:`gallery_verdict`)."""
+    path = RunDir(root).gallery(cell_hash)
+    if not path.is_file():
+        return None
+    arrays, verdict = _read(path)
+    if verdict is not Verdict.INTACT:
+        _warn(root, path, verdict)
+        return None
     try:
-        with np.load(path, allow_pickle=False) as stored:
-            arrays = {name: stored[name] for name in _ARRAYS}
-            attack, eps = str(stored["attack"]), float(stored["eps"])
-    except (OSError, KeyError, ValueError):
+        attack, eps = str(arrays["attack"]), float(arrays["eps"])
+        stored = {name: arrays[name] for name in _ARRAYS}
+    except (KeyError, ValueError, TypeError):
         return None
     if not math.isfinite(eps):
         return None
-    return GalleryData(attack=attack, eps=eps, **arrays)
+    return GalleryData(attack=attack, eps=eps, **stored)
 
 
 def _per_image_miou(matrices: np.ndarray) -> np.ndarray:

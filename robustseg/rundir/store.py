@@ -2,6 +2,10 @@
 
 Every file is written atomically, and a cell's ``.json`` is written after its ``.npy``, so
 a cell is either absent or complete; a run killed at any point resumes from the cache.
+Every record carries its own digest and the digests of its files (:mod:`robustseg._digest`),
+checked where the cache is read: a cell or training whose files are missing, damaged,
+edited or were written before digests were recorded counts as not cached, with one warning
+per file, and is computed again.
 The hashes cover everything that determines a result (see :mod:`robustseg.bench.identity`:
 the resolved data, model, defense, training settings, seed, attack, library versions and
 source), so identical work is never redone and different work is never mixed.
@@ -13,19 +17,34 @@ import io
 import json
 import logging
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from robustseg._atomic import atomic_write, atomic_write_json, json_ready
-from robustseg.errors import ConfigError
+from robustseg._atomic import atomic_write_bytes, atomic_write_json, json_ready
+from robustseg._digest import (
+    DIGEST_KEY,
+    Verdict,
+    file_sha256,
+    record_verdict,
+    sha256_hex,
+    sign,
+    unsigned,
+    warn_once,
+)
+from robustseg.errors import CheckpointError, ConfigError
 from robustseg.rundir.layout import RunDir
 from robustseg.rundir.results import BenchResults, run_independent
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BenchStore"]
+__all__ = ["FILES_KEY", "BenchStore"]
+
+#: The key of a cell record that maps each of the cell's files (its ``.npy``, its images)
+#: to its SHA-256.
+FILES_KEY = "file_sha256"
 
 
 class BenchStore(RunDir):
@@ -105,69 +124,179 @@ class BenchStore(RunDir):
 
     # ------------------------------------------------------------------ trainings
     def training_record(self, train_hash: str) -> dict[str, Any] | None:
-        """The record of a finished training, or ``None``: also when its checkpoint (or its
-        metadata sidecar) is gone, so that the training is done again."""
-        record = _read_json(self.training_done(train_hash))
-        if record is None or self._lost_checkpoint(record) is not None:
+        """The record of a finished training, or ``None``: also when its ``done.json``, its
+        checkpoint or the checkpoint's sidecar is missing or does not match its recorded
+        digest (said once per file), so that the training is done again
+        (:meth:`discard_stale_training`)."""
+        if not self.training_done(train_hash).exists():
             return None
+        record, problem = self._finished(train_hash)
+        if problem is not None:
+            self._warn_stale(train_hash, problem)
         return record
 
     def discard_stale_training(self, train_hash: str) -> None:
-        """Remove the folder of a training marked finished whose checkpoint is gone (saying
-        which file was missing), so that it is trained again from the start, not resumed
-        from its last state. A folder of an unfinished or intact training is kept."""
-        record = _read_json(self.training_done(train_hash))
-        lost = None if record is None else self._lost_checkpoint(record)
-        if lost is not None:
-            logger.warning("training %s: %s is missing, so it is trained again", train_hash, lost)
+        """Remove the folder of a training that cannot be used as it is, saying which file
+        and why, so that it is trained again from the start (not resumed from its last
+        state): a finished one whose ``done.json``, checkpoint or sidecar is missing or
+        not intact, or an unfinished one with a checkpoint or training state that is not
+        intact. A folder of an unfinished or intact training is kept."""
+        if self.training_done(train_hash).exists():
+            problem = self._finished(train_hash)[1]
+        else:
+            problem = self._damaged_partial(train_hash)
+        if problem is not None:
+            self._warn_stale(train_hash, problem)
             shutil.rmtree(self.train_dir(train_hash))
 
-    def _lost_checkpoint(self, record: dict[str, Any]) -> str | None:
-        """The first missing file (relative path) of ``record``'s checkpoint, or ``None``."""
+    def _warn_stale(self, train_hash: str, problem: tuple[Path, str]) -> None:
+        file, what = problem
+        where = file.relative_to(self.root).as_posix()
+        warn_once(logger, file, f"training {train_hash}: {where} {what}, so it is trained again")
+
+    def _finished(self, train_hash: str) -> tuple[dict[str, Any] | None, tuple[Path, str] | None]:
+        """``(record, None)`` of an intact finished training, else ``(None, (file, what is
+        wrong with it))``."""
+        done = self.training_done(train_hash)
+        record = _read_json(done)
+        verdict = Verdict.MISMATCH if record is None else record_verdict(record)
+        if record is None or verdict is not Verdict.INTACT:
+            return None, (done, verdict.describe())
+        problem = self._checkpoint_problem(record)
+        return (None, problem) if problem is not None else (unsigned(record), None)
+
+    def _checkpoint_problem(self, record: dict[str, Any]) -> tuple[Path, str] | None:
+        """The first file of ``record``'s checkpoint that is missing or not intact."""
+        from robustseg.models.checkpoint import checkpoint_verdict
+
         checkpoint = record.get("checkpoint")
         if not isinstance(checkpoint, str):
             return None
         path = self.root / checkpoint
         for file in (path, path.with_suffix(".json")):
             if not file.is_file():
-                return file.relative_to(self.root).as_posix()
+                return file, "is missing"
+        try:
+            file, verdict = checkpoint_verdict(path)
+        except CheckpointError as exc:
+            return path, f"cannot be read ({exc.message})"
+        return None if verdict is Verdict.INTACT else (file, verdict.describe())
+
+    def _damaged_partial(self, train_hash: str) -> tuple[Path, str] | None:
+        """The first checkpoint or training state of an unfinished training that is not
+        intact (it would be resumed from)."""
+        from robustseg.models.safetensors_file import safetensors_verdict
+
+        folder = self.train_dir(train_hash)
+        for file in sorted(folder.glob("*.safetensors")) if folder.is_dir() else []:
+            try:
+                verdict = safetensors_verdict(file)
+            except CheckpointError as exc:
+                return file, f"cannot be read ({exc.message})"
+            if verdict is not Verdict.INTACT:
+                return file, verdict.describe()
         return None
 
     def finish_training(self, train_hash: str, record: dict[str, Any]) -> None:
-        """Mark a training finished (after its checkpoint is written)."""
-        atomic_write_json(self.training_done(train_hash), record)
+        """Mark a training finished (after its checkpoint is written), with the record's
+        digest."""
+        atomic_write_json(self.training_done(train_hash), sign(record))
 
     # ------------------------------------------------------------------ cells
     def cell(self, cell_hash: str) -> tuple[dict[str, Any], np.ndarray] | None:
-        """A cached cell's record and per-image confusion matrices, or ``None``."""
-        record = _read_json(self.cell_json(cell_hash))
+        """A cached cell's record and per-image confusion matrices, or ``None``: also when
+        one of its files is missing or does not match its recorded digest (said once per
+        file, see :meth:`cell_intact`)."""
+        record = self._intact_cell(cell_hash)
         if record is None:
             return None
         try:
             matrices = np.load(self.cell_npy(cell_hash), allow_pickle=False)
         except (OSError, ValueError):
             return None
-        return record, matrices
+        return {k: v for k, v in record.items() if k not in (DIGEST_KEY, FILES_KEY)}, matrices
 
     def has_cell(self, cell_hash: str) -> bool:
-        """Whether the cell is cached (both files are there), without reading it."""
+        """Whether the cell's files are there, without reading them (see :meth:`cell_intact`)."""
         return self.cell_json(cell_hash).is_file() and self.cell_npy(cell_hash).is_file()
 
-    def write_cell(self, cell_hash: str, record: dict[str, Any], matrices: np.ndarray) -> None:
-        """Store a cell: the matrices first, then the record that marks it complete."""
+    def cell_intact(self, cell_hash: str) -> bool:
+        """Whether the cell is cached and its record and every file it lists match their
+        recorded digests. A cell that does not is warned about (once per file) and counts
+        as not cached, so the bench evaluates it again and overwrites its files."""
+        return self._intact_cell(cell_hash) is not None
 
-        def write_npy(tmp: Path) -> None:
-            buffer = io.BytesIO()
-            np.save(buffer, matrices, allow_pickle=False)
-            tmp.write_bytes(buffer.getvalue())
+    def cell_file(self, cell_hash: str, path: Path) -> Path | None:
+        """``path`` when it is one of the files an intact cell lists (a patch or universal
+        image), else ``None``."""
+        record = self._intact_cell(cell_hash)
+        listed = {} if record is None else record[FILES_KEY]
+        return path if path.parent == self.cells and path.name in listed else None
 
-        atomic_write(self.cell_npy(cell_hash), write_npy)
-        atomic_write_json(self.cell_json(cell_hash), record)
+    def _intact_cell(self, cell_hash: str) -> dict[str, Any] | None:
+        """The record as stored when it and every file it lists are intact, else ``None``
+        (warned about unless the cell is simply not there)."""
+        path = self.cell_json(cell_hash)
+        if not path.exists():
+            return None
+        record = _read_json(path)
+        problem = self._cell_problem(cell_hash, record)
+        if problem is None:
+            return record
+        file, what = problem
+        where = file.relative_to(self.root).as_posix()
+        warn_once(logger, file, f"cell {cell_hash}: {where} {what}, so it is evaluated again")
+        return None
+
+    def _cell_problem(
+        self, cell_hash: str, record: dict[str, Any] | None
+    ) -> tuple[Path, str] | None:
+        """The first file of a cell (its record, then the files it lists) that is missing
+        or does not match its recorded digest, with what is wrong with it."""
+        npy = self.cell_npy(cell_hash)
+        verdict = Verdict.MISMATCH if record is None else record_verdict(record)
+        if record is None or verdict is not Verdict.INTACT:
+            return self.cell_json(cell_hash), verdict.describe()
+        listed = record.get(FILES_KEY)
+        if not isinstance(listed, dict) or npy.name not in listed:
+            return npy, Verdict.UNRECORDED.describe()
+        for name, digest in listed.items():
+            file = self.cells / name
+            if not file.is_file():
+                return file, "is missing"
+            if file_sha256(file) != digest:
+                return file, Verdict.MISMATCH.describe()
+        return None
+
+    def write_cell(
+        self,
+        cell_hash: str,
+        record: dict[str, Any],
+        matrices: np.ndarray,
+        files: Sequence[Path] = (),
+    ) -> None:
+        """Store a cell: the matrices first, then the record that marks it complete, which
+        records the digests of the matrices and of ``files`` (the cell's images, already
+        written into the cells folder) and its own.
+
+        Raises:
+            ValueError: a file of ``files`` is not in the cells folder.
+        """
+        buffer = io.BytesIO()
+        np.save(buffer, matrices, allow_pickle=False)
+        data = buffer.getvalue()
+        atomic_write_bytes(self.cell_npy(cell_hash), data)
+        digests = {self.cell_npy(cell_hash).name: sha256_hex(data)}
+        for file in map(Path, files):
+            if file.parent != self.cells:
+                raise ValueError(f"Expected a file in {self.cells}, but got {file}")
+            digests[file.name] = file_sha256(file)
+        atomic_write_json(self.cell_json(cell_hash), sign({**record, FILES_KEY: digests}))
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (FileNotFoundError, json.JSONDecodeError):
+    except (FileNotFoundError, ValueError):  # a damaged file may not even be UTF-8
         return None
     return data if isinstance(data, dict) else None
