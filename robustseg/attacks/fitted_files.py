@@ -146,20 +146,24 @@ def _load_tensors(
     attack.fit_info = sidecar.get("fit")
 
 
-def state_verdict(path: str | os.PathLike[str]) -> Verdict:
+def state_verdict(path: str | os.PathLike[str]) -> tuple[Path, Verdict]:
     """Whether the fitted state saved at ``path`` and its sidecar are the files
-    :func:`save_state` wrote: the sidecar matches its own digest (``UNRECORDED`` when it
-    records none) and the state matches the sidecar's ``fit_digest``.
+    :func:`save_state` wrote: the sidecar matches its own digest and the state matches the
+    sidecar's ``fit_digest``.
+
+    Returns:
+        The first of the two files that is not intact and its verdict (the sidecar's is
+        ``UNRECORDED`` when it records no digest of its own), or ``(path, Verdict.INTACT)``.
 
     Raises:
         ConfigError: a missing or unreadable file, naming it.
     """
     sidecar = read_sidecar(path)
     verdict = record_verdict(sidecar)
-    if verdict is Verdict.MISMATCH:
-        return verdict
+    if verdict is not Verdict.INTACT:
+        return sidecar_path(path), verdict
     intact = state_digest(_read_tensors(path)) == sidecar.get("fit_digest")
-    return verdict if intact else Verdict.MISMATCH
+    return Path(path), Verdict.INTACT if intact else Verdict.MISMATCH
 
 
 def _checked_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -80,13 +80,13 @@ def saved_state_intact(root: Path, path: Path) -> bool:
     if not (path.is_file() and path.with_suffix(".json").is_file()):
         return False
     try:
-        verdict, said = state_verdict(path), ""
+        file, verdict = state_verdict(path)
+        what = verdict.describe()
     except ConfigError as exc:
-        verdict, said = Verdict.MISMATCH, f" ({exc.message})"
+        file, verdict, what = path, Verdict.MISMATCH, f"cannot be read ({exc.message})"
     if verdict is not Verdict.INTACT:
-        where = path.relative_to(root).as_posix()
-        what = "cannot be read" + said if said else verdict.describe()
-        warn_once(logger, path, f"fitted state {where} {what}, so it is fitted again")
+        where = file.relative_to(root).as_posix()
+        warn_once(logger, file, f"fitted state {where} {what}, so it is fitted again")
     return verdict is Verdict.INTACT
 
 
