@@ -120,7 +120,7 @@ def once_per_version(path: str | os.PathLike[str], tag: str, compute: Callable[[
     before = _version(target)
     key = (os.fspath(target), tag, before)
     if before is not None and key in _memo:
-        return _memo[key]  # type: ignore[no-any-return]
+        return _memo[key]
     value = compute()
     if before is not None and _version(target) == before:
         if len(_memo) >= _MEMO_LIMIT:

@@ -22,6 +22,7 @@ MODULES = [
     "robustseg.models.activation_checkpointing",
     "robustseg.engine.train_api",
     "robustseg.defenses.as_is",
+    "robustseg._digest",
 ]
 
 

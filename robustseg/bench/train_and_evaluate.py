@@ -66,8 +66,8 @@ def train_one(
     """Train one (model, defense) into the cache and mark it done.
 
     Returns:
-        The training record (as stored in ``done.json``; its checkpoint path is relative
-        to the output directory).
+        The training record (as stored in ``done.json``, without its digest; its
+        checkpoint path is relative to the output directory).
     """
     from robustseg.engine import TrainConfig, TrainResult, build_model, prepare_as_is, train
     from robustseg.engine.train_api import BEST

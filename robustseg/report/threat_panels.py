@@ -19,8 +19,8 @@ from pathlib import Path
 from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, family_matrix_table
 from robustseg.report.threats import FAMILY_TITLES, family_tables
-from robustseg.rundir.store import BenchStore
 from robustseg.rundir.results import BenchResults
+from robustseg.rundir.store import BenchStore
 
 __all__ = ["PatchImage", "ThreatPanel", "cached_images", "threat_panels"]
 

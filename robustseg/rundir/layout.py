@@ -18,7 +18,9 @@
       cache/claims/               the claims of workers sharing OUT
       cache/workers/<worker>.jsonl  what each worker computed
 
-No record holds the output path: a results directory can be copied or moved.
+No record holds the output path: a results directory can be copied or moved. Every cached
+file records a digest, checked where it is read (:mod:`robustseg.rundir.store`,
+:mod:`robustseg._digest`).
 """
 
 from __future__ import annotations

@@ -123,7 +123,7 @@ def test_load_refuses_another_attack_or_changed_files(name: str, tmp_path: Path)
     assert not target.is_fitted  # a failed load leaves the attack as it was
     path.write_bytes(saved)
     sidecar_path(path).write_text(sidecar_path(other).read_text().replace('"seed": 5', '"seed": 2'))
-    with pytest.raises(ConfigError, match="fitted.json of the fitted state .* does not match"):
+    with pytest.raises(ConfigError, match=r"fitted\.json of the fitted state .* does not match"):
         target.load(path)  # a hand-edited sidecar
     sidecar_path(path).unlink()
     with pytest.raises(ConfigError, match=r"Cannot read the sidecar .*fitted.json"):

@@ -11,6 +11,7 @@ import pytest
 import torch
 from bench_helpers import tiny_config
 
+from robustseg._digest import sign
 from robustseg.bench import BenchConfig, run_bench
 from robustseg.metrics import mean_image_miou, scores_from_confusion
 from robustseg.rundir.records import WORST_CASE
@@ -66,7 +67,7 @@ def test_a_cell_record_with_a_dataset_level_worst_case_fills_it(
     path = BenchStore(config.out).cells / f"{cell.cell_hash}.json"
     record = json.loads(path.read_text())
     record["dataset_level"] = {"miou": 0.125, "runs": ["ce", "js"], "chosen": {"ce": 4, "js": 2}}
-    path.write_text(json.dumps(record))
+    path.write_text(json.dumps(sign(record)))  # as the bench writes it (an edit is recomputed)
     merged = run_bench(config, progress=False, merge=True)
     again = merged.cell("segformer", "at", "pgd", 0.1)
     assert again is not None and again.dataset_level_miou == 0.125
