@@ -321,9 +321,10 @@ class FittedAttack(Attack):
         """Read a state written by :meth:`save` (of an attack described the same way).
 
         Raises:
-            ConfigError: a missing or unreadable file, a sidecar whose description differs
-                from this attack's (naming the parameters), or tensors whose digest is not
-                the sidecar's.
+            ConfigError: a missing or unreadable file, a sidecar that does not match its
+                own digest (damaged or edited), a sidecar whose description differs from
+                this attack's (naming the parameters), or tensors whose digest is not the
+                sidecar's.
         """
         load_state(self, path)
         return self

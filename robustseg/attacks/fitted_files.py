@@ -103,9 +103,9 @@ def load_state(attack: FittedAttack, path: str | os.PathLike[str]) -> None:
     """Read a state written by :func:`save_state` into ``attack`` (described the same way).
 
     Raises:
-        ConfigError: a missing or unreadable file, a sidecar whose description differs
-            from the attack's (naming the parameters), or tensors whose digest is not the
-            sidecar's.
+        ConfigError: a missing or unreadable file, a sidecar that does not match its own
+            digest (damaged or edited), a sidecar whose description differs from the
+            attack's (naming the parameters), or tensors whose digest is not the sidecar's.
     """
     sidecar = _checked_sidecar(path)
     mine, theirs = attack.describe(), sidecar.get("attack", {})

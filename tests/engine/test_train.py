@@ -120,6 +120,7 @@ def test_outputs_checkpoints_and_metrics(tmp_path: Path) -> None:
     assert {"ce_clean", "ce_adv", "total"} <= set(lines[0]["train"])
     assert 0.0 <= lines[0]["val_miou"] <= 1.0
     sidecar = json.loads((tmp_path / "last.json").read_text())
+    del sidecar["content_sha256"], sidecar["record_sha256"]  # the digests (reliability.md)
     assert sidecar == read_metadata(tmp_path / "last.safetensors")
     assert sidecar["model"]["name"] == "segformer"
     assert sidecar["model"]["kwargs"] == {"variant": "tiny", "num_classes": 2}

@@ -83,11 +83,13 @@ def test_the_page_embeds_the_cached_patch_and_scenes_of_the_main_model(tmp_path:
     results = family_results()
     store = BenchStore(tmp_path)
     store.cells.mkdir(parents=True)
+    cell = "none-patch-o2f-0.1"
     patch = np.full((6, 6, 3), 128, dtype=np.uint8)
-    Image.fromarray(patch).save(store.patch_png("none-patch-o2f-0.1"))
-    Image.fromarray(np.zeros((8, 32, 3), dtype=np.uint8)).save(
-        store.scenes_png("none-patch-o2f-0.1")
-    )
+    Image.fromarray(patch).save(store.patch_png(cell))
+    Image.fromarray(np.zeros((8, 32, 3), dtype=np.uint8)).save(store.scenes_png(cell))
+    # The cell's record lists its images with their digests, as the bench writes it.
+    images = [store.patch_png(cell), store.scenes_png(cell)]
+    store.write_cell(cell, {"num_images": 1}, np.eye(2, dtype=np.int64)[None], images)
     html = render_html(results, tmp_path)
     for family in ("patch", "corruption"):
         assert f'id="threat-{family}"' in html
@@ -95,6 +97,10 @@ def test_the_page_embeds_the_cached_patch_and_scenes_of_the_main_model(tmp_path:
     assert html.count('class="patch-image"') == 1 and html.count('class="scenes"') == 1
     assert "the patch patch-o2f, area 0.1, segformer / none, as printed" in html
     assert 'data-attack="patch-f2o"' in html and 'data-attack="mean-corruption"' in html
+    # A damaged image is left out (its cell does not verify), never shown as it is.
+    store.scenes_png(cell).write_bytes(store.scenes_png(cell).read_bytes()[:-8])
+    html = render_html(results, tmp_path)
+    assert html.count('class="patch-image"') == 0 and html.count('class="scenes"') == 0
 
 
 def test_markdown_and_terminal_have_a_section_per_family() -> None:
