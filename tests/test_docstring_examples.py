@@ -25,6 +25,7 @@ MODULES = [
     "robustseg.defenses.gaussian",
     "robustseg.certify",
     "robustseg.certify.segcertify",
+    "robustseg._digest",
 ]
 
 
