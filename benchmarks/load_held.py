@@ -254,7 +254,7 @@ def readability(out: Path) -> dict[str, Any]:
 def main() -> None:
     """Run the whole benchmark and print its numbers."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=Path("/work/load-runs/load-held"))
+    parser.add_argument("--root", type=Path, default=Path("robustseg-runs/load-held"))
     parser.add_argument("--small", action="store_true", help="a grid of about 300 cells")
     parser.add_argument("--seed", type=int, default=0, help="seed of the kill moments")
     parser.add_argument("--kills", type=int, default=3)
