@@ -26,6 +26,7 @@ after its first optimiser step. The bugs these tests found, and what is said now
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import json
 import math
@@ -105,6 +106,16 @@ class Outcome:
         return "\n".join(rest[:end])
 
 
+_BUILD_COMMAND = typer.main.get_command
+
+
+@functools.cache
+def _click_command(typer_app: typer.Typer) -> Any:
+    """The app's click command, built once: typer builds it again on every call, which is
+    most of the time a refused command line takes."""
+    return _BUILD_COMMAND(typer_app)
+
+
 def run_cli(argv: Sequence[str]) -> Outcome:
     """Run ``robustseg ARGV`` through the real entry point and error handler (a training
     stops after its first optimiser step)."""
@@ -118,6 +129,7 @@ def run_cli(argv: Sequence[str]) -> Outcome:
 
     code, accepted, crash = 0, False, None
     with (
+        mock.patch.object(typer.main, "get_command", _click_command),
         mock.patch.object(Trainer, "_step", one_step_only),
         CliRunner().isolation(env={DEBUG_ENV: None}) as (_, _, mixed),
     ):
@@ -265,7 +277,7 @@ class Param:
 
 def cli_params() -> list[Param]:
     """Every parameter of every command of the app (help options are not parameters)."""
-    root = typer.main.get_command(app)
+    root = _BUILD_COMMAND(app)
     commands = {"": root, **getattr(root, "commands", {})}
     found = []
     for command, cmd in commands.items():
@@ -448,6 +460,16 @@ def option_check(param: Param) -> Check | None:
 NAN, INF = float("nan"), float("inf")
 
 
+def below(bound: float) -> st.SearchStrategy[float]:
+    """Floats under ``bound`` (not -0.0 under 0.0: it compares equal)."""
+    return st.floats(max_value=bound, exclude_max=True).filter(lambda v: v < bound)
+
+
+def above(bound: float) -> st.SearchStrategy[float]:
+    """Floats over ``bound``."""
+    return st.floats(min_value=bound, exclude_min=True).filter(lambda v: v > bound)
+
+
 def bad_numbers(check: Check) -> tuple[list[Any], st.SearchStrategy[Any] | None]:
     """Numbers a numeric check refuses: fixed ones and a strategy (``None``: no range)."""
     options = check.options
@@ -467,11 +489,11 @@ def bad_numbers(check: Check) -> tuple[list[Any], st.SearchStrategy[Any] | None]
         fixed = [NAN, INF, -INF] + ([low - 0.5] if low is not None else [])
         fixed += [high + 0.5] if high is not None else []
         outside = [st.just(NAN)]
-        outside += [st.floats(max_value=low, exclude_max=True)] if low is not None else []
-        outside += [st.floats(min_value=high, exclude_min=True)] if high is not None else []
+        outside += [below(low)] if low is not None else []
+        outside += [above(high)] if high is not None else []
         return fixed, st.one_of(outside)
     if check.check is bench_checks.parse_val_fraction:
-        outside = st.floats(min_value=1.0) | st.floats(max_value=0.0, exclude_max=True)
+        outside = st.floats(min_value=1.0) | below(0.0)
         return [1.0, 1.5, -0.1, NAN, INF], outside | st.just(NAN)
     return [], None
 
@@ -537,8 +559,8 @@ def numeric_bad(param: Param) -> Bad:
 
 
 def _names() -> Bad:
-    """A registry name, split name or target: ``""`` may mean "the default"."""
-    return Bad(["zqbogus", "16x"], NOT_A_NAME, [""])
+    """A registry name, split name or target (``""`` may mean the default: not bad)."""
+    return Bad(["zqbogus", "16x"], NOT_A_NAME)
 
 
 def _components(valid: str) -> Bad:
@@ -546,11 +568,13 @@ def _components(valid: str) -> Bad:
     return Bad(sure, NOT_A_NAME | NOT_A_NAME.map(lambda n: f"{valid},{n}"))
 
 
-def _float_list(low: float, high: float, *, open_low: bool, maybe: Sequence[str] = ()) -> Bad:
-    outside = st.floats(max_value=low, exclude_max=not open_low) | st.floats(min_value=high)
-    outside = outside | st.just(NAN) | st.floats(min_value=high, exclude_min=True)
+def _float_list(low: float, high: float, *, open_bounds: bool) -> Bad:
+    """Comma-separated floats in ``[low, high]`` (``(low, high)`` with ``open_bounds``)."""
+    outside = below(low) | above(high) | st.just(NAN)
+    if open_bounds:
+        outside = outside | st.sampled_from([low, high])
     lists = st.lists(outside, min_size=1, max_size=3).map(lambda v: ",".join(map(repr, v)))
-    return Bad(["16x", "nan", "-0.5", "2", f"{high / 2},1.5", "inf", "0;0.1"], lists, list(maybe))
+    return Bad(["16x", "nan", "-0.5", "2", f"{high / 2},1.5", "inf", "0;0.1"], lists)
 
 
 def _assignments(*extra: str) -> Bad:
@@ -568,9 +592,9 @@ TEXT_KINDS: dict[str, Bad] = {
     "models": _components("segformer"),
     "defenses": _components("none"),
     "attacks": _components("pgd"),
-    "corruptions": Bad(["zqbogus", "common,zqbogus", "3"], NOT_A_NAME, [""]),
-    "eps": _float_list(0.0, 1.0, open_low=False),
-    "patch_areas": _float_list(0.0, 1.0, open_low=True, maybe=("",)),
+    "corruptions": Bad(["zqbogus", "common,zqbogus", "3"], NOT_A_NAME),
+    "eps": _float_list(0.0, 1.0, open_bounds=False),
+    "patch_areas": _float_list(0.0, 1.0, open_bounds=True),
     "severities": Bad(
         ["0", "6", "16x", "2.5", "", "1,9"],
         (st.integers(max_value=0) | st.integers(min_value=6)).map(str),
@@ -588,7 +612,6 @@ TEXT_KINDS: dict[str, Bad] = {
     "sliding_window": Bad(
         ["16x", "0", "8,0", "a,b", "1,2,3", "-8", "0x8"],
         st.integers(max_value=0).map(str) | NOT_A_NAME,
-        [""],
     ),
     "shard": Bad(
         ["16x", "2/2", "-1/2", "0/0", "1", "", "a/b", "3/2"],
@@ -602,13 +625,13 @@ TEXT_KINDS: dict[str, Bad] = {
     "model_arg": _assignments("variant=zqhuge", "num_classes=0", "num_classes=3"),
     "defense_arg": _assignments(),
     "attack_arg": _assignments("eps=2", "steps=0", "norm=l3"),
-    "freeze": Bad(["no.such.layer", "encoder.stage1,encoder.stage1"], NOT_A_NAME, [""]),
+    "freeze": Bad(["no.such.layer", "encoder.stage1,encoder.stage1"], NOT_A_NAME),
     "data_root": Bad([Ref("fresh", "/missing"), Ref("afile"), Ref("afile", "/sub")], None),
 }
 PATH_BAD = Bad(
     [Ref("afile", "/sub")],  # a regular file used as a folder: neither readable nor writable
     None,
-    [Ref("fresh"), Ref("binary"), Ref("afile")],  # a folder, a binary file, a text file
+    [Ref("fresh"), Ref("binary")],  # a folder, a file of bytes that are no text
 )
 
 
@@ -717,9 +740,7 @@ def _numbers_bad(*fixed: Any, outside: st.SearchStrategy[Any]) -> Callable[[Chec
     )
 
 
-_OUTSIDE_UNIT = st.floats(max_value=0.0, exclude_max=True) | st.floats(
-    min_value=1.0, exclude_min=True
-)
+_OUTSIDE_UNIT = below(0.0) | above(1.0)
 TOML_BAD: dict[Callable[..., Any], Callable[[Check], Bad]] = {
     check_int: _int_bad,
     check_seed: _int_bad,
