@@ -20,7 +20,7 @@ import torch
 
 from robustseg._provenance import library_versions, machine_info, stable_hash
 from robustseg.bench.components import ComponentSpec
-from robustseg.bench.families import CLEAN, FAMILIES, PlannedCell, attacks_of
+from robustseg.bench.families import CERTIFIED, CLEAN, FAMILIES, PlannedCell, attacks_of
 from robustseg.bench.grid import PreparedGrid
 from robustseg.bench.sanity import run_sanity_checks
 from robustseg.bench.train_and_evaluate import Cell
@@ -34,6 +34,7 @@ from robustseg.rundir.records import (
     CellResult,
     TrainingRecord,
     cell_key,
+    certified_key,
 )
 from robustseg.rundir.results import BenchResults
 from robustseg.rundir.store import BenchStore
@@ -80,6 +81,11 @@ def assemble(
             cached = store.cell(cell_hash)
             if cached is None:
                 continue
+            if cell.family == CERTIFIED:  # its own records, one per radius
+                from robustseg.bench.certified_cells import certified_records
+
+                results.certified += certified_records(prep, cell, cached, (*labels, cell_hash))
+                continue
             cells[(cell.family, cell.label, cell.column)] = cached
             results.cells += _cell_results(prep, results, cell, cached, (*labels, cell_hash))
         results.cells += _summaries(prep, cells, labels)
@@ -98,8 +104,10 @@ def _threats(prep: PreparedGrid) -> dict[str, list[str]]:
 
 
 def _missing(results: BenchResults) -> list[str]:
-    """The keys of every cell of every family (summary rows included) not in ``results``."""
+    """The keys of every cell of every family (summary rows included) not in ``results``,
+    then those of the certified cells (``model/defense/certified/sigma=S``) not there."""
     present = {c.key for c in results.cells}
+    certified = {certified_key(c.model, c.defense, c.sigma) for c in results.certified}
     return [
         key
         for family in results.families
@@ -108,6 +116,12 @@ def _missing(results: BenchResults) -> list[str]:
         for a in results.family_attacks(family)
         for column in results.columns(family)
         if (key := cell_key(m, d, a, family, column)) not in present
+    ] + [
+        key
+        for m in results.models
+        for d in results.defenses
+        for sigma in results.certified_sigmas
+        if (key := certified_key(m, d, sigma)) not in certified
     ]
 
 

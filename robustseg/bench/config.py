@@ -63,6 +63,7 @@ from robustseg.bench._config_values import (
     parse_train,
     parse_val_fraction,
 )
+from robustseg.bench.certify_settings import parse_certify
 from robustseg.bench.components import ComponentSpec
 from robustseg.validation import check_int, check_str, config_errors, field_check, parse_bool
 
@@ -126,6 +127,10 @@ class BenchConfig:
             stands for the 15 common corruptions, ``"robot"`` for the ``robot:*`` ones (names
             are checked when the grid is prepared, as attack names are).
         severities: the corruption severities, in 1..5 (default all five).
+        certify: the ``certified`` family's settings (``sigma``, a float or a list, ``n0``,
+            ``n``, ``alpha``, ``radii``, ``correction``): one cell per training and sigma,
+            certified by ``segcertify`` at every radius (see
+            :mod:`robustseg.bench.certify_settings`); ``None`` (default): no such family.
 
     Raises:
         ConfigError: an unknown key or a bad value, naming the key.
@@ -162,6 +167,7 @@ class BenchConfig:
     patch_areas: Annotated[tuple[float, ...], field_check(parse_patch_areas)] = ()
     corruptions: Annotated[tuple[str, ...], field_check(parse_corruptions)] = ()
     severities: Annotated[tuple[int, ...], field_check(parse_severities)] = (1, 2, 3, 4, 5)
+    certify: Annotated[Mapping[str, Any] | None, field_check(parse_certify, optional=True)] = None
 
     @property
     def runs_diagnostics(self) -> bool:

@@ -10,11 +10,15 @@ Every attack of a bench config belongs to the family its registry entry declares
   eps ball, fitted on the training split at every ``eps > 0`` and applied to the test split;
 - ``patch``: a fitted attack that takes ``area``, fitted and evaluated once per area of
   ``patch_areas``; its ``eps`` is the attack's own (1: a patch replaces pixels);
-- ``corruption``: each name of ``corruptions`` at every ``severities`` value.
+- ``corruption``: each name of ``corruptions`` at every ``severities`` value;
+- ``certified``: with a ``certify`` table, one cell per ``sigma``, certified by
+  ``segcertify`` (:mod:`robustseg.bench.certify_settings`); its radii are the columns of
+  its results, not cells (one set of samples serves every radius).
 
 A cell is a :class:`PlannedCell`: its family, its attack (a corruption as a
 :class:`~robustseg.bench.components.ComponentSpec` of its name) and its column (eps, area or
-severity). The clean cell is family ``clean``, column 0.
+severity; for ``certified`` the certifier as a spec and ``sigma``). The clean cell is family
+``clean``, column 0.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from robustseg.errors import ConfigError, UnknownNameError
 from robustseg.registry import ATTACKS, CORRUPTIONS
 
 __all__ = [
+    "CERTIFIED",
     "CLEAN",
     "COLUMN_NAMES",
     "FAMILIES",
@@ -46,6 +51,8 @@ __all__ = [
 FAMILIES = ("lp", "universal", "patch", "corruption")
 #: The family of the clean cell.
 CLEAN = "clean"
+#: The family of certified cells (a lower bound, not an attack: not in :data:`FAMILIES`).
+CERTIFIED = "certified"
 #: What the column of a family's cells holds.
 COLUMN_NAMES = {
     "clean": "eps",
@@ -53,6 +60,7 @@ COLUMN_NAMES = {
     "universal": "eps",
     "patch": "area",
     "corruption": "severity",
+    "certified": "sigma",
 }
 #: ``eps`` of a corruption cell: no eps ball.
 CORRUPTION_EPS = 0.0
@@ -82,10 +90,11 @@ class PlannedCell:
     """One cell of a training's row.
 
     Attributes:
-        family: ``clean``, ``lp``, ``universal``, ``patch`` or ``corruption``.
-        attack: the attack (for a corruption: a spec of its name); ``None`` when clean.
-        column: eps (``clean``, ``lp``, ``universal``), area (``patch``) or severity
-            (``corruption``).
+        family: ``clean``, ``lp``, ``universal``, ``patch``, ``corruption`` or ``certified``.
+        attack: the attack (for a corruption: a spec of its name; for ``certified``: the
+            certifier's, without ``sigma``); ``None`` when clean.
+        column: eps (``clean``, ``lp``, ``universal``), area (``patch``), severity
+            (``corruption``) or sigma (``certified``).
     """
 
     family: str
@@ -94,11 +103,14 @@ class PlannedCell:
 
     @property
     def eps(self) -> float:
-        """The cell's eps: the column, 1 for a patch (its own), 0 for a corruption."""
+        """The cell's eps: the column, 1 for a patch (its own), 0 for a corruption or a
+        certified cell (no eps ball: its radii are its results' columns)."""
         if self.family == "patch" and self.attack is not None:
             fixed = getattr(ATTACKS.get(self.attack.name), "fixed_parameters", {})
             return float(fixed.get("eps", 1.0))
-        return CORRUPTION_EPS if self.family == "corruption" else float(self.column)
+        if self.family in ("corruption", CERTIFIED):
+            return CORRUPTION_EPS
+        return float(self.column)
 
     @property
     def label(self) -> str:
@@ -113,7 +125,8 @@ class PlannedCell:
 
 
 def plan_cells(config: BenchConfig) -> list[PlannedCell]:
-    """The cells of one training: clean, then each family's (attack, column) in order."""
+    """The cells of one training: clean, then each family's (attack, column) in order, the
+    certified cells (one per sigma) last."""
     cells = [PlannedCell(CLEAN, None, 0.0)]
     for family in ("lp", "universal"):
         cells += [
@@ -130,6 +143,11 @@ def plan_cells(config: BenchConfig) -> list[PlannedCell]:
         for name in config.corruptions
         for s in config.severities
     ]
+    if config.certify is not None:
+        from robustseg.bench.certify_settings import CERTIFIER, segcertify_args
+
+        spec = ComponentSpec(CERTIFIER, segcertify_args(config.certify))
+        cells += [PlannedCell(CERTIFIED, spec, float(s)) for s in config.certify["sigma"]]
     return cells
 
 
@@ -164,16 +182,22 @@ def check_threats(config: BenchConfig) -> None:
 
 
 def create_threat(cell: PlannedCell, seed: int, data: Any | None = None) -> Any:
-    """The attack (or corrupted-images callable) of a cell, seeded; ``None`` when clean.
+    """The attack (or corrupted-images callable, or certifier) of a cell, seeded; ``None``
+    when clean.
 
-    A fitted attack comes unfitted; a patch is created with ``area`` = the column, the
-    others with ``eps`` = the column, which wins over their args. ``data`` (the test split)
+    A certified cell's certifier is created with ``sigma`` = the column. A fitted attack
+    comes unfitted; a patch is created with ``area`` = the column, the others with ``eps``
+    = the column, which wins over their args. ``data`` (the test split)
     gives its ``ignore_index`` and ``free_class``
     (:func:`~robustseg.attacks.creation.create_attack`).
     """
     spec = cell.attack
     if spec is None:
         return None
+    if cell.family == CERTIFIED:
+        from robustseg.registry import CERTIFIERS
+
+        return CERTIFIERS.create(spec.name, sigma=cell.column, **spec.args)
     if cell.family == "corruption":
         from robustseg.corruptions.evaluate import CorruptedImages
 

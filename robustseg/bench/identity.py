@@ -17,7 +17,10 @@ A training is keyed on the resolved description of each component that determine
   datasets).
 
 A cell adds the test split's description, the attack's ``describe()`` and source, its
-threat family and column. Every key, and the config hash, also holds the cache format
+threat family and column; a ``certified`` cell the certifier's ``describe()`` (``sigma``,
+``n0``, ``n``, ``alpha``, ``correction``) and source, and the source of what it caches
+(:mod:`robustseg.bench.certified_counts`), but not its radii: one cell serves every radius.
+Every key, and the config hash, also holds the cache format
 (:mod:`robustseg.bench.cache_format`), so the keys of two formats never collide.
 Source files are read only when robustseg is not a release build (a release's version
 stands for its source); a plugin's files are always read. So a default changed in a source
@@ -45,7 +48,7 @@ from robustseg.attacks.traits import FITTED_FAMILIES
 from robustseg.bench.cache_format import CACHE_FORMAT
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.config import BenchConfig
-from robustseg.bench.families import PlannedCell, create_threat
+from robustseg.bench.families import CERTIFIED, PlannedCell, create_threat
 from robustseg.bench.source_files import component_files, dataset_source, pipeline_digest
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError
@@ -149,11 +152,16 @@ def threat_identity(
     corruption) as created for the cell, ``describe()`` and source, with its family and
     column."""
     threat = create_threat(PlannedCell(family, spec, column), seed, data)
+    parts = [getattr(threat, "corruption", None)]
+    if family == CERTIFIED:  # the cached counts are that module's
+        from robustseg.bench.certified_counts import count_rows
+
+        parts.append(count_rows)
     return {
         "name": spec.name,
         "family": family,
         "column": float(column),
-        **_threat_described(threat, getattr(threat, "corruption", None)),
+        **_threat_described(threat, *parts),
     }
 
 
@@ -174,12 +182,14 @@ UNHASHED_KEYS = ("out", "max_memory")
 def config_hash(config: BenchConfig) -> str:
     """The hash of a bench config: every key but :data:`UNHASHED_KEYS` (where results are
     written and the memory budget are no part of what they are), with the library versions
-    and the cache format.
+    and the cache format. A config without ``certify`` hashes as before the key existed.
 
     Raises:
         ConfigError: a value that is not plain (an object in a component's arguments).
     """
     typed = {k: v for k, v in config.to_dict().items() if k not in UNHASHED_KEYS}
+    if typed.get("certify") is None:
+        typed.pop("certify", None)
     try:
         return stable_hash(
             {"config": typed, "versions": versions_key(), "cache_format": CACHE_FORMAT}

@@ -19,7 +19,7 @@ from robustseg.attacks.creation import create_attack
 from robustseg.attacks.traits import FITTED_FAMILIES
 from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
 from robustseg.bench.components import ComponentSpec
-from robustseg.bench.families import PlannedCell, create_threat
+from robustseg.bench.families import CERTIFIED, PlannedCell, create_threat
 from robustseg.bench.fitted_cells import fit_or_load, save_patch_images
 from robustseg.bench.grid import PreparedGrid
 from robustseg.engine import distributed as _dist
@@ -143,9 +143,16 @@ def eval_cell(
     last, so a cell in the cache always has its files with it. The scores are
     :func:`evaluate_attack`'s (for ``sea``: with its dataset-level worst case).
 
+    A ``certified`` cell is :func:`~robustseg.bench.certified_cells.eval_certified_cell`'s
+    (its array: the certificates' count rows, not confusion matrices).
+
     Returns:
         ``(record, per-image matrices)``.
     """
+    if cell.family == CERTIFIED:
+        from robustseg.bench.certified_cells import eval_certified_cell
+
+        return eval_certified_cell(prep, store, record, model, cell, console=console, worker=worker)
     console.print(f"  eval {record['model']} / {record['defense']}: {cell.describe()}")
     cell_hash = prep.cell_hash(record["train_hash"], cell)
     attack = create_threat(cell, prep.config.seed, prep.test_split)

@@ -61,7 +61,7 @@ def _side_by_side(
 def _compare(results: BenchResults, right: BenchResults, where: str) -> list[Table]:
     """The L-p mIoU matrices, then every threat-family table, of both results."""
     from robustseg.report.headline import matrix_title
-    from robustseg.report.threats import family_tables
+    from robustseg.report.threats import family_tables, panel_families
     from robustseg.rundir.labels import eps_label
 
     tables = []
@@ -80,7 +80,7 @@ def _compare(results: BenchResults, right: BenchResults, where: str) -> list[Tab
             tables.append(
                 _side_by_side(title, header, list(zip(rows, values, strict=True)), theirs)
             )
-        for family in results.families:
+        for family in panel_families(results):
             other = {t.title: t for t in family_tables(right, model, family)}
             for table in family_tables(results, model, family):
                 match = other.get(table.title)

@@ -20,7 +20,7 @@ from robustseg.report.scores import (
     score_rows,
     score_title,
 )
-from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables
+from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables, panel_families
 from robustseg.rundir.gallery import main_eps
 from robustseg.rundir.labels import eps_label, format_value
 from robustseg.rundir.results import BenchResults
@@ -114,9 +114,9 @@ def _family_table(table: FamilyTable) -> list[str]:
 
 
 def _families(results: BenchResults) -> list[str]:
-    """A section per threat family beside L-p (universal, patch, corruption)."""
+    """A section per threat family beside L-p (universal, patch, corruption, certified)."""
     lines: list[str] = []
-    for family in results.families:
+    for family in panel_families(results):
         tables = [t for m in results.models for t in family_tables(results, m, family)]
         if tables:
             lines += ["", f"## {FAMILY_TITLES[family]}"]
@@ -152,7 +152,8 @@ def matrix_markdown(results: BenchResults) -> str:
     with a free-space class, the obstacle-predicted-free rates; per model a table of mIoU
     beside aAcc, mAcc and the mean per-image mIoU, clean and at the main eps (the eps
     closest to 0.01); a section per further threat family (universal perturbations by eps,
-    patches by area, corruptions by severity and per corruption); the sanity checks
+    patches by area, corruptions by severity and per corruption, certified scores by
+    radius); the sanity checks
     (warnings in bold) and the diagnostics table last.
 
     A large grid (:func:`~robustseg.report.overview.is_large`) gets, after the headline, a
@@ -201,7 +202,7 @@ def sectioned(results: BenchResults) -> list[str]:
         ("Summary", []),
         *[(f"Model {m}", _model_titles(results, m)) for m in results.models],
     ]
-    sections += [(FAMILY_TITLES[f], []) for f in results.families if f != "lp"]
+    sections += [(FAMILY_TITLES[f], []) for f in panel_families(results)]
     sections.append(("Sanity checks", []))
     lines = ["", "## Contents", ""]
     for title, subtitles in sections:

@@ -90,6 +90,9 @@ def select(
         and c.defense in keep_defenses
         and (c.attack in keep_attacks or (c.kind == "clean" and c.attack not in _SUMMARY_ROWS))
     ]
+    part.certified = [
+        c for c in results.certified if c.model in keep_models and c.defense in keep_defenses
+    ]
     part.trainings = [
         t for t in results.trainings if t.model in keep_models and t.defense in keep_defenses
     ]

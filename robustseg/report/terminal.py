@@ -21,7 +21,7 @@ from robustseg.report.scores import (
     score_rows,
     score_title,
 )
-from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables
+from robustseg.report.threats import FAMILY_TITLES, FamilyTable, family_tables, panel_families
 from robustseg.rundir.gallery import main_eps
 from robustseg.rundir.labels import eps_label, format_value
 from robustseg.rundir.results import BenchResults
@@ -73,8 +73,9 @@ def _family_table(table: FamilyTable) -> Table:
 
 
 def print_families(results: BenchResults, console: Console) -> None:
-    """One group of tables per threat family beside L-p (universal, patch, corruption)."""
-    for family in results.families:
+    """One group of tables per threat family beside L-p (universal, patch, corruption,
+    certified)."""
+    for family in panel_families(results):
         tables = [t for m in results.models for t in family_tables(results, m, family)]
         if tables:
             console.print(f"[bold]{escape(FAMILY_TITLES[family])}[/bold]")

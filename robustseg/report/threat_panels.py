@@ -6,7 +6,9 @@ model (the first) and the ``none`` defense (else the first), each patch attack's
 printed and the first test scenes with it placed, at the largest area, read from the cache
 (``cache/cells/<cell-hash>.patch.png`` / ``.scenes.png``); the universal panel each
 universal perturbation at the largest eps, amplified (``.universal.png``); the corruption
-panel draws the mIoU per corruption as bars (with matplotlib).
+panel draws the mIoU per corruption as bars (with matplotlib); the certified panel its
+tables by radius (:mod:`robustseg.report.certified`) and the certified scores against the
+radius (:mod:`robustseg.report.plots_certified`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 
 from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, family_matrix_table
-from robustseg.report.threats import FAMILY_TITLES, family_tables
+from robustseg.report.threats import FAMILY_TITLES, family_tables, panel_families
 from robustseg.rundir.layout import RunDir
 from robustseg.rundir.results import BenchResults
 
@@ -35,13 +37,14 @@ class PatchImage:
 
 @dataclass
 class ThreatPanel:
-    """One family's panel of the page."""
+    """One family's panel of the page (``caption``: the chart's)."""
 
     family: str
     title: str
     tables: list[MatrixTable]
     images: list[PatchImage] = field(default_factory=list)
     chart: plots.Chart | None = None
+    caption: str = ""
 
 
 def _uri(path: Path) -> str | None:
@@ -103,12 +106,19 @@ def _bars(results: BenchResults) -> plots.Chart | None:
     return plots.chart(fig, "mIoU per corruption and defense (the values are in the tables)")
 
 
+def _certified_chart(results: BenchResults) -> plots.Chart | None:
+    if not plots.available() or not results.certified:
+        return None
+    from robustseg.report.plots_certified import certified_figure
+
+    alt = "certified mIoU, certified obstacle-as-free rate and abstain rate against the L2 radius"
+    return plots.chart(certified_figure(results), alt + " (the values are in the tables)")
+
+
 def threat_panels(results: BenchResults, out: Path, *, colours: bool) -> list[ThreatPanel]:
     """The panels of the families other than L-p, in report order."""
     panels = []
-    for family in results.families:
-        if family == "lp":
-            continue
+    for family in panel_families(results):
         tables = [
             family_matrix_table(table, colours=colours)
             for model in results.models
@@ -119,5 +129,14 @@ def threat_panels(results: BenchResults, out: Path, *, colours: bool) -> list[Th
             panel.images = cached_images(results, out, family)
         if family == "corruption":
             panel.chart = _bars(results)
+            panel.caption = (
+                "mIoU per corruption (the mean over the severities), one bar per defense."
+            )
+        if family == "certified":
+            panel.chart = _certified_chart(results)
+            panel.caption = (
+                "Certified scores against the L2 radius, one line per defense (lower bounds "
+                "with probability 1 - alpha per image)."
+            )
         panels.append(panel)
     return panels

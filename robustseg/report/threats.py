@@ -1,4 +1,5 @@
-"""The tables of the threat families beside L-p (universal, patch, corruption), as data.
+"""The tables of the threat families beside L-p (universal, patch, corruption, and the
+``certified`` family of :mod:`robustseg.report.certified`), as data.
 
 One list of :class:`FamilyTable` per model, shared by report.html, matrix.md and the
 terminal (``robustseg bench``, ``robustseg show``):
@@ -20,13 +21,20 @@ from robustseg.rundir.labels import eps_label
 from robustseg.rundir.records import CORRUPTION_WORST, MEAN_CORRUPTION, CellResult
 from robustseg.rundir.results import BenchResults
 
-__all__ = ["FAMILY_TITLES", "FamilyTable", "family_tables", "per_corruption_table"]
+__all__ = [
+    "FAMILY_TITLES",
+    "FamilyTable",
+    "family_tables",
+    "panel_families",
+    "per_corruption_table",
+]
 
 #: How each family's panel is titled.
 FAMILY_TITLES = {
     "universal": "Universal perturbations (fitted on the training split)",
     "patch": "Adversarial patches (fitted on the training split)",
     "corruption": "Natural corruptions",
+    "certified": "Certified robustness (randomized smoothing, segcertify)",
 }
 _COLUMN_HEADERS = {"patch": "area {:g}", "corruption": "severity {:g}"}
 _RATE = ("obstacle_as_free", "obstacle predicted free")
@@ -117,9 +125,22 @@ def _has_rate(results: BenchResults, family: str) -> bool:
     return any(c.obstacle_as_free is not None for c in results.cells if c.family == family)
 
 
+def panel_families(results: BenchResults) -> list[str]:
+    """The families with a panel of their own (every one but ``lp``), in report order:
+    ``universal``, ``patch``, ``corruption``, then ``certified`` where it was asked for."""
+    from robustseg.report.certified import has_certified
+
+    families = [f for f in results.families if f != "lp"]
+    return [*families, "certified"] if has_certified(results) else families
+
+
 def family_tables(results: BenchResults, model: str, family: str) -> list[FamilyTable]:
     """Every table of ``family``'s panel for ``model`` (none for ``lp``: its matrices are
     the report's own)."""
+    if family == "certified":
+        from robustseg.report.certified import certified_tables
+
+        return certified_tables(results, model)
     if family == "universal":
         return [
             _column_table(results, model, family, a, "miou", "mIoU")

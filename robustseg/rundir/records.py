@@ -10,6 +10,10 @@ attacks only), ``worst-case:patch`` (per area, per image the worst of the patch 
 ``mean-corruption`` (per severity the mean over the corruptions of each score, ``kind``
 ``mean``; ``column`` 0 is the mean over every severity).
 
+A ``certified`` cell (one training and ``sigma``, certified by ``segcertify``) gives one
+:class:`CertifiedCell` per radius, in results.json's ``certified`` list (a lower bound, kept
+apart from the attacked ``cells``).
+
 ``kind`` is ``clean`` (eps 0: no attack; repeated under every attack so each attack's row is
 whole), ``attack``, or ``worst-case`` (attack ``"worst-case"``: per image, the prediction under
 whichever listed attack hurt that image most; its ``worst_of`` names those attacks).
@@ -28,9 +32,11 @@ __all__ = [
     "PATCH_WORST",
     "WORST_CASE",
     "CellResult",
+    "CertifiedCell",
     "SanityFinding",
     "TrainingRecord",
     "cell_key",
+    "certified_key",
 ]
 
 WORST_CASE = "worst-case"
@@ -118,6 +124,86 @@ class CellResult(_Record):
             cell[name] = _undefined_as_nan(cell[name])
         cell["per_class_iou"] = {k: _undefined_as_nan(v) for k, v in cell["per_class_iou"].items()}
         return cls(**cell)
+
+
+@dataclass
+class CertifiedCell(_Record):
+    """The certified scores of one training at one ``sigma`` and L2 radius
+    (:func:`robustseg.certify.certified_scores`; every definition: docs/certify.md).
+
+    Attributes:
+        sigma: the smoothing noise's standard deviation (pixel space).
+        radius: the L2 radius (pixel space) the pixels are certified at.
+        certified_miou: mIoU with abstained pixels counted as wrong.
+        certified_per_class_iou: that IoU per class (NaN where undefined).
+        certified_pixel_accuracy: pixels certified as their true class / labelled pixels.
+        abstain_rate: abstained pixels / labelled pixels.
+        certified_obstacle_as_free: obstacle pixels certified free / obstacle pixels
+            (``None`` without a free-space class, or NaN without obstacle pixels).
+        certified_free_recall: free pixels certified free / free pixels (``None`` without).
+        obstacle_as_free_bound: obstacle pixels not certified as an obstacle class /
+            obstacle pixels (``None`` without a free-space class).
+        smoothed_miou: the smoothed model's plain mIoU (its majority class, no abstain).
+        num_pixels: labelled pixels counted.
+        max_radius: the largest radius any pixel of the test images could be certified at
+            with this ``n`` and ``alpha`` (``None``: no images); beyond it every pixel
+            abstains.
+        certifier: the certifier's ``describe()`` (``name``, ``sigma``, ``n0``, ``n``,
+            ``alpha``, ``correction``).
+        seconds: the time certifying the cell took (every radius together).
+    """
+
+    model: str
+    defense: str
+    sigma: float
+    radius: float
+    certified_miou: float
+    certified_per_class_iou: dict[str, float]
+    certified_pixel_accuracy: float
+    abstain_rate: float
+    certified_obstacle_as_free: float | None
+    certified_free_recall: float | None
+    obstacle_as_free_bound: float | None
+    smoothed_miou: float
+    num_images: int
+    num_pixels: int
+    max_radius: float | None
+    certifier: dict[str, Any]
+    seconds: float
+    train_hash: str
+    cell_hash: str
+    seed: int
+
+    @property
+    def key(self) -> str:
+        """``model/defense/certified/sigma=0.25/radius=0.12``."""
+        return certified_key(self.model, self.defense, self.sigma, self.radius)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CertifiedCell:
+        """A record read back (JSON ``null`` is NaN again for the scores that always exist).
+
+        Raises:
+            KeyError, TypeError: a field is missing or unknown.
+        """
+        cell = dict(data)
+        for name in ("certified_miou", "certified_pixel_accuracy", "abstain_rate", "smoothed_miou"):
+            cell[name] = _undefined_as_nan(cell[name])
+        cell["certified_per_class_iou"] = {
+            k: _undefined_as_nan(v) for k, v in cell["certified_per_class_iou"].items()
+        }
+        return cls(**cell)
+
+
+def certified_key(model: str, defense: str, sigma: float, radius: float | None = None) -> str:
+    """The key of a certified record (``radius=None``: of the cell, every radius).
+
+    Example:
+        >>> certified_key("segformer", "gaussian", 0.25, 0.12)
+        'segformer/gaussian/certified/sigma=0.25/radius=0.12'
+    """
+    key = f"{model}/{defense}/certified/sigma={sigma:g}"
+    return key if radius is None else f"{key}/radius={radius:g}"
 
 
 @dataclass

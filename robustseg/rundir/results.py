@@ -5,7 +5,11 @@
 ``versions``, ``machine`` and ``seconds`` of the run, and its ``trainings``, ``cells``,
 ``threats``, ``sanity`` findings and ``diagnostics`` (every field: docs/bench.md, "Outputs").
 The records are :mod:`robustseg.rundir.records`. ``threats`` lists the attack labels
-(corruption names) of each family in config order. Only this schema is read: a file of any
+(corruption names) of each family in config order. A config with a ``certify`` table adds
+``certified``: one :class:`~robustseg.rundir.records.CertifiedCell` per training, sigma and
+radius (a lower bound, apart from the attacked ``cells``); a file without the key (written
+before it existed, or by a config without ``certify``) reads as having none. Only this
+schema is read: a file of any
 other schema is refused with one line saying how to recompute it (before 1.0, results are
 not migrated; rerunning reuses the cache where its format matches).
 
@@ -30,6 +34,7 @@ from robustseg.rundir.records import (
     PATCH_WORST,
     WORST_CASE,
     CellResult,
+    CertifiedCell,
     SanityFinding,
     TrainingRecord,
 )
@@ -58,6 +63,8 @@ class BenchResults:
             ``reference`` are the two mIoUs the check compares and ``message`` is one
             sentence a user understands. The bench runner fills it (``--strong``); the
             report shows a failed check as a warning.
+        certified: the certified records (config key ``certify``), one per training, sigma
+            and radius.
     """
 
     config: dict[str, Any]
@@ -71,6 +78,36 @@ class BenchResults:
     sanity: list[SanityFinding] = field(default_factory=list)
     diagnostics: list[dict[str, Any]] = field(default_factory=list)
     threats: dict[str, list[str]] = field(default_factory=dict)
+    certified: list[CertifiedCell] = field(default_factory=list)
+
+    @property
+    def certify(self) -> dict[str, Any] | None:
+        """The config's ``certify`` table (normalised), or ``None``."""
+        table = self.config.get("certify")
+        return dict(table) if isinstance(table, dict) else None
+
+    @property
+    def certified_sigmas(self) -> list[float]:
+        """The sigmas of the certified cells (none without ``certify``)."""
+        return [float(s) for s in (self.certify or {}).get("sigma", [])]
+
+    @property
+    def radii(self) -> list[float]:
+        """The certified radii, the certified family's columns (none without ``certify``)."""
+        return [float(r) for r in (self.certify or {}).get("radii", [])]
+
+    def certified_cell(
+        self, model: str, defense: str, sigma: float, radius: float
+    ) -> CertifiedCell | None:
+        """The certified record of a training at ``sigma`` and ``radius``, or ``None``."""
+        for c in self.certified:
+            if (
+                (c.model, c.defense) == (model, defense)
+                and math.isclose(c.sigma, sigma, abs_tol=1e-12)
+                and math.isclose(c.radius, radius, abs_tol=1e-12)
+            ):
+                return c
+        return None
 
     @property
     def complete(self) -> bool:
@@ -188,7 +225,12 @@ class BenchResults:
             "sanity": [s.to_dict() for s in self.sanity],
             "diagnostics": [dict(d) for d in self.diagnostics],
             "threats": {k: list(v) for k, v in self.threats.items()},
+            **({"certified": [c.to_dict() for c in self.certified]} if self._certifies else {}),
         }
+
+    @property
+    def _certifies(self) -> bool:
+        return self.certify is not None or bool(self.certified)
 
     def content(self) -> dict[str, Any]:
         """:meth:`to_dict` without what changes from run to run of the same grid (the
@@ -226,6 +268,7 @@ class BenchResults:
                 sanity=[SanityFinding(**s) for s in data["sanity"]],
                 diagnostics=[dict(d) for d in data["diagnostics"]],
                 threats={str(k): [str(v) for v in vs] for k, vs in data["threats"].items()},
+                certified=[CertifiedCell.from_dict(c) for c in data.get("certified", [])],
             )
         except (KeyError, TypeError, AttributeError) as exc:
             raise ConfigError(f"{source} is not a valid bench result: {exc!r}") from None
