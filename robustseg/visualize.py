@@ -4,7 +4,10 @@ Masks get one colour per class: on free-space data the free class is green and o
 red; other classes get distinct colours (never green, so free space stays unambiguous);
 ignored pixels get ``ignore_colour``. Perturbations are amplified to the full range:
 ``0.5 + delta / (2 max|delta|)`` (grey = unchanged). :func:`panel` puts tiles side by side
-under a caption (the attack command's per-image panels).
+under a caption (the attack command's per-image panels). :func:`certificate_overlay` draws
+a certified prediction over its image: certified free space green, certified obstacles red
+(other classes in their colours without a free-space class), abstained pixels in
+:data:`ABSTAIN_COLOUR`.
 
 Example:
     >>> import torch
@@ -26,7 +29,9 @@ __all__ = [
     "FREE_COLOUR",
     "IGNORE_GREY",
     "PALETTE",
+    "ABSTAIN_COLOUR",
     "amplified_perturbation",
+    "certificate_overlay",
     "class_palette",
     "image_to_uint8",
     "mask_to_rgb",
@@ -43,6 +48,8 @@ PALETTE: tuple[tuple[int, int, int], ...] = tuple(
 FREE_COLOUR = PALETTE[1]
 #: Ignored pixels in the HTML report.
 IGNORE_GREY = (160, 160, 160)
+#: Abstained pixels of a certified prediction (a light violet no class uses: "unknown").
+ABSTAIN_COLOUR = (190, 150, 230)
 
 
 def _numpy(value: Any) -> np.ndarray:
@@ -173,3 +180,35 @@ def panel(
         image = Image.fromarray(tile).resize((tile_w, tile_h), Image.Resampling.NEAREST)
         canvas.paste(image, (x, _CAPTION_HEIGHT + _TITLE_HEIGHT))
     return np.asarray(canvas)
+
+
+def certificate_overlay(
+    image: Any,
+    certified: Any,
+    num_classes: int,
+    *,
+    free_class: int | None = None,
+    abstain: int = 255,
+    opacity: float = 0.6,
+) -> np.ndarray:
+    """A certified prediction ``[H, W]`` drawn over its image ``[3, H, W]`` (in [0, 1]).
+
+    With a free-space class, certified free space is green and every certified obstacle
+    class red; without one, each certified class takes its :func:`class_palette` colour.
+    Abstained pixels (``abstain``) are :data:`ABSTAIN_COLOUR`. Colours are blended with
+    the image at ``opacity``.
+
+    Returns:
+        ``[H, W, 3]`` uint8 RGB.
+    """
+    values = _numpy(certified).astype(np.int64)
+    if free_class is None:
+        colours = class_palette(num_classes)
+    else:
+        colours = [FREE_COLOUR if c == free_class else PALETTE[0] for c in range(num_classes)]
+    table = np.array([*colours, ABSTAIN_COLOUR], dtype=np.float64).reshape(-1, 3)
+    index = np.where((values >= 0) & (values < num_classes), values, num_classes)
+    index = np.where(values == abstain, num_classes, index)
+    base = image_to_uint8(image).astype(np.float64)
+    blended = (1.0 - opacity) * base + opacity * table[index]
+    return np.clip(np.round(blended), 0, 255).astype(np.uint8)

@@ -30,6 +30,7 @@ _COMMANDS = (
     "robustseg.cli.train",
     "robustseg.cli.eval",
     "robustseg.cli.attack",
+    "robustseg.cli.certify",
 )
 
 app = typer.Typer(
