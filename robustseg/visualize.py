@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "ABSTAIN_COLOUR",
     "FREE_COLOUR",
     "IGNORE_GREY",
     "PALETTE",
-    "ABSTAIN_COLOUR",
     "amplified_perturbation",
     "certificate_overlay",
     "class_palette",

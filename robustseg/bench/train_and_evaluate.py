@@ -18,6 +18,7 @@ from robustseg._modes import eval_mode
 from robustseg.attacks.creation import create_attack
 from robustseg.attacks.traits import FITTED_FAMILIES
 from robustseg.bench._dataset_level import RunsAttack, dataset_level, has_runs
+from robustseg.bench.certified_cells import eval_certified_cell
 from robustseg.bench.components import ComponentSpec
 from robustseg.bench.families import CERTIFIED, PlannedCell, create_threat
 from robustseg.bench.fitted_cells import fit_or_load, save_patch_images
@@ -143,15 +144,12 @@ def eval_cell(
     last, so a cell in the cache always has its files with it. The scores are
     :func:`evaluate_attack`'s (for ``sea``: with its dataset-level worst case).
 
-    A ``certified`` cell is :func:`~robustseg.bench.certified_cells.eval_certified_cell`'s
-    (its array: the certificates' count rows, not confusion matrices).
+    A ``certified`` cell is :func:`~robustseg.bench.certified_cells.eval_certified_cell`'s.
 
     Returns:
         ``(record, per-image matrices)``.
     """
-    if cell.family == CERTIFIED:
-        from robustseg.bench.certified_cells import eval_certified_cell
-
+    if cell.family == CERTIFIED:  # its array: count rows, not confusion matrices
         return eval_certified_cell(prep, store, record, model, cell, console=console, worker=worker)
     console.print(f"  eval {record['model']} / {record['defense']}: {cell.describe()}")
     cell_hash = prep.cell_hash(record["train_hash"], cell)

@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from robustseg.cli import _options as opt
-from robustseg.cli.attack import _DatasetOption, _ModelArgOption, _model_and_data
+from robustseg.cli.attack import _DatasetOption, _model_and_data, _ModelArgOption
 from robustseg.cli.eval import MaxMemoryOption, inference_settings
 from robustseg.errors import ConfigError, RobustSegError
 
@@ -61,11 +61,29 @@ def _certifier(settings: dict[str, Any], radii: list[float]) -> Any:
         raise _as_options(exc) from None
 
 
+_CheckpointOption = Annotated[
+    Path | None, typer.Option(help="Model checkpoint (.safetensors); otherwise a --model.")
+]
+_RadiusOption = Annotated[
+    list[float] | None,
+    typer.Option("--radius", help="L2 radius (pixel space); repeat for several."),
+]
+_BatchOption = Annotated[
+    int | None, typer.Option(help="Noisy samples per forward pass (default 64).")
+]
+_ImageOption = Annotated[
+    bool,
+    typer.Option(
+        "--image",
+        help="Also draw OUT/panels/NNNNN.png: certified free space, certified obstacle "
+        "and abstained pixels over each image, per radius.",
+    ),
+]
+
+
 def certify_command(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="Model checkpoint (.safetensors); otherwise a --model.")
-    ] = None,
+    checkpoint: _CheckpointOption = None,
     model: Annotated[str, typer.Option(help="MODELS name of a fresh model.")] = "segformer",
     model_arg: _ModelArgOption = None,
     dataset: _DatasetOption = None,
@@ -77,26 +95,14 @@ def certify_command(
     n0: Annotated[int, typer.Option("--n0", help="Selection samples per image.")] = 100,
     n: Annotated[int, typer.Option("--n", help="Estimation samples per image.")] = 1000,
     alpha: Annotated[float, typer.Option(help="Family-wise error per image.")] = 0.001,
-    radius: Annotated[
-        list[float] | None,
-        typer.Option("--radius", help="L2 radius (pixel space); repeat for several."),
-    ] = None,
+    radius: _RadiusOption = None,
     correction: Annotated[str, typer.Option(help="holm or bonferroni.")] = "holm",
     num_images: Annotated[int, typer.Option(help="Certify the first N items of the split.")] = 8,
-    batch_size: Annotated[
-        int | None, typer.Option(help="Noisy samples per forward pass (default 64).")
-    ] = None,
+    batch_size: _BatchOption = None,
     seed: Annotated[int, typer.Option(help="Seed of the noise (and of a fresh model).")] = 0,
     device: opt.DeviceOption = "auto",
     max_memory: MaxMemoryOption = None,
-    image: Annotated[
-        bool,
-        typer.Option(
-            "--image",
-            help="Also draw OUT/panels/NNNNN.png: certified free space, certified obstacle "
-            "and abstained pixels over each image, per radius.",
-        ),
-    ] = False,
+    image: _ImageOption = False,
 ) -> None:
     """Certify a model with randomized smoothing (segcertify) on a dataset split; print the
     certified scores per radius and write OUT/summary.json (and panels with --image)."""
@@ -126,7 +132,8 @@ def certify_command(
     summary = write_summary(run, out, {"model": model_info, "dataset": data.describe()})
     _print_table(run.scores(), f"segcertify sigma={sigma:g} on {len(run.per_image)} images")
     drawn = f", panels in {out / 'panels'}" if image else ""
-    Console().print(f"certified {len(run.per_image)} images ({run.seconds:.1f} s): {summary}{drawn}")
+    done = f"certified {len(run.per_image)} images ({run.seconds:.1f} s)"
+    Console().print(f"{done}: {summary}{drawn}")
 
 
 def _print_table(scores: list[dict[str, Any]], title: str) -> None:

@@ -94,7 +94,7 @@ def test_certified_records_equal_certify_on_the_same_images(bench: dict[str, Any
             got = certify(
                 model.eval(), images, sigma=sigma, n0=4, n=32, alpha=0.01,
                 radius=CERTIFY["radii"], sample_ids=list(range(len(test))), seed=config.seed,
-                batch_size=config.eval_batch_size,  # samples per pass: float rounding as the bench's
+                batch_size=config.eval_batch_size,  # per pass: the bench's float rounding
             )  # fmt: skip
             smoothed = got.smoothed_confusion(labels).sum(dim=0)
             for radius, counts in zip(CERTIFY["radii"], got.confusion(labels), strict=True):

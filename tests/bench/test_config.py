@@ -215,6 +215,7 @@ def test_to_dict_of_the_default_run_holds_every_key() -> None:
         "patch_areas": [],
         "corruptions": [],
         "severities": [1, 2, 3, 4, 5],
+        "certify": None,  # no part of the config hash while None
     }
     # Every field, at its default or not: no key is left out.
     names = [f.name for f in dataclasses.fields(BenchConfig)]
@@ -225,6 +226,8 @@ def test_to_dict_of_the_default_run_holds_every_key() -> None:
     threats = BenchConfig(patch_areas=[0.05], corruptions=["fog"], severities=[2])
     assert list(threats.to_dict()) == names
     assert from_mapping(json.loads(threats.to_json())) == threats
+    certified = BenchConfig(certify={"sigma": [0.12, 0.25], "radii": [0, 0.25]})
+    assert from_mapping(json.loads(certified.to_json())) == certified
 
 
 def test_round_trip_through_json_and_pickle() -> None:
