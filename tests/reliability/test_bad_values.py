@@ -47,6 +47,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from robustseg.bench import _config_values as bench_checks
+from robustseg.bench.certify_settings import parse_certify
 from robustseg.bench.config import BenchConfig
 from robustseg.cli.app import DEBUG_ENV, app, main
 from robustseg.datasets.checkpoint_data import training_data_metadata
@@ -68,14 +69,14 @@ from robustseg.validation import (
 pytestmark = pytest.mark.timeout(300)
 
 SETTINGS = settings(
-    max_examples=3,
+    max_examples=5,
     deadline=None,
     database=None,
     derandomize=True,
     suppress_health_check=list(HealthCheck),
 )
 NOT_A_NAME = st.from_regex(r"\Azq[a-z0-9_-]{1,10}\Z")  # no registered name starts with "zq"
-FIXED = 2  # the sure values of each option or key tried on every run; hypothesis draws more
+FIXED = 3  # the sure values of each option or key tried on every run; hypothesis draws more
 
 
 # --------------------------------------------------------------------------- running the CLI
@@ -324,7 +325,7 @@ class Command:
     arguments: dict[str, str | None] = field(default_factory=dict)
 
 
-TINY_DATA = ("--dataset-arg=num_items=4", "--dataset-arg=image_size=32", "--no-progress")
+TINY_DATA = ("--dataset-arg=num_items=4", "--dataset-arg=image_size=32")
 COMMANDS: dict[str, Command] = {
     "": Command(("list", "models")),
     "list": Command(("list", "{kind}", "{pattern}"), {"kind": "models", "pattern": "*"}),
@@ -337,7 +338,7 @@ COMMANDS: dict[str, Command] = {
     "report": Command(("report", "{directory}", "--gallery=0"), {"directory": "{results}"}),
     "train": Command(
         ("train", "--out={fresh}/train", "--model-arg=variant=tiny", "--epochs=1",
-         "--batch-size=2", "--steps-per-epoch=1", *TINY_DATA)
+         "--batch-size=2", "--steps-per-epoch=1", "--no-progress", *TINY_DATA)
     ),
     "eval": Command(
         ("eval", "--checkpoint={checkpoint}", "--max-images=1", "--eps=0,0.01", "--steps=1",
@@ -345,7 +346,11 @@ COMMANDS: dict[str, Command] = {
     ),
     "attack": Command(
         ("attack", "--out={fresh}/attack", "--model-arg=variant=tiny", "--num-images=1",
-         "--batch-size=1", "--steps=1", "--fit-images=1", *TINY_DATA)
+         "--batch-size=1", "--steps=1", "--fit-images=1", "--no-progress", *TINY_DATA)
+    ),
+    "certify": Command(
+        ("certify", "--out={fresh}/certify", "--model-arg=variant=tiny", "--num-images=1",
+         "--n0=2", "--n=20", "--batch-size=8", "--radius=0", *TINY_DATA)
     ),
 }  # fmt: skip
 
@@ -371,6 +376,7 @@ CONTEXT: dict[tuple[str, str], Context] = {
     ("train", "data_root"): _FILES,
     ("attack", "data_root"): _FILES,
     ("eval", "data_root"): _FILES,
+    ("certify", "data_root"): _FILES,
     ("bench", "data_root"): Context(_FILES.add, arguments={"config": "{files_toml}"}),
 }
 
@@ -429,12 +435,15 @@ def declared_checks(cls: type) -> dict[str, Check]:
 
 BENCH_KEYS = declared_checks(BenchConfig)
 TRAIN_KEYS = declared_checks(TrainConfig)
-#: Numeric CLI options that no config field describes.
+_COUNTS = ("batch_size", "max_images", "num_images", "fit_images", "steps", "workers", "n0", "n")
+#: Numeric CLI options that no config field of their command describes.
 CLI_NUMBERS = {
-    **{n: Check(n, check_int, {"minimum": 1}) for n in ("batch_size", "max_images", "num_images")},
-    **{n: Check(n, check_int, {"minimum": 1}) for n in ("fit_images", "steps", "workers")},
-    "seed": Check("seed", check_seed, {}),  # an attack's seed: torch's range
+    **{n: Check(n, check_int, {"minimum": 1}) for n in _COUNTS},
+    "seed": Check("seed", check_seed, {}),  # an attack's or a fresh model's: torch's range
     "eps": Check("eps", check_float, {"low": 0.0, "high": 1.0}),
+    "sigma": Check("sigma", check_positive_float, {}),
+    "alpha": Check("alpha", check_float, {"low": 0.0, "high": 1.0}),  # (0, 1) in fact
+    "radius": Check("radius", check_float, {"low": 0.0}),
 }
 #: Where a command's option means something else than the config field of its name.
 CLI_OVERRIDES = {("train", "patience"): Check("patience", check_int, {"minimum": 0})}  # 0: off
@@ -449,7 +458,7 @@ def option_check(param: Param) -> Check | None:
     for fields in CONFIGS_OF.get(param.command, ()):
         if param.name in fields:
             return fields[param.name]
-    if param.name in CLI_NUMBERS and param.command in ("eval", "attack", "bench"):
+    if param.name in CLI_NUMBERS:
         return CLI_NUMBERS[param.name]
     if param.minimum is not None:
         return Check(param.name, check_int, {"minimum": param.minimum})
@@ -626,6 +635,7 @@ TEXT_KINDS: dict[str, Bad] = {
     "defense_arg": _assignments(),
     "attack_arg": _assignments("eps=2", "steps=0", "norm=l3"),
     "freeze": Bad(["no.such.layer", "encoder.stage1,encoder.stage1"], NOT_A_NAME),
+    "correction": Bad(["zqbogus", "", "HOLM"], NOT_A_NAME),
     "data_root": Bad([Ref("fresh", "/missing"), Ref("afile"), Ref("afile", "/sub")], None),
 }
 PATH_BAD = Bad(
@@ -741,6 +751,25 @@ def _numbers_bad(*fixed: Any, outside: st.SearchStrategy[Any]) -> Callable[[Chec
 
 
 _OUTSIDE_UNIT = below(0.0) | above(1.0)
+
+
+def _certify_bad(check: Check) -> Bad:
+    """``certify``: not a table, an unknown key, or a bad value of one of its keys."""
+    sure: list[Any] = [{"zqkey": 1}, {"sigma": 0}, 3, "x", {"n0": 0}, {"n": 2.5}, {"alpha": 1}]
+    sure += [{"alpha": 0}, {"radii": [-1]}, {"radii": []}, {"sigma": NAN}, {"seed": 1}]
+    sure += [{"correction": "zqbogus"}, {"sigma": [0.25, -0.5]}, {"radii": [INF]}]
+    values = {
+        "sigma": st.floats(max_value=0.0) | st.just(NAN),
+        "n0": st.integers(max_value=0) | st.floats(),
+        "n": st.integers(max_value=0) | ANY_TEXT,
+        "alpha": st.floats(min_value=1.0) | st.floats(max_value=0.0),
+        "radii": st.lists(below(0.0), min_size=1, max_size=2),
+        "correction": NOT_A_NAME,
+    }
+    keyed = st.sampled_from(sorted(values)).flatmap(lambda k: values[k].map(lambda v: {k: v}))
+    return Bad(sure, keyed | st.dictionaries(NOT_A_NAME, st.integers(), min_size=1, max_size=1))
+
+
 TOML_BAD: dict[Callable[..., Any], Callable[[Check], Bad]] = {
     check_int: _int_bad,
     check_seed: _int_bad,
@@ -754,6 +783,7 @@ TOML_BAD: dict[Callable[..., Any], Callable[[Check], Bad]] = {
     ),
     bench_checks.parse_table: _table_bad,
     bench_checks.parse_train: _train_bad,
+    parse_certify: _certify_bad,
     bench_checks.parse_components: _components_bad,
     bench_checks.parse_image_size: lambda c: Bad(
         [15, "16x", 4097, 0, 32.5, True, [16], [16, 16, 16], [0, 32], [32, 100000], {"k": 1}],
@@ -850,6 +880,7 @@ def _cli_cases(kind: str) -> list[Any]:
     return [
         pytest.param(p, v, id=f"{p.id}={v}")
         for p in PARAMS
+        if cli_bad(p) is not None  # else the coverage test says what is missing
         for v in (cli_bad(p).fixed() if kind == "sure" else cli_bad(p).maybe)
     ]
 
@@ -867,7 +898,8 @@ def test_doubtful_cli_value_runs_or_is_one_error_line(
 
 
 @pytest.mark.parametrize(
-    "param", [pytest.param(p, id=p.id) for p in PARAMS if cli_bad(p).drawn() is not None]
+    "param",
+    [pytest.param(p, id=p.id) for p in PARAMS if (cli_bad(p) or Bad([])).drawn() is not None],
 )
 @SETTINGS
 @given(data=st.data())
@@ -881,6 +913,7 @@ def _config_cases(kind: str) -> list[Any]:
     return [
         pytest.param(key, v, id=f"{key}={v!r}")
         for key, check in BENCH_KEYS.items()
+        if check.check in TOML_BAD  # else the coverage test says what is missing
         for v in (toml_bad(check).fixed() if kind == "sure" else toml_bad(check).maybe)
     ]
 
@@ -897,7 +930,7 @@ def test_doubtful_config_value_runs_or_is_one_error_line(
     check_config_value(workspace, key, value, sure=False)
 
 
-@pytest.mark.parametrize("key", sorted(BENCH_KEYS))
+@pytest.mark.parametrize("key", sorted(k for k, c in BENCH_KEYS.items() if c.check in TOML_BAD))
 @SETTINGS
 @given(data=st.data())
 def test_random_bad_config_values(workspace: Workspace, key: str, data: st.DataObject) -> None:
