@@ -145,6 +145,7 @@ run_worker(from_mapping(json.loads(sys.argv[1])), worker="victim")
 """
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_killed_worker_is_taken_over_and_nothing_is_lost(
     tmp_path: Path, reference: BenchResults
 ) -> None:

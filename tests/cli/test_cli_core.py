@@ -49,6 +49,7 @@ def test_list_shows_builtins() -> None:
         assert name in out.stdout
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_list_kind_and_pattern() -> None:
     out = run_cli("list", "attacks", "*pgd")
     assert out.returncode == 0, out.stderr
@@ -72,6 +73,7 @@ def test_debug_shows_traceback() -> None:
     assert "Traceback" in out.stderr and "ConfigError" in out.stderr
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_broken_plugin_shown_while_everything_else_works(tmp_path: Path) -> None:
     site = install_broken_plugin(tmp_path / "site")
     plugins = run_cli("plugins", extra_path=site)

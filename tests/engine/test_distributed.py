@@ -198,6 +198,7 @@ def _sharded_eval(rank: int) -> dict[str, Any]:
     }
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_sharded_evaluation_is_exact_clean_and_under_pgd() -> None:
     ranks = run_ranks(_sharded_eval)
     model, data = bn_model(), Squares(7)
@@ -267,6 +268,7 @@ def _ddp_train(rank: int, out: str) -> dict[str, Any]:
     return results
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_ddp_training_equals_one_process_on_the_whole_batch(tmp_path: Path) -> None:
     ranks = run_ranks(_ddp_train, str(tmp_path))
     for name, kwargs in DEFENSE_SPECS.items():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
 import torch
 from batch_rounding import assert_confusions_match
 from test_distributed import bn_model, run_ranks
@@ -47,6 +48,7 @@ def _mixed_eval(rank: int) -> dict[str, Any]:
     return {"per_image": result.per_image_confusion, "shard": shard}
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_sharded_evaluation_of_mixed_sizes_is_exact() -> None:
     ranks = run_ranks(_mixed_eval)
     whole = evaluate(bn_model(), MixedSquares(), batch_size=2, device="cpu")

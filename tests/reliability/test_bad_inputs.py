@@ -412,6 +412,7 @@ CLI_CASES = {
 
 
 @pytest.mark.parametrize("case", sorted(CLI_CASES))
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_cli_errors_are_one_clear_line(case: str, tmp_path: Path) -> None:
     (tmp_path / "bad.toml").write_text("eps = [0, 0.01\n")
     (tmp_path / "typo.toml").write_text("epoch = 3\n")
@@ -468,6 +469,7 @@ TRAIN_RUN = ["--image-size", "16", "--epochs", "1", "--batch-size", "2", "--no-p
 @pytest.mark.parametrize(
     ("value", "culprits"), [("no", ("labels/x", "128")), ("nope", ("threshold", "'nope'"))]
 )
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_cli_dataset_arg_booleans_are_strict(
     tmp_path: Path, value: str, culprits: tuple[str, ...]
 ) -> None:
@@ -494,6 +496,7 @@ def test_cli_dataset_arg_booleans_are_strict(
         ('strict = "nope"', ("strict", "'nope'")),
     ],
 )
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_toml_dataset_booleans_are_strict(
     tmp_path: Path, line: str, culprits: tuple[str, ...]
 ) -> None:

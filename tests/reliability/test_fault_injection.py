@@ -318,6 +318,7 @@ def _assert_clean_failure(code: int, err: str, culprit: str, root: Path) -> None
 
 
 @pytest.mark.parametrize("n", [1, 4])
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_disk_full_while_training_is_a_clear_error(tmp_path: Path, n: int) -> None:
     out = tmp_path / "run"
     code, err = _run([*TRAIN_ARGS, "--epochs", "1", "--out", str(out)], FAULT_PLAN=f"{n}:enospc")
@@ -351,6 +352,7 @@ def _umount(target: Path) -> None:
     subprocess.run(["umount", str(target)], capture_output=True)
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_real_full_filesystem(tmp_path: Path) -> None:
     small = tmp_path / "small"
     if not _mount_tmpfs(small, "size=1m"):
@@ -364,6 +366,7 @@ def test_real_full_filesystem(tmp_path: Path) -> None:
         _umount(small)
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_read_only_output_directory(tmp_path: Path) -> None:
     locked = tmp_path / "locked"
     mounted = _mount_tmpfs(locked, "ro,size=1m")

@@ -96,6 +96,7 @@ def test_crafted_pickles_are_refused_without_running(suffix: str, evil) -> None:
         assert not marker.exists()
 
 
+@pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_cli_eval_refuses_a_crafted_checkpoint(evil) -> None:
     files, marker = evil
     for suffix in (".pt", ".safetensors"):
