@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -43,6 +44,21 @@ IMAGE_SIZE_HELP = (
     "image's own size (mixed sizes are batched by size)."
 )
 
+#: The model of ``attack`` and ``certify``: a checkpoint, or a fresh ``--model``.
+CheckpointOption = Annotated[
+    Path | None, typer.Option(help="Model checkpoint (.safetensors); otherwise a fresh --model.")
+]
+FreshModelOption = Annotated[str, typer.Option(help="MODELS name of a fresh model.")]
+ModelArgOption = Annotated[
+    list[str] | None,
+    typer.Option("--model-arg", help="Fresh-model argument key=value, e.g. variant=tiny."),
+]
+CheckpointDatasetOption = Annotated[
+    str | None,
+    typer.Option(
+        help="DATASETS name (default: the checkpoint's training data, else synthetic-indoor)."
+    ),
+]
 DataRootOption = Annotated[str | None, typer.Option(help="Dataset root directory.")]
 DatasetArgOption = Annotated[
     list[str] | None, typer.Option("--dataset-arg", help="Dataset argument key=value.")

@@ -28,19 +28,6 @@ from robustseg.errors import ConfigError
 
 __all__ = ["attack_command", "register"]
 
-_CheckpointOption = Annotated[
-    Path | None, typer.Option(help="Model checkpoint (.safetensors); otherwise a fresh --model.")
-]
-_ModelArgOption = Annotated[
-    list[str] | None,
-    typer.Option("--model-arg", help="Fresh-model argument key=value, e.g. variant=tiny."),
-]
-_DatasetOption = Annotated[
-    str | None,
-    typer.Option(
-        help="DATASETS name (default: the checkpoint's training data, else synthetic-indoor)."
-    ),
-]
 _EpsOption = Annotated[
     float | None,
     typer.Option(help="Radius in pixel space [0, 1] (default 0.01; a --fitted state's own)."),
@@ -106,10 +93,10 @@ def _model_and_data(
 
 def attack_command(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
-    checkpoint: _CheckpointOption = None,
-    model: Annotated[str, typer.Option(help="MODELS name of a fresh model.")] = "segformer",
-    model_arg: _ModelArgOption = None,
-    dataset: _DatasetOption = None,
+    checkpoint: opt.CheckpointOption = None,
+    model: opt.FreshModelOption = "segformer",
+    model_arg: opt.ModelArgOption = None,
+    dataset: opt.CheckpointDatasetOption = None,
     split: opt.SplitOption = "test",
     data_root: opt.DataRootOption = None,
     dataset_arg: opt.DatasetArgOption = None,

@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from robustseg.cli import _options as opt
-from robustseg.cli.attack import _DatasetOption, _model_and_data, _ModelArgOption
+from robustseg.cli.attack import _model_and_data
 from robustseg.cli.eval import MaxMemoryOption, inference_settings
 from robustseg.errors import ConfigError, RobustSegError
 
@@ -61,9 +61,6 @@ def _certifier(settings: dict[str, Any], radii: list[float]) -> Any:
         raise _as_options(exc) from None
 
 
-_CheckpointOption = Annotated[
-    Path | None, typer.Option(help="Model checkpoint (.safetensors); otherwise a --model.")
-]
 _RadiusOption = Annotated[
     list[float] | None,
     typer.Option("--radius", help="L2 radius (pixel space); repeat for several."),
@@ -83,10 +80,10 @@ _ImageOption = Annotated[
 
 def certify_command(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
-    checkpoint: _CheckpointOption = None,
-    model: Annotated[str, typer.Option(help="MODELS name of a fresh model.")] = "segformer",
-    model_arg: _ModelArgOption = None,
-    dataset: _DatasetOption = None,
+    checkpoint: opt.CheckpointOption = None,
+    model: opt.FreshModelOption = "segformer",
+    model_arg: opt.ModelArgOption = None,
+    dataset: opt.CheckpointDatasetOption = None,
     split: opt.SplitOption = "test",
     data_root: opt.DataRootOption = None,
     dataset_arg: opt.DatasetArgOption = None,
