@@ -1,12 +1,10 @@
-"""Private plumbing of ``synthetic-indoor``: sampling and rendering one indoor scene.
+"""Private plumbing of ``synthetic-indoor``: rendering one sampled indoor scene.
 
-A scene is a corridor or a room seen by a robot's camera: floor, side walls (with closed
-doors, open doorways into recesses, baseboards), ceiling with lamps, a back wall (sometimes a
-window), and obstacles standing on the floor (boxes, cabinets, tables and chairs with thin
-legs, bins, plants, low thresholds, people). Everything is ray cast in 3-D with
-:mod:`robustseg.datasets.synthetic._raycast`, so perspective, scale and occlusion are exact;
-the free-space mask is "the nearest surface is the floor". Appearance: procedural floor textures
-(tiles, wood planks, carpet, linoleum, checkerboard), wall paint / wainscot / panels /
+The scene (a corridor or a room with doors, doorways, lamps, windows, rugs and obstacles) is
+sampled by :mod:`robustseg.datasets.synthetic._indoor_layout`. Everything is ray cast in 3-D
+with :mod:`robustseg.datasets.synthetic._raycast`, so perspective, scale and occlusion are
+exact; the free-space mask is "the nearest surface is the floor". Appearance: procedural floor
+textures (tiles, wood planks, carpet, linoleum, checkerboard), wall paint / wainscot / panels /
 bricks, point-light shading with falloff, specular floor highlights, contact shadows,
 corner occlusion, fog, exposure, colour cast, vignetting, sensor noise and occasional blur.
 
@@ -17,25 +15,25 @@ Materials live in :mod:`robustseg.datasets.synthetic._indoor_materials`, obstacl
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from robustseg.datasets.synthetic._indoor_materials import (
-    FloorMaterial,
-    WallMaterial,
-    floor_material,
-    hsv,
-    jitter,
-    sample_noise,
-    wall_material,
+from robustseg.datasets.synthetic._indoor_layout import (
+    CEILING,
+    FLOOR,
+    OBSTACLE,
+    WALL,
+    Quad,
+    Scene,
+    sample_scene,
 )
-from robustseg.datasets.synthetic._indoor_objects import Obstacle, sample_obstacles
+from robustseg.datasets.synthetic._indoor_materials import sample_noise
 from robustseg.datasets.synthetic._raycast import (
     Camera,
     Frame,
+    Window,
     hit_box,
     hit_cylinder,
     hit_ellipsoid,
@@ -43,34 +41,6 @@ from robustseg.datasets.synthetic._raycast import (
 )
 
 __all__ = ["CEILING", "FLOOR", "OBSTACLE", "WALL", "SceneInfo", "render_indoor_scene"]
-
-FLOOR, WALL, CEILING, OBSTACLE = 0, 1, 2, 3
-
-
-# ----------------------------------------------------------------------------- scene
-@dataclass
-class Quad:
-    """An axis-aligned scene rectangle (see :func:`hit_quad`) and how to colour it."""
-
-    axis: int
-    offset: float
-    bounds: tuple[tuple[float, float], tuple[float, float]]
-    normal: tuple[float, float, float]
-    kind: int
-    material: str  # "floor", "wall", "recess", "ceiling"
-    along: int = 2  # for walls: the in-plane horizontal axis used as texture ``u``
-
-
-@dataclass
-class Door:
-    """A closed door painted on a wall: the wall's axis/offset, range along it, height."""
-
-    axis: int
-    offset: float
-    u0: float
-    u1: float
-    height: float
-    colour: np.ndarray
 
 
 @dataclass
@@ -92,182 +62,6 @@ class SceneInfo:
     in_path: int
     floor: str
     wall: str
-
-
-@dataclass
-class Scene:
-    """Everything :func:`_render` needs."""
-
-    layout: str
-    challenging: bool
-    camera: dict[str, Any]
-    quads: list[Quad]
-    doors: list[Door]
-    lights: list[tuple[np.ndarray, float]]
-    lamps: list[tuple[float, float, float, float]]  # x, z, half-x, half-z of ceiling lamps
-    windows: list[tuple[float, float, float, float]]  # x0, x1, y0, y1 on the back wall
-    floor: FloorMaterial
-    wall: WallMaterial
-    recess_wall: WallMaterial
-    ceiling: np.ndarray
-    rugs: list[tuple[float, float, float, float, FloorMaterial]]
-    lines: list[tuple[float, float, np.ndarray]]
-    obstacles: list[Obstacle]
-    left: float
-    right: float
-    depth: float
-    ceiling_h: float
-    look: dict[str, Any]
-
-
-def _sample_scene(rng: np.random.Generator, challenging: bool) -> Scene:
-    layout = "corridor" if rng.random() < 0.6 else "room"
-    if layout == "corridor":
-        width, depth, ceil_h = rng.uniform(1.6, 3.4), rng.uniform(8.0, 40.0), rng.uniform(2.4, 3.2)
-    else:
-        width, depth, ceil_h = rng.uniform(3.5, 8.0), rng.uniform(4.0, 11.0), rng.uniform(2.5, 3.5)
-    cam_x = rng.uniform(-0.25, 0.25) * (width - 1.0)
-    left, right = -(width / 2 + cam_x), width / 2 - cam_x  # the camera is at x = 0
-    z_back = -1.0
-
-    floor = floor_material(rng)
-    wall = wall_material(rng, floor)
-    recess_wall = wall_material(rng, floor) if rng.random() < 0.5 else wall
-    ceiling = hsv(rng.uniform(0, 1), rng.uniform(0, 0.1), rng.uniform(0.7, 0.95))
-
-    quads: list[Quad] = [
-        Quad(1, 0.0, ((left, right), (z_back, depth)), (0, 1, 0), FLOOR, "floor"),
-        Quad(1, ceil_h, ((left, right), (z_back, depth)), (0, -1, 0), CEILING, "ceiling"),
-        Quad(2, depth, ((left, right), (0.0, ceil_h)), (0, 0, -1), WALL, "wall", along=0),
-        Quad(2, z_back, ((left, right), (0.0, ceil_h)), (0, 0, 1), WALL, "wall", along=0),
-    ]
-    doors: list[Door] = []
-    for side, x_wall in ((-1, left), (1, right)):
-        normal = (float(-side), 0.0, 0.0)
-        cuts: list[tuple[float, float, float]] = []
-        if rng.random() < 0.35 and depth > 5.0:
-            z0 = rng.uniform(1.5, depth - 2.5)
-            wo = rng.uniform(0.9, 2.4)
-            ho = ceil_h if rng.random() < 0.5 else rng.uniform(2.0, 2.2)
-            cuts.append((z0, z0 + wo, ho))
-            rd = rng.uniform(0.8, 5.0)
-            x_far = x_wall + side * rd
-            xs = (min(x_wall, x_far), max(x_wall, x_far))
-            quads += [
-                Quad(1, 0.0, (xs, (z0, z0 + wo)), (0, 1, 0), FLOOR, "floor"),
-                Quad(1, ho, (xs, (z0, z0 + wo)), (0, -1, 0), CEILING, "ceiling"),
-                Quad(2, z0, (xs, (0.0, ho)), (0, 0, 1), WALL, "recess", along=0),
-                Quad(2, z0 + wo, (xs, (0.0, ho)), (0, 0, -1), WALL, "recess", along=0),
-                Quad(0, x_far, ((0.0, ho), (z0, z0 + wo)), normal, WALL, "recess"),
-            ]
-            if ho < ceil_h:
-                quads.append(Quad(0, x_wall, ((ho, ceil_h), (z0, z0 + wo)), normal, WALL, "wall"))
-        start = z_back
-        for z0, z1, _ in cuts:
-            quads.append(Quad(0, x_wall, ((0.0, ceil_h), (start, z0)), normal, WALL, "wall"))
-            start = z1
-        quads.append(Quad(0, x_wall, ((0.0, ceil_h), (start, depth)), normal, WALL, "wall"))
-        door_colour = hsv(rng.uniform(0, 1), rng.uniform(0, 0.6), rng.uniform(0.15, 0.9))
-        for _ in range(int(rng.integers(0, 4))):
-            u0 = rng.uniform(0.5, max(0.6, depth - 1.5))
-            if any(u0 - 1.2 < c1 and u0 + 1.2 > c0 for c0, c1, _ in cuts):
-                continue
-            doors.append(
-                Door(
-                    0,
-                    x_wall,
-                    u0,
-                    u0 + rng.uniform(0.8, 1.0),
-                    rng.uniform(2.0, 2.15),
-                    jitter(rng, door_colour, 0.1),
-                )
-            )
-    if rng.random() < 0.3:
-        u0 = rng.uniform(left + 0.2, max(left + 0.3, right - 1.2))
-        doors.append(
-            Door(
-                2,
-                depth,
-                u0,
-                u0 + rng.uniform(0.8, 1.0),
-                2.05,
-                hsv(rng.uniform(0, 1), rng.uniform(0, 0.6), rng.uniform(0.15, 0.9)),
-            )
-        )
-    windows: list[tuple[float, float, float, float]] = []
-    if layout == "room" and rng.random() < 0.35:
-        x0 = rng.uniform(left + 0.3, max(left + 0.4, right - 1.8))
-        windows.append(
-            (x0, x0 + rng.uniform(0.8, 1.6), rng.uniform(0.8, 1.1), rng.uniform(1.8, 2.3))
-        )
-
-    # Lights along the ceiling.
-    spacing = rng.uniform(2.5, 5.0)
-    rows = [0.0] if layout == "corridor" else [left / 2, right / 2]
-    lights: list[tuple[np.ndarray, float]] = []
-    lamps: list[tuple[float, float, float, float]] = []
-    z = rng.uniform(0.3, 2.5)
-    power = rng.uniform(0.6, 1.4)
-    lamp_hx, lamp_hz = rng.uniform(0.1, 0.35), rng.uniform(0.1, 0.7)
-    while z < depth - 0.3 and len(lights) < 8:
-        for row in rows:
-            lights.append((np.array([row, ceil_h - 0.05, z]), power * rng.uniform(0.8, 1.2)))
-            lamps.append((row, z, lamp_hx, lamp_hz))
-        z += spacing
-
-    rugs: list[tuple[float, float, float, float, FloorMaterial]] = []
-    if rng.random() < 0.25:
-        rx0 = rng.uniform(left, right - 0.8)
-        rz0 = rng.uniform(0.5, max(0.6, depth - 3.0))
-        rugs.append(
-            (
-                rx0,
-                rx0 + rng.uniform(0.8, 2.5),
-                rz0,
-                rz0 + rng.uniform(1.0, 3.0),
-                floor_material(rng),
-            )
-        )
-    lines: list[tuple[float, float, np.ndarray]] = []
-    if rng.random() < 0.15:
-        colour = (
-            hsv(rng.uniform(0.1, 0.17), rng.uniform(0.6, 1), rng.uniform(0.7, 1.0))
-            if rng.random() < 0.5
-            else np.full(3, 0.9)
-        )
-        gap = rng.uniform(0.3, 0.45) * width
-        lines += [
-            (-gap - cam_x, rng.uniform(0.04, 0.1), colour),
-            (gap - cam_x, rng.uniform(0.04, 0.1), colour),
-        ]
-
-    obstacles = sample_obstacles(rng, challenging, left, right, depth)
-    camera = {
-        "position": (0.0, float(rng.uniform(0.35, 1.3)), 0.0),
-        "hfov": math.radians(rng.uniform(55.0, 90.0)),
-        "pitch": float(rng.uniform(0.0, 0.35)),
-        "yaw": float(rng.uniform(-0.2, 0.2) if layout == "corridor" else rng.uniform(-0.35, 0.35)),
-        "principal": (float(rng.uniform(-3, 3)), float(rng.uniform(-3, 3))),
-    }
-    look = {
-        "ambient": float(rng.uniform(0.2, 0.5)),
-        "falloff": float(rng.uniform(1.5, 3.5)),
-        "fog": float(rng.uniform(12.0, 60.0)),
-        "fog_colour": float(rng.uniform(0.0, 0.3)),
-        "exposure": float(rng.uniform(0.38, 0.58)),
-        "cast": rng.uniform(0.88, 1.12, size=3),
-        "vignette": float(rng.uniform(0.0, 0.45)),
-        "gradient": (float(rng.uniform(-0.25, 0.25)), float(rng.uniform(-0.2, 0.2))),
-        "noise": float(rng.uniform(0.003, 0.03)),
-        "blur": str(rng.choice(["none", "soft", "gauss", "motion"], p=[0.4, 0.3, 0.2, 0.1])),
-        "noise_seed": int(rng.integers(2**31)),
-    }
-    return Scene(
-        layout=layout, challenging=challenging, camera=camera, quads=quads, doors=doors,
-        lights=lights, lamps=lamps, windows=windows, floor=floor, wall=wall,
-        recess_wall=recess_wall, ceiling=ceiling, rugs=rugs, lines=lines, obstacles=obstacles,
-        left=left, right=right, depth=depth, ceiling_h=ceil_h, look=look,
-    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -327,9 +121,19 @@ def _blur(img: np.ndarray, kernel: np.ndarray, axes: tuple[int, ...]) -> np.ndar
 
 
 def _render(scene: Scene, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ray cast ``scene``: the shaded image ``[H, W, 3]`` and the free-floor mask ``[H, W]``."""
     cam = Camera(height, width, **scene.camera)
     frame = Frame.empty(height, width)
-    surface = np.full((height, width), -1, dtype=np.int16)
+    _draw_quads(scene, cam, frame)
+    for index, ob in enumerate(scene.obstacles):
+        for prim in ob.prims:
+            _draw_primitive(cam, frame, prim, index)
+    return _shade(scene, cam, frame), (frame.kind == FLOOR).astype(np.int64)
+
+
+def _draw_quads(scene: Scene, cam: Camera, frame: Frame) -> None:
+    """The room: the nearest quad per pixel (the first one on ties), then its surface."""
+    surface = np.full(frame.depth.shape, -1, dtype=np.int16)
     for i, quad in enumerate(scene.quads):
         t = hit_quad(cam, quad.axis, quad.offset, quad.bounds)
         closer = t < frame.depth
@@ -349,46 +153,54 @@ def _render(scene: Scene, height: int, width: int) -> tuple[np.ndarray, np.ndarr
         frame.normal[sel] = quad.normal
         frame.kind[sel] = quad.kind
 
-    for index, ob in enumerate(scene.obstacles):
-        for prim in ob.prims:
-            if prim[0] == "cyl":
-                _, x, z, radii, y0, y1, yaw, colour, tex = prim
-                r = max(radii)
-                window = cam.window((x - r, y0, z - r), (x + r, y1, z + r))
-                if window is None:
-                    continue
-                t, normal = hit_cylinder(cam, window, x, z, radii, y0, y1, yaw)
-            else:
-                shape, centre, size, yaw, colour, tex = prim
-                extent = float(np.hypot(size[0], size[2]))
-                lo = (centre[0] - extent, centre[1] - size[1], centre[2] - extent)
-                hi = (centre[0] + extent, centre[1] + size[1], centre[2] + extent)
-                window = cam.window(lo, hi)
-                if window is None:
-                    continue
-                hit = hit_box if shape == "box" else hit_ellipsoid
-                t, normal = hit(cam, window, centre, size, yaw)
-            depth = frame.depth[window]
-            closer = t < depth
-            if not closer.any():
-                continue
-            depth[closer] = t[closer]
-            frame.kind[window][closer] = OBSTACLE
-            frame.obj[window][closer] = index
-            frame.normal[window][closer] = normal[closer]
-            albedo = np.broadcast_to(np.asarray(colour, dtype=np.float32), (int(closer.sum()), 3))
-            if tex > 0:
-                tc = t[closer]
-                px = o[0] + tc * cam.dx[window][closer]
-                py = o[1] + tc * cam.dy[window][closer]
-                pz = o[2] + tc * cam.dz[window][closer]
-                albedo = (
-                    albedo * (1.0 + tex * sample_noise(2, (px + pz) * 60.0, py * 60.0))[:, None]
-                )
-            frame.albedo[window][closer] = np.clip(albedo, 0.0, 1.0)
-            frame.emissive[window][closer] = 0.0
 
-    return _shade(scene, cam, frame), (frame.kind == FLOOR).astype(np.int64)
+def _hit_primitive(
+    cam: Camera, prim: tuple[Any, ...]
+) -> tuple[Window, np.ndarray, np.ndarray] | None:
+    """``(window, t, normal)`` of an obstacle primitive's rays, None when it is off screen."""
+    if prim[0] == "cyl":
+        _, x, z, radii, y0, y1, yaw, _, _ = prim
+        r = max(radii)
+        window = cam.window((x - r, y0, z - r), (x + r, y1, z + r))
+        if window is None:
+            return None
+        return (window, *hit_cylinder(cam, window, x, z, radii, y0, y1, yaw))
+    shape, centre, size, yaw, _, _ = prim
+    extent = float(np.hypot(size[0], size[2]))
+    lo = (centre[0] - extent, centre[1] - size[1], centre[2] - extent)
+    hi = (centre[0] + extent, centre[1] + size[1], centre[2] + extent)
+    window = cam.window(lo, hi)
+    if window is None:
+        return None
+    hit = hit_box if shape == "box" else hit_ellipsoid
+    return (window, *hit(cam, window, centre, size, yaw))
+
+
+def _draw_primitive(cam: Camera, frame: Frame, prim: tuple[Any, ...], index: int) -> None:
+    """Obstacle ``index``'s primitive where it is nearer than what is drawn (``tex``: grain)."""
+    hit = _hit_primitive(cam, prim)
+    if hit is None:
+        return
+    window, t, normal = hit
+    colour, tex = prim[-2:]
+    depth = frame.depth[window]
+    closer = t < depth
+    if not closer.any():
+        return
+    depth[closer] = t[closer]
+    frame.kind[window][closer] = OBSTACLE
+    frame.obj[window][closer] = index
+    frame.normal[window][closer] = normal[closer]
+    albedo = np.broadcast_to(np.asarray(colour, dtype=np.float32), (int(closer.sum()), 3))
+    if tex > 0:
+        o = cam.origin.astype(np.float32)
+        tc = t[closer]
+        px = o[0] + tc * cam.dx[window][closer]
+        py = o[1] + tc * cam.dy[window][closer]
+        pz = o[2] + tc * cam.dz[window][closer]
+        albedo = albedo * (1.0 + tex * sample_noise(2, (px + pz) * 60.0, py * 60.0))[:, None]
+    frame.albedo[window][closer] = np.clip(albedo, 0.0, 1.0)
+    frame.emissive[window][closer] = 0.0
 
 
 def _shade(scene: Scene, cam: Camera, frame: Frame) -> np.ndarray:
@@ -469,7 +281,7 @@ def render_indoor_scene(
         ``(image float32 [H, W, 3] in [0, 1], mask int64 [H, W] with 1 = free floor,
         info)``.
     """
-    scene = _sample_scene(rng, challenging)
+    scene = sample_scene(rng, challenging)
     image, mask = _render(scene, height, width)
     info = SceneInfo(
         layout=scene.layout,
