@@ -275,18 +275,38 @@ def _patch_table(models: dict[str, Any]) -> list[str]:
     return lines
 
 
+def column_value(row: dict[str, Any], key: str) -> float:
+    """The mIoU of one defense's measurements ``row`` under a column key: ``clean``,
+    ``universal@EPS``, ``patch@AREA:GOAL``, ``common@SEVERITY`` or ``common@mean`` (the mean
+    over the common corruptions), ``robot@mean`` (over the robot ones); what the tables show.
+
+    Raises:
+        KeyError: a key ``row`` does not hold.
+    """
+    family, _, column = key.partition("@")
+    if family in ("common", "robot"):
+        names = [
+            n for n in sorted(row["corruptions"]) if n.startswith("robot:") == (family == "robot")
+        ]
+        return _mean_corruption(row, names, None if column == "mean" else column)
+    return float(row[key]["miou"])
+
+
+#: The columns of the universal-and-corruption table: (header, column key).
+UNIVERSAL_COLUMNS = (
+    ("clean", "clean"),
+    *((f"universal {e:g}", f"universal@{e:g}") for e in UNIVERSAL_EPS),
+    *((f"common sev {s}", f"common@{s}") for s in SEVERITIES),
+    ("common mean", "common@mean"),
+    ("robot mean", "robot@mean"),
+)
+
+
 def _universal_and_corruption_table(models: dict[str, Any]) -> list[str]:
-    names = sorted(next(iter(models.values()))["corruptions"])
-    common = [n for n in names if not n.startswith("robot:")]
-    robot = [n for n in names if n.startswith("robot:")]
-    header = ["defense", "clean"] + [f"universal {e:g}" for e in UNIVERSAL_EPS]
-    header += [f"common sev {s}" for s in SEVERITIES] + ["common mean", "robot mean"]
+    header = ["defense", *(h for h, _ in UNIVERSAL_COLUMNS)]
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     for defense, row in models.items():
-        cells = [f"`{defense}`", _f(row["clean"]["miou"])]
-        cells += [_f(row[f"universal@{e:g}"]["miou"]) for e in UNIVERSAL_EPS]
-        cells += [_f(_mean_corruption(row, common, str(s))) for s in SEVERITIES]
-        cells += [_f(_mean_corruption(row, common, None)), _f(_mean_corruption(row, robot, None))]
+        cells = [f"`{defense}`", *(_f(column_value(row, key)) for _, key in UNIVERSAL_COLUMNS)]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
