@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).parent))
+import reproduce
 import study_hidden_sea
 
 OUT = Path("robustseg-runs/threats")
@@ -51,6 +52,8 @@ SEVERITIES = (1, 2, 3, 4, 5)
 DEFENSES = ("none", "at", "mixed-at", "hidden-at", "patch-at")
 PATCH_AT = {"name": "patch-at", "args": {"area": 0.05, "clean_weight": 0.5}}
 SETTINGS = {"synthetic": "synthetic-segformer", "camvid": "camvid-segformer"}
+#: setting -> the benchmarks/reproduce spec of its universal-and-corruption table
+REPRODUCE = {"synthetic": "threats-synthetic"}
 TITLES = {
     "synthetic": "synthetic-indoor (48x48), SegFormer-B0",
     "camvid": "CamVid binary (48x64), SegFormer-B0",
@@ -278,7 +281,8 @@ def _patch_table(models: dict[str, Any]) -> list[str]:
 def column_value(row: dict[str, Any], key: str) -> float:
     """The mIoU of one defense's measurements ``row`` under a column key: ``clean``,
     ``universal@EPS``, ``patch@AREA:GOAL``, ``common@SEVERITY`` or ``common@mean`` (the mean
-    over the common corruptions), ``robot@mean`` (over the robot ones); what the tables show.
+    over the common corruptions), ``robot@mean`` (over the robot ones); what the tables show
+    and benchmarks/reproduce.py compares.
 
     Raises:
         KeyError: a key ``row`` does not hold.
@@ -361,6 +365,8 @@ def render_tables(summary: dict[str, Any]) -> str:
         lines += ["", _coverage_line(models) + "."]
         lines += [f"\n#### {title}: universal perturbations and corruptions (mIoU)\n"]
         lines += _universal_and_corruption_table(models)
+        if setting in REPRODUCE:
+            lines += ["", reproduce.doc_line(reproduce.load_spec(REPRODUCE[setting]))]
         lines += [f"\n#### {title}: per corruption\n"]
         lines += _per_corruption_table(models)
         if "transfer" in data:

@@ -1,0 +1,131 @@
+"""benchmarks/reproduce.py: every real spec parses its published table (dry run), its
+document names the spec's commit, processor and tolerance right below the table, and a
+real tiny bench is rerun end to end and compared cell by cell."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURE = Path(__file__).resolve().parent / "reproduce_fixture"
+
+
+def _script() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce"] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+reproduce = _script()
+NAMES = reproduce.known_names()
+
+
+def test_the_issue_tables_have_specs() -> None:
+    assert {"camvid-finetune", "camvid-scratch", "default", "threats-synthetic"} <= set(NAMES)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_dry_run_parses_the_published_table(name: str, capsys: pytest.CaptureFixture) -> None:
+    spec = reproduce.load_spec(name)
+    cells = reproduce.published_cells(spec)
+    assert reproduce.main([name, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert f"dry run: {len(cells)} published cells, nothing run" in out
+    for command in spec.commands:
+        assert f"  $ {command}" in out
+    # every row and column maps to a cell locator
+    for cell in cells:
+        family, _, column = cell.key.partition("@")
+        assert cell.key == "clean" or (family and column), cell
+        if spec.reader == "bench":
+            assert cell.model and cell.attack and (cell.key == "clean" or float(column) > 0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_document_names_the_specs_facts_below_the_table(name: str) -> None:
+    spec = reproduce.load_spec(name)
+    lines = (ROOT / spec.document).read_text(encoding="utf-8").splitlines()
+    table = reproduce.find_table(reproduce.parse_tables("\n".join(lines)), spec.table[-1], name)
+    below = next(line.strip() for line in lines[table.end :] if line.strip())
+    assert below == reproduce.doc_line(spec), f"{spec.document}: the line below the table"
+    placeholder = "(placeholder, not yet measured over seeds)"
+    assert (placeholder in below) == (placeholder in spec.tolerance_note)
+
+
+def test_threat_locators_read_the_published_numbers(tmp_path: Path) -> None:
+    """The committed measurements the threat table was rendered from give back its numbers."""
+    spec = reproduce.load_spec("threats-synthetic")
+    cells = reproduce.published_cells(spec)
+    summary = json.loads((ROOT / "docs" / "threats" / "results.json").read_text())
+    (tmp_path / "synthetic.json").write_text(json.dumps(summary["synthetic"]))
+    measured = reproduce.threat_values(tmp_path / "synthetic.json", cells)
+    assert len(cells) == 50
+    for cell, value in zip(cells, measured, strict=True):
+        assert value is not None and abs(value - cell.published) <= 0.0005, cell
+
+
+def test_unknown_name_lists_the_known_ones(capsys: pytest.CaptureFixture) -> None:
+    assert reproduce.main(["no-such-table", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("Error: unknown table 'no-such-table'")
+    assert all(name in err for name in NAMES)
+
+
+def test_seeds_without_a_seed_override_are_refused(capsys: pytest.CaptureFixture) -> None:
+    assert reproduce.main(["threats-synthetic", "--seeds", "2", "--dry-run"]) == 2
+    assert "has no [seed_override]" in capsys.readouterr().err
+
+
+def test_seeds_go_to_their_own_out_dirs(capsys: pytest.CaptureFixture) -> None:
+    assert reproduce.main(["default", "--seeds", "3", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "  $ .venv/bin/robustseg bench\n" in out
+    for seed in (1, 2):
+        assert f"--seed {seed} --out robustseg-runs/default-seed{seed}" in out
+        assert f"seed {seed}: writes robustseg-runs/default-seed{seed}/results.json" in out
+
+
+def test_bad_spec_names_the_file_and_key(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    text = (FIXTURE / "specs" / "tiny.toml").read_text()
+    (tmp_path / "typo.toml").write_text(text.replace("tolerance =", "tolerence ="))
+    assert reproduce.main(["typo", "--specs", str(tmp_path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "typo.toml: unknown key(s) ['tolerence']" in err
+
+
+def test_table_that_does_not_parse(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "table.md").write_text((FIXTURE / "table.md").read_text().replace("0.196", "n/a"))
+    args = ["tiny", "--specs", str(FIXTURE / "specs"), "--root", str(tmp_path), "--dry-run"]
+    assert reproduce.main(args) == 2
+    assert "row 'none', column '0.03': 'n/a' is not one number" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_rerun_compares_every_cell(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    for name in ("bench.toml", "table.md"):
+        shutil.copy(FIXTURE / name, tmp_path / name)
+    args = ["tiny", "--specs", str(FIXTURE / "specs"), "--root", str(tmp_path)]
+    assert reproduce.main(args) == 1
+    out = capsys.readouterr().out
+    assert out.rstrip().endswith("reproduce tiny: 2 of 3 cells within tolerance")
+    assert re.search(r"^none +clean +0\.468 +0\.\d{3} +yes$", out, re.MULTILINE), out
+    assert re.search(r"^none +0\.1 +0\.685 +0\.\d{3} +no$", out, re.MULTILINE), out
+
+    # another seed into its own out dir; the published one reused, not rerun
+    assert reproduce.main([*args, "--seeds", "2", "--reuse"]) == 1
+    out = capsys.readouterr().out
+    assert "--reuse: " in out and "runs/tiny/results.json exists" in out
+    assert (tmp_path / "runs" / "tiny-seed1" / "results.json").is_file()
+    assert re.search(r"^none +0\.1 +0\.685 +0\.\d{3} \(0\.\d{3}\.\.0\.\d{3}\) +no$", out, re.M)
+    assert re.search(r"reproduce tiny: \d of 3 cells within tolerance\n$", out)
