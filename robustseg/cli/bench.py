@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -11,6 +12,7 @@ from robustseg.cli._options import (
     DataRootOption,
     ImageSizeOption,
     NoProgressOption,
+    parse_assignments,
     parse_eps,
     parse_image_size,
 )
@@ -32,6 +34,14 @@ ConfigArgument = Annotated[
 OutOption = Annotated[Path | None, typer.Option(help="Output directory (reports and cache).")]
 DatasetOption = Annotated[str | None, typer.Option(help="DATASETS name.")]
 ModelsOption = Annotated[str | None, typer.Option(help="Comma-separated MODELS names.")]
+BenchModelArgOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--model-arg",
+        help="Argument key=value set on every model entry of the grid, e.g. "
+        "pretrained=DIR (repeatable).",
+    ),
+]
 DefensesOption = Annotated[str | None, typer.Option(help="Comma-separated DEFENSES names.")]
 AttacksOption = Annotated[str | None, typer.Option(help="Comma-separated ATTACKS names.")]
 EpsOption = Annotated[str | None, typer.Option(help="Comma-separated eps in pixel space [0, 1].")]
@@ -103,6 +113,7 @@ def bench(
     dataset: DatasetOption = None,
     data_root: DataRootOption = None,
     models: ModelsOption = None,
+    model_arg: BenchModelArgOption = None,
     defenses: DefensesOption = None,
     attacks: AttacksOption = None,
     eps: EpsOption = None,
@@ -146,7 +157,7 @@ def bench(
         "max_memory": max_memory,
     }
     given = {key: value for key, value in flags.items() if value is not None}
-    settings = bench_settings(config, given, quick=quick)
+    settings = bench_settings(config, given, quick=quick, model_args=model_arg)
     if merge and (shard is not None or workers != 1):
         raise ConfigError("Expected --merge alone, without --shard or --workers")
     _run(
@@ -159,11 +170,18 @@ def bench(
     )
 
 
-def bench_settings(config: Path | None, flags: dict[str, Any], *, quick: bool) -> BenchConfig:
+def bench_settings(
+    config: Path | None,
+    flags: dict[str, Any],
+    *,
+    quick: bool,
+    model_args: list[str] | None = None,
+) -> BenchConfig:
     """The run's config: the file (or the defaults), ``--quick``, then the flags on top.
 
     ``--quick`` keeps the attacks and eps a file names (and says so), see
-    :func:`~robustseg.bench.quick.quick_config`.
+    :func:`~robustseg.bench.quick.quick_config`. ``model_args`` (``--model-arg key=value``
+    items) are set on every model entry, over the entry's own arguments.
 
     Raises:
         ConfigError: a bad file, key or value.
@@ -178,7 +196,12 @@ def bench_settings(config: Path | None, flags: dict[str, Any], *, quick: bool) -
         if kept and config is not None:
             typer.echo(f"--quick: a small run, with the {' and '.join(kept)} of {config.name}")
         base = quick_config(base)
-    return from_mapping(flags, base=base or BenchConfig())
+    settings = from_mapping(flags, base=base or BenchConfig())
+    extra = parse_assignments(model_args, option="--model-arg")
+    if not extra:
+        return settings
+    models = tuple(replace(model, args={**model.args, **extra}) for model in settings.models)
+    return replace(settings, models=models)
 
 
 def _run(

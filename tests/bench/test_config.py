@@ -316,3 +316,29 @@ def test_a_toml_text_for_an_array_key_is_refused(tmp_path: Path, key: str, text:
     path.write_text(f"{key} = {text}\n")
     with pytest.raises(ConfigError, match=rf"bench.toml: Expected `{key}` to be a TOML array"):
         load_config(path)
+
+
+def test_cli_model_arg_is_set_on_every_model_entry(tmp_path: Path) -> None:
+    path = write(
+        tmp_path,
+        "[[models]]\nname = 'segformer'\nargs = { variant = 'b0', pretrained = 'a' }\n"
+        "[[models]]\nname = 'deeplabv3'\n",
+    )
+    settings = bench_settings(path, {}, quick=False, model_args=["pretrained=b", "depth=3"])
+    assert [dict(m.args) for m in settings.models] == [
+        {"variant": "b0", "pretrained": "b", "depth": 3},
+        {"pretrained": "b", "depth": 3},
+    ]
+    assert bench_settings(path, {}, quick=False).models[0].args["pretrained"] == "a"
+    with pytest.raises(ConfigError, match="--model-arg"):
+        bench_settings(path, {}, quick=False, model_args=["pretrained"])
+
+
+def test_cli_bench_refuses_a_model_arg_without_a_value(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["bench", "--model-arg", "pretrained", "--out", str(tmp_path / "o"), "--no-progress"])
+    assert info.value.code != 0
+    assert "Expected `--model-arg` as key=value, but got 'pretrained'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
