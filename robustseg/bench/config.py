@@ -74,9 +74,12 @@ from robustseg.validation import (
     parse_bool,
 )
 
-__all__ = ["DEFAULT_EPS", "BenchConfig", "from_mapping"]
+__all__ = ["DEFAULT_EPS", "DEFAULT_VAL_SPLIT", "BenchConfig", "from_mapping"]
 
 DEFAULT_EPS = (0.0, 0.005, 0.01, 0.02, 0.05)
+#: The validation split a config names unless it says otherwise; only this default falls back
+#: to a held-out share of the training split when the dataset has no such split.
+DEFAULT_VAL_SPLIT = "val"
 
 _Components = Annotated[tuple[ComponentSpec, ...], field_check(parse_components)]
 _Name = Annotated[str, field_check(check_str)]
@@ -151,7 +154,7 @@ class BenchConfig:
     data_root: Annotated[str | None, field_check(check_str, optional=True)] = None
     image_size: Annotated[int | tuple[int, int] | str, field_check(parse_image_size)] = 64
     train_split: _Name = "train"
-    val_split: Annotated[str, field_check(check_str, empty=True)] = "val"
+    val_split: Annotated[str, field_check(check_str, empty=True)] = DEFAULT_VAL_SPLIT
     val_fraction: Annotated[float, field_check(parse_val_fraction)] = 0.1
     test_split: _Name = "test"
     max_train_items: _Limit = 0

@@ -7,8 +7,10 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from robustseg.bench.config import DEFAULT_VAL_SPLIT
 from robustseg.datasets.base import SegDataset
 from robustseg.datasets.val_split import carve_validation
+from robustseg.errors import ConfigError
 from robustseg.registry import DATASETS
 
 if TYPE_CHECKING:
@@ -133,14 +135,22 @@ def build_train_val(config: BenchConfig) -> tuple[SegDataset, SegDataset | None]
     """The training split and the validation split: the dataset's own ``val_split``, else
     ``val_fraction`` of the training split held out (by scene), else none.
 
-    The validation part is carved from the whole training split (before
-    ``max_train_items``) and read without augmentation.
+    Only the default ``val_split`` (``"val"``) falls back to a held-out part when the dataset
+    has no such split; another name is the dataset's split or an error (a typo must not
+    quietly train on a carved validation set). The validation part is carved from the whole
+    training split (before ``max_train_items``) and read without augmentation.
+
+    Raises:
+        ConfigError: a ``val_split`` other than the default that the dataset does not have.
     """
     splits = getattr(DATASETS.get(config.dataset), "splits", ())
-    if config.val_split and config.val_split in splits:
-        return build_split(config, config.train_split, train=True), build_split(
-            config, config.val_split, train=False
-        )
+    chosen = config.val_split and config.val_split != DEFAULT_VAL_SPLIT
+    if chosen or config.val_split in splits:
+        train_set = build_split(config, config.train_split, train=True)
+        try:
+            return train_set, build_split(config, config.val_split, train=False)
+        except ConfigError as error:
+            raise ConfigError(f"`val_split`: {error}", hint=error.hint) from error
     if not config.val_split or not config.val_fraction:
         return build_split(config, config.train_split, train=True), None
     train_part, val_part = carve_validation(

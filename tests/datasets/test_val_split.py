@@ -167,3 +167,27 @@ def test_folder_scenes_are_sub_directories(tmp_path: Path, save_image: Callable[
         masks_dir="masks/site1",
     )
     assert flat.item_scenes() is None  # no sub-directories: items of their own
+
+
+def test_the_bench_holds_out_only_for_the_default_val_split(freespace_root: Path) -> None:
+    from robustseg.bench.config import BenchConfig
+    from robustseg.bench.splits import build_train_val
+
+    base = {"dataset": "freespace-folder", "data_root": str(freespace_root), "image_size": 16}
+    # freespace-folder has no 'val' split: the default falls back to a held-out share.
+    train, val = build_train_val(BenchConfig(**base, val_fraction=0.3))
+    assert isinstance(val, CarvedSplit) and len(train) + len(val) == 12
+    # A val_split the config names must exist: a typo is refused, not quietly held out.
+    with pytest.raises(ConfigError, match=r"`val_split`: Unknown split 'vall'") as info:
+        build_train_val(BenchConfig(**base, val_split="vall", val_fraction=0.3))
+    assert info.value.hint == "available splits: train, test"
+
+
+def test_the_bench_refuses_a_mistyped_val_split_of_a_dataset_that_has_one() -> None:
+    from robustseg.bench.config import BenchConfig
+    from robustseg.bench.splits import build_train_val
+
+    config = BenchConfig(dataset="synthetic-indoor", image_size=16, val_split="valid")
+    with pytest.raises(ConfigError, match="`val_split`: Unknown split 'valid'"):
+        build_train_val(config)
+    assert build_train_val(BenchConfig(dataset="synthetic-indoor", image_size=16))[1] is not None
