@@ -3,7 +3,8 @@
 The paper fine-tunes an ImageNet-pretrained SegFormer; these machines have no network, so
 this script makes the pretrained model itself: SegFormer (default B0) trained with
 robustseg's own engine (defense ``none``) on CamVid in ``multiclass`` mode, validated on
-CamVid's val split (early stopping, best epoch kept), then written with transformers'
+CamVid's val split after every epoch (the best epoch kept; early stopping only with
+``--patience``), then written with transformers'
 ``save_pretrained`` (config with CamVid's class names as ``id2label``, ``model.safetensors``)
 plus a ``preprocessor_config.json`` holding the mean/std it was trained with. The directory
 loads with either model entry::
@@ -21,6 +22,7 @@ training run: checkpoints and ``metrics.jsonl``; a rerun resumes it).
 Usage::
 
     .venv/bin/python benchmarks/pretrain.py                       # b0, 96x128, 30 epochs
+    .venv/bin/python benchmarks/pretrain.py --seed 1 --out robustseg-runs/camvid-pretrain-seed1
     .venv/bin/python benchmarks/pretrain.py --image-size 120 160 --epochs 50
     .venv/bin/python benchmarks/pretrain.py --variant tiny --image-size 32 --epochs 1 \\
         --max-train-items 8 --max-val-items 4 --out /tmp/pretrain-smoke
@@ -64,7 +66,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=0.05)
     parser.add_argument("--weight-decay", type=float, default=5e-4)
-    parser.add_argument("--patience", type=int, default=5)
+    parser.add_argument(
+        "--patience",
+        type=int,
+        default=0,
+        help="early-stopping patience in epochs; 0 (the default) trains every epoch and keeps the "
+        "best val epoch, since a from-scratch B0's val mIoU swings between epochs early on",
+    )
     parser.add_argument("--augment", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--max-train-items", type=int, default=0, help="0 = all")
     parser.add_argument("--max-val-items", type=int, default=0, help="0 = all")
@@ -136,7 +144,7 @@ def pretrain(args: argparse.Namespace) -> tuple[Any, Path] | None:
         batch_size=args.batch_size,
         lr=args.lr,
         weight_decay=args.weight_decay,
-        patience=args.patience,
+        patience=args.patience or None,
         seed=args.seed,
         device=args.device,
         progress=False,
