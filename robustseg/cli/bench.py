@@ -158,8 +158,6 @@ def bench(
     }
     given = {key: value for key, value in flags.items() if value is not None}
     settings = bench_settings(config, given, quick=quick, model_args=model_arg)
-    if merge and (shard is not None or workers != 1):
-        raise ConfigError("Expected --merge alone, without --shard or --workers")
     _run(
         settings,
         workers=workers,
@@ -213,6 +211,8 @@ def _run(
     overwrite: bool,
     progress: bool,
 ) -> None:
+    if merge and (shard is not None or workers != 1):
+        raise ConfigError("Expected --merge alone, without --shard or --workers")
     from robustseg.bench.runner import run_bench
     from robustseg.bench.workers import parse_shard, run_worker, run_workers
     from robustseg.engine import distributed

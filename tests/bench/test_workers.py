@@ -145,6 +145,19 @@ run_worker(from_mapping(json.loads(sys.argv[1])), worker="victim")
 """
 
 
+def _stop(pid: int) -> None:
+    """SIGSTOP ``pid`` and wait until the kernel reports it stopped (``T`` in /proc)."""
+    os.kill(pid, signal.SIGSTOP)
+    stat = Path(f"/proc/{pid}/stat")
+    for _ in range(500):
+        try:
+            if stat.read_text().rsplit(")", 1)[1].split()[0] in "Tt":
+                return
+        except OSError:  # it exited: the caller's poll() says so
+            return
+        time.sleep(0.002)
+
+
 @pytest.mark.slow  # separate processes: seconds each (daily runs stay short)
 def test_killed_worker_is_taken_over_and_nothing_is_lost(
     tmp_path: Path, reference: BenchResults
@@ -158,10 +171,14 @@ def test_killed_worker_is_taken_over_and_nothing_is_lost(
     claims = out / "cache" / "claims"
     deadline = time.monotonic() + 120
     try:
-        # Kill it mid-run: some work done, and a claim held.
+        # Kill it mid-run: some work done, and a claim held. The victim is stopped before the
+        # claim is looked at, so it cannot release the claim between the look and the kill.
         while time.monotonic() < deadline and victim.poll() is None:
             if unit_log(out) and list(claims.glob("*.claim")):
-                break
+                _stop(victim.pid)
+                if list(claims.glob("*.claim")):
+                    break
+                os.kill(victim.pid, signal.SIGCONT)
             time.sleep(0.02)
         assert victim.poll() is None, "the victim finished before it could be killed"
         os.kill(victim.pid, signal.SIGKILL)

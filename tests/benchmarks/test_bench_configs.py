@@ -1,4 +1,5 @@
-"""Every bench config shipped in benchmarks/ reads as a valid BenchConfig."""
+"""Every bench config shipped in benchmarks/ reads as a valid BenchConfig (the reproduce specs
+in benchmarks/reproduce/ are not bench configs; tests/benchmarks/test_reproduce.py reads them)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,11 @@ import pytest
 from robustseg.bench.config_file import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = sorted((ROOT / "benchmarks").rglob("*.toml"))
+CONFIGS = sorted(
+    p
+    for p in (ROOT / "benchmarks").rglob("*.toml")
+    if p.relative_to(ROOT / "benchmarks").parts[0] != "reproduce"
+)
 
 
 def test_the_benchmarks_ship_bench_configs() -> None:
