@@ -30,7 +30,7 @@ import subprocess
 import sys
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -131,6 +131,11 @@ def load_spec(name: str, specs: Path = SPECS) -> Spec:
         raise ConfigError(f"{path}: `reader` = {fields['reader']!r} is not bench or threats")
     tables = [TableSpec(**_fields(t, _TABLE_KEYS, f"{path} [[table]] {i}"))
               for i, t in enumerate(fields["table"])]  # fmt: skip
+    if fields["reader"] == "threats":  # threats.py's own header -> key map, unless overridden
+        import threats  # beside this script (on sys.path, see above)
+
+        tables = [replace(t, columns={**dict(threats.UNIVERSAL_COLUMNS), **t.columns})
+                  for t in tables]  # fmt: skip
     for i, table in enumerate(tables):
         if (table.header is None) == (table.heading is None):
             raise ConfigError(f"{path} [[table]] {i}: give one of `header` or `heading`")
