@@ -3,7 +3,8 @@
 Built-ins: ``segformer`` (transformers), ``transformers`` (any transformers
 ``AutoModelForSemanticSegmentation`` from a directory or hub id), ``deeplabv3``, ``pspnet``
 and ``smp`` (any segmentation-models-pytorch architecture, optionally from a weights file),
-and ``module`` (your own ``nn.Module``, see :func:`wrap_module`). Every registered factory
+``module`` (your own ``nn.Module``, see :func:`wrap_module`), and ``onnx`` (a deployed
+ONNX file, :mod:`robustseg.models.onnx`). Every registered factory
 has a ``tiny_kwargs`` dict giving a CPU-test-sized configuration. transformers and smp are
 imported only when a model is built.
 
@@ -23,6 +24,7 @@ from robustseg.models.base import (
     unchecked_inputs,
 )
 from robustseg.models.class_map import ClassMap
+from robustseg.models.onnx import entry as onnx_entry
 from robustseg.models.segformer import SEGFORMER_VARIANTS, SegFormer
 from robustseg.models.smp_models import DeepLabV3, PSPNet, SMPModel
 from robustseg.models.transformers_auto import TransformersModel
@@ -44,6 +46,7 @@ __all__ = [
     "check_images",
     "checkpoint_entry",
     "factory",
+    "onnx_entry",
     "torchscript",
     "unchecked_inputs",
     "wrap_module",

@@ -12,6 +12,7 @@ BUILTIN = (
     "deeplabv3",
     "factory",
     "module",
+    "onnx",
     "pspnet",
     "segformer",
     "smp",

@@ -1,0 +1,49 @@
+"""A stand-in converter (plain ``onnx2torch.convert``) until :mod:`robustseg.models.onnx.to_torch`
+lands; :func:`robustseg.models.onnx.entry._convert` prefers that module when it exists."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import nn
+
+from robustseg.errors import CheckpointError
+from robustseg.models.onnx._deps import require
+
+__all__ = ["QUANTIZED_OPS", "is_quantized", "to_torch"]
+
+#: Operators of INT8 graphs (QDQ, dynamic quantisation, QLinear / integer kernels).
+QUANTIZED_OPS = frozenset(
+    {
+        "QuantizeLinear",
+        "DequantizeLinear",
+        "DynamicQuantizeLinear",
+        "QLinearConv",
+        "QLinearMatMul",
+        "MatMulInteger",
+        "ConvInteger",
+    }
+)
+
+
+def is_quantized(graph: Any) -> bool:
+    """Whether ``graph`` (an ``onnx.ModelProto``) holds INT8 operators."""
+    return any(node.op_type in QUANTIZED_OPS for node in graph.graph.node)
+
+
+def to_torch(graph: Any, *, source: str) -> nn.Module:
+    """``onnx2torch.convert(graph)``, with one error naming ``source`` when it fails.
+
+    Raises:
+        CheckpointError: onnx2torch cannot convert the graph.
+    """
+    onnx2torch = require("onnx2torch")
+    try:
+        module: nn.Module = onnx2torch.convert(graph)
+    except Exception as exc:  # NotImplementedError for an operator, KeyError, ...
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise CheckpointError(
+            f"Cannot convert the ONNX file '{source}' to torch: {type(exc).__name__}: {first}",
+            hint="export it at opset 16, or install robustseg's converters",
+        ) from None
+    return module

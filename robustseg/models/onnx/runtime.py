@@ -1,0 +1,101 @@
+"""Running an ONNX file on onnxruntime: :class:`OnnxRuntime`.
+
+One ``InferenceSession`` per file: on the CPU (``CPUExecutionProvider``, as many intra-op
+threads as torch uses), or on CUDA where asked for and onnxruntime has the provider. Its
+logits are returned as torch tensors ``[B, C, H, W]`` on the device of the input, whatever
+the graph's own layout, upsampled bilinearly to the input size as a SegModel's are.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from robustseg.errors import ConfigError
+from robustseg.models.onnx._deps import require
+from robustseg.models.onnx.convention import InputConvention
+
+__all__ = ["OnnxRuntime", "output_layout", "to_nchw"]
+
+
+def output_layout(shape: Sequence[int | None], input_layout: str) -> str:
+    """Whether the logits output is ``"nchw"`` or ``"nhwc"``: from its declared shape where
+    only one of the class dimensions is static, else the input's layout."""
+    if len(shape) == 4 and (shape[1] is None) != (shape[3] is None):
+        return "nchw" if shape[1] is not None else "nhwc"
+    return input_layout
+
+
+def to_nchw(output: torch.Tensor, layout: str, what: str) -> torch.Tensor:
+    """The logits ``[B, C, h, w]`` of a graph output in ``layout``.
+
+    Raises:
+        ConfigError: an output that is not a 4-d tensor.
+    """
+    if output.ndim != 4:
+        raise ConfigError(
+            f"Expected {what} to output logits of 4 dimensions, but got shape {list(output.shape)}",
+            hint="give `output_name` of the logits output",
+        )
+    return output.permute(0, 3, 1, 2) if layout == "nhwc" else output
+
+
+class OnnxRuntime:
+    """An onnxruntime session on one ONNX file, giving logits as a SegModel's network does.
+
+    Args:
+        path: the ONNX file (its external data next to it).
+        input_name: the image input.
+        output_name: the logits output.
+        convention: how images in [0, 1] become the graph's input.
+        layout: the logits output's layout (see :func:`output_layout`).
+        device: ``"cuda"`` runs on onnxruntime's CUDA provider where it has one.
+
+    Raises:
+        ConfigError: onnxruntime is not installed.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        input_name: str,
+        output_name: str,
+        convention: InputConvention,
+        *,
+        layout: str = "nchw",
+        device: str = "cpu",
+    ) -> None:
+        ort = require("onnxruntime")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = max(1, torch.get_num_threads())
+        providers = ["CPUExecutionProvider"]
+        if device == "cuda" and "CUDAExecutionProvider" in ort.get_available_providers():
+            providers.insert(0, "CUDAExecutionProvider")
+        self.path = str(path)
+        self.session: Any = ort.InferenceSession(self.path, options, providers=providers)
+        self.input_name, self.output_name = input_name, output_name
+        self.convention, self.layout = convention, layout
+
+    @property
+    def providers(self) -> list[str]:
+        """The session's execution providers, in order of preference."""
+        return list(self.session.get_providers())
+
+    def run(self, graph_input: torch.Tensor) -> torch.Tensor:
+        """The raw output for a graph input (already in the graph's convention)."""
+        array = graph_input.detach().to("cpu", torch.float32).contiguous().numpy()
+        (output,) = self.session.run([self.output_name], {self.input_name: array})
+        return torch.from_numpy(output).to(graph_input.device, torch.float32)
+
+    def logits(self, x01: torch.Tensor) -> torch.Tensor:
+        """Logits ``[B, C, H, W]`` (float32, on ``x01``'s device) of RGB images in [0, 1]."""
+        logits = to_nchw(self.run(self.convention.to_graph(x01)), self.layout, f"'{self.path}'")
+        if logits.shape[-2:] != x01.shape[-2:]:
+            logits = F.interpolate(
+                logits, size=x01.shape[-2:], mode="bilinear", align_corners=False
+            )
+        return logits
