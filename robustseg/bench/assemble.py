@@ -157,6 +157,10 @@ def _rows_of(results: BenchResults, cell: PlannedCell) -> list[tuple[str, str]]:
     return rows or [(CLEAN, "lp")]
 
 
+#: A runtime-scored cell's record fields (``score_with``), copied into its results.
+_RUNTIME_FIELDS = ("scored_with", "torch_scores", "runtime_minus_torch")
+
+
 def _cell_results(
     prep: PreparedGrid,
     results: BenchResults,
@@ -183,6 +187,7 @@ def _cell_results(
             dataset_level_miou=_dataset_level_miou(record),
             family=family,
             column=cell.column,
+            **{k: record[k] for k in _RUNTIME_FIELDS if k in record},
             **scores,
         )
         for name, family in _rows_of(results, cell)

@@ -99,6 +99,22 @@ def _note_untrained_rows(config: BenchConfig) -> None:
         )
 
 
+def _check_runtime_scoring(config: BenchConfig) -> None:
+    """Refuse a model scored on its deployed file (``score_with``) with a defense that trains:
+    the trained weights are not in that file."""
+    scored = [m for m in config.models if m.args.get("score_with") is not None]
+    for model in scored:
+        for defense in config.defenses:
+            if getattr(DEFENSES.get(defense.name), "trains", True):
+                raise ConfigError(
+                    f"The `models` entry '{model.display}' is scored on its file "
+                    f"(score_with={model.args['score_with']!r}), but defense "
+                    f"'{defense.display}' trains it: the trained weights are not in that file",
+                    hint='use defenses=["as-is"] for it, or export the trained model and '
+                    "enter that file",
+                )
+
+
 def _check_num_classes(config: BenchConfig, num_classes: int) -> None:
     """Refuse model ``args`` that set another ``num_classes`` than the dataset's: the bench
     builds every model for the dataset's classes."""
@@ -132,6 +148,7 @@ def prepare(config: BenchConfig) -> PreparedGrid:
     for spec in config.models:
         kwargs = {"num_classes": 2, **spec.args}  # the dataset's num_classes comes later
         check_arguments(MODELS.get(spec.name), kwargs, what=f"model '{spec.name}'")
+    _check_runtime_scoring(config)
     train_set, val_set = build_train_val(config)
     _check_num_classes(config, train_set.num_classes)
     if val_set is None and config.val_split:

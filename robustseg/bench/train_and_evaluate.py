@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from rich.console import Console
 
+from robustseg._atomic import json_ready
 from robustseg._modes import eval_mode
 from robustseg.attacks.creation import create_attack
 from robustseg.attacks.traits import FITTED_FAMILIES
@@ -25,7 +26,8 @@ from robustseg.bench.families import CERTIFIED, PlannedCell, create_threat
 from robustseg.bench.fitted_cells import fit_or_load, save_patch_images
 from robustseg.bench.grid import PreparedGrid
 from robustseg.engine import distributed as _dist
-from robustseg.metrics import per_image_confusion
+from robustseg.engine.runtime_scoring import runtime_scorer
+from robustseg.metrics import per_image_confusion, scores_from_confusion
 from robustseg.registry import DEFENSES
 from robustseg.rundir.gallery import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.rundir.store import BenchStore
@@ -107,6 +109,9 @@ def train_one(
         "best_val_miou": outcome.best_metric,
         "checkpoint": (store.train_dir(train_hash).relative_to(store.root) / BEST).as_posix(),
     }
+    describe = getattr(model, "describe", None)
+    if callable(describe):  # where the model came from (the onnx entry: file, parity, ...)
+        record["model_info"] = json_ready(describe())
     if worker is not None:
         record["worker"] = worker
     if _dist.is_main():
@@ -217,11 +222,36 @@ def evaluate_attack(
         "seconds": time.perf_counter() - t0,
         "num_images": int(matrices.shape[0]),
     }
+    if evaluation.runtime_per_image_confusion is not None:  # score_with: the runtime's count
+        runtime = evaluation.runtime_per_image_confusion.cpu().numpy().astype(np.int64)
+        info.update(_runtime_fields(prep, evaluation.scored_with, matrices, runtime))
+        matrices = runtime
     if isinstance(attack, RunsAttack):
         info["dataset_level"] = dataset_level(
             attack.per_run(), attack.names, test_set.class_names, test_set.free_class
         )
     return info, matrices
+
+
+def _runtime_fields(
+    prep: PreparedGrid, name: str | None, torch_matrices: np.ndarray, runtime: np.ndarray
+) -> dict[str, Any]:
+    """A runtime-scored cell's record fields: ``scored_with``, ``torch_scores`` (of the
+    torch model's matrices) and ``runtime_minus_torch`` (the mIoU difference)."""
+    test = prep.test_split
+    scores = [
+        scores_from_confusion(torch.from_numpy(m.sum(axis=0)), test.class_names, test.free_class)
+        for m in (torch_matrices, runtime)
+    ]
+    return {
+        "scored_with": name,
+        "torch_scores": {
+            "miou": scores[0].miou,
+            "pixel_accuracy": scores[0].pixel_accuracy,
+            "obstacle_as_free": scores[0].obstacle_as_free,
+        },
+        "runtime_minus_torch": scores[1].miou - scores[0].miou,
+    }
 
 
 def capture_gallery(
@@ -293,8 +323,11 @@ def _predict(
     labels: torch.Tensor,
     indices: list[int],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(adversarial images, clean prediction, adversarial prediction)`` in eval mode."""
+    """``(adversarial images, clean prediction, adversarial prediction)`` in eval mode; the
+    predictions are the deployed runtime's where the model is scored on one (as its cells)."""
+    scorer = runtime_scorer(model)
     with eval_mode(model):
         adv = attack(model, images, labels, sample_ids=indices) if indices else images
+        score = scorer if scorer is not None else model
         with torch.no_grad():
-            return adv.detach(), model(images).argmax(dim=1), model(adv).argmax(dim=1)
+            return adv.detach(), score(images).argmax(dim=1), score(adv).argmax(dim=1)

@@ -42,6 +42,10 @@ class EvalResult:
         inputs: with ``keep_inputs=True``, the images the model was scored on ``[N, 3, H, W]``
             (float32 on the CPU; the adversarial images under an attack), else ``None``.
             Both are ``None`` too when the images have different sizes.
+        runtime_per_image_confusion: with a model scored on its deployed runtime too
+            (``score_with``), the runtime's per-image confusion matrices of the same images
+            ``[N, C, C]`` (the scores above are the torch model's), else ``None``.
+        scored_with: the runtime's name (``"onnxruntime"``), or ``None``.
     """
 
     miou: float
@@ -59,6 +63,8 @@ class EvalResult:
     attack: dict[str, Any] | None = None
     predictions: torch.Tensor | None = field(default=None, repr=False)
     inputs: torch.Tensor | None = field(default=None, repr=False)
+    runtime_per_image_confusion: torch.Tensor | None = field(default=None, repr=False)
+    scored_with: str | None = None
 
     @classmethod
     def from_confusion(

@@ -38,6 +38,7 @@ from robustseg.engine.device import resolve_device
 from robustseg.engine.eval_result import EvalResult
 from robustseg.engine.loaders import eval_shard, make_loader
 from robustseg.engine.microbatch import MicroBatcher, estimate_bytes, parse_memory
+from robustseg.engine.runtime_scoring import runtime_scorer
 from robustseg.errors import AttackError, ConfigError, NumericalError
 from robustseg.metrics import per_image_confusion
 from robustseg.validation import check_positive_int
@@ -229,6 +230,8 @@ class _Run:
         self.label, self.info = label, info
         self.keep_predictions, self.keep_inputs = keep_predictions, keep_inputs
         self.matrices: list[torch.Tensor] = []
+        self.scorer = runtime_scorer(model)  # None but for a model with score_with
+        self.runtime_matrices: list[torch.Tensor] = []
         self.predictions: list[torch.Tensor] = []
         self.inputs: list[torch.Tensor] = []
 
@@ -276,11 +279,36 @@ class _Run:
         info = self.info
         matrix = per_image_confusion(pred, masks, info.num_classes, info.ignore_index)
         self.matrices.append(matrix.cpu())
+        if self.scorer is not None:
+            self._score_runtime(images, masks, index)
         if self.keep_predictions:
             dtype = torch.uint8 if info.num_classes <= 256 else torch.int64
             self.predictions.append(pred.to("cpu", dtype))
         if self.keep_inputs:
             self.inputs.append(images.detach().to("cpu", torch.float32))
+
+    def _score_runtime(
+        self, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor
+    ) -> None:
+        """The deployed runtime's per-image confusion of the same (attacked) images."""
+        logits = self.scorer(images.detach().float())
+        _check_finite(logits, f"{self.label} ({self.scorer.name})", index, False)
+        info = self.info
+        pred = logits.argmax(dim=1).to(masks.device)
+        self.runtime_matrices.append(
+            per_image_confusion(pred, masks, info.num_classes, info.ignore_index).cpu()
+        )
+
+    def _runtime_result(self, sharded: bool) -> torch.Tensor | None:
+        if self.scorer is None:
+            return None
+        size = self.info.num_classes
+        local = (
+            torch.cat(self.runtime_matrices)
+            if self.runtime_matrices
+            else torch.zeros((0, size, size), dtype=torch.int64)
+        )
+        return _dist.gather_rows(local.to(self.dev)).cpu() if sharded else local
 
     def result(self, sharded: bool, seconds: float) -> EvalResult:
         """The result over every image, in dataset order (gathered from every rank)."""
@@ -296,7 +324,7 @@ class _Run:
             predictions = _gather_list(predictions) if self.keep_predictions else []
             inputs = _gather_list(inputs) if self.keep_inputs else []
         attack = self.attack
-        return EvalResult.from_confusion(
+        result = EvalResult.from_confusion(
             local,
             class_names=self.info.class_names,
             free_class=self.info.free_class,
@@ -307,6 +335,9 @@ class _Run:
             predictions=_concat(predictions),
             inputs=_concat(inputs),
         )
+        result.runtime_per_image_confusion = self._runtime_result(sharded)
+        result.scored_with = None if self.scorer is None else str(self.scorer.name)
+        return result
 
 
 def _gather_list(local: list[torch.Tensor]) -> list[torch.Tensor]:

@@ -76,6 +76,11 @@ class CellResult(_Record):
         family: the threat family (``lp``, ``universal``, ``patch``, ``corruption``).
         column: the cell's column: eps (``lp``, ``universal``; the default), area
             (``patch``) or severity (``corruption``).
+        scored_with: for a model scored on its deployed runtime (``score_with``), the
+            runtime (``"onnxruntime"``): the scores above are the runtime's; else ``None``.
+        torch_scores: then the converted torch model's ``miou``, ``pixel_accuracy`` and
+            ``obstacle_as_free`` on the same images.
+        runtime_minus_torch: then the runtime's mIoU minus the torch model's.
     """
 
     model: str
@@ -99,6 +104,9 @@ class CellResult(_Record):
     worst_of: list[str] | None = None
     family: str = "lp"
     column: float | None = None
+    scored_with: str | None = None
+    torch_scores: dict[str, Any] | None = None
+    runtime_minus_torch: float | None = None
 
     def __post_init__(self) -> None:
         if self.column is None:
@@ -208,7 +216,12 @@ def certified_key(model: str, defense: str, sigma: float, radius: float | None =
 
 @dataclass
 class TrainingRecord(_Record):
-    """One trained (model, defense)."""
+    """One trained (model, defense).
+
+    Attributes:
+        model_info: the model's ``describe()`` where it has one (the ``onnx`` entry: its
+            file, sha256, converter, parity, input convention), else ``None``.
+    """
 
     model: str
     defense: str
@@ -217,6 +230,7 @@ class TrainingRecord(_Record):
     epochs: int
     best_val_miou: float | None
     checkpoint: str
+    model_info: dict[str, Any] | None = None
 
 
 @dataclass

@@ -26,6 +26,7 @@ from torch import nn
 from robustseg.errors import ConfigError
 from robustseg.models.base import LayerTap, SegModel
 from robustseg.models.onnx import graph_file
+from robustseg.models.onnx import runtime as _runtime
 from robustseg.models.onnx.convention import InputConvention, check_layout, resolve_convention
 from robustseg.models.onnx.graph_model import (
     FIXED_SIZE_POLICIES,
@@ -34,7 +35,7 @@ from robustseg.models.onnx.graph_model import (
     fixed_size_model,
 )
 from robustseg.models.onnx.parity import DYNAMIC_PROBE, check_parity
-from robustseg.models.onnx.runtime import OnnxRuntime, output_layout
+from robustseg.models.onnx.runtime import OnnxRuntime
 from robustseg.models.wrap import _class_map, check_layer_aliases
 from robustseg.registry import MODELS
 from robustseg.validation import check_positive_int
@@ -204,6 +205,7 @@ def from_onnx(
     value_range: str | None = None,
     channels: str | None = None,
     layout: str | None = None,
+    output_layout: str | None = None,
     mean: Sequence[float] | None = None,
     std: Sequence[float] | None = None,
     fixed_size: str = "resize",
@@ -227,6 +229,7 @@ def from_onnx(
         value_range: ``"0-1"`` / ``"0-255"``; else the file's metadata, else 0-1.
         channels: ``"rgb"`` / ``"bgr"``; else the file's metadata, else RGB.
         layout: ``"nchw"`` / ``"nhwc"``; else the file's metadata, else NCHW.
+        output_layout: the logits' ``"nchw"`` / ``"nhwc"``; else by the output's shape.
         mean: per-channel mean the graph wants subtracted (its units and channel order).
         std: per-channel std the graph wants divided by.
         fixed_size: a static-size graph takes other sizes by ``"resize"`` or ``"window"``.
@@ -249,6 +252,7 @@ def from_onnx(
         ("fixed_size", fixed_size, FIXED_SIZE_POLICIES),
         ("score_with", score_with, (None, *SCORE_WITH)),
         ("runtime_device", runtime_device, ("cpu", "cuda")),
+        ("output_layout", output_layout, (None, "nchw", "nhwc")),
     ):
         _choice(name, value, choices)
     return _build(path, num_classes, **{k: v for k, v in locals().items() if k in _OPTIONS})
@@ -269,6 +273,7 @@ def _build(
     value_range: str | None,
     channels: str | None,
     layout: str | None,
+    output_layout: str | None,
     mean: Sequence[float] | None,
     std: Sequence[float] | None,
     fixed_size: str,
@@ -284,6 +289,7 @@ def _build(
         path, input_name, output_name,
         {"value_range": value_range, "channels": channels, "layout": layout, "mean": mean,
          "std": std},
+        output_layout,
     )  # fmt: skip
     source_graph, source = _gradient_graph(gradient_source, read.graph, read.names)
     net = _convert(source_graph, source or str(path))
@@ -353,7 +359,11 @@ class _ReadGraph:
 
 
 def _read(
-    path: str, input_name: str | None, output_name: str | None, given: dict[str, Any]
+    path: str,
+    input_name: str | None,
+    output_name: str | None,
+    given: dict[str, Any],
+    given_layout: str | None,
 ) -> _ReadGraph:
     graph = graph_file.load_graph(path)
     names = graph_file.graph_io(graph, str(path), input_name, output_name)
@@ -366,7 +376,7 @@ def _read(
         names=names,
         convention=convention,
         shape=shape,
-        out_layout=output_layout(graph_file.output_shape(graph, names[1]), convention.layout),
+        out_layout=given_layout or _runtime.output_layout(graph_file.output_shape(graph, names[1])),
         size=_fixed_size(shape, convention.layout),
     )
 

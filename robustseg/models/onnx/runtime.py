@@ -22,12 +22,12 @@ from robustseg.models.onnx.convention import InputConvention
 __all__ = ["OnnxRuntime", "output_layout", "to_nchw"]
 
 
-def output_layout(shape: Sequence[int | None], input_layout: str) -> str:
-    """Whether the logits output is ``"nchw"`` or ``"nhwc"``: from its declared shape where
-    only one of the class dimensions is static, else the input's layout."""
-    if len(shape) == 4 and (shape[1] is None) != (shape[3] is None):
-        return "nchw" if shape[1] is not None else "nhwc"
-    return input_layout
+def output_layout(shape: Sequence[int | None]) -> str:
+    """Whether the logits output is ``"nchw"`` or ``"nhwc"`` by its declared shape: NHWC
+    where only its last dimension is static, else NCHW (what torch exporters write)."""
+    if len(shape) == 4 and shape[1] is None and shape[3] is not None:
+        return "nhwc"
+    return "nchw"
 
 
 def to_nchw(output: torch.Tensor, layout: str, what: str) -> torch.Tensor:
