@@ -151,11 +151,17 @@ class OnnxModel(SegModel):
         return dict(self._info)
 
 
+def _bare(file: Path) -> Any:
+    """The file's ModelProto without its external data (which says where that data is)."""
+    onnx = importlib.import_module("onnx")
+    return onnx.load(str(file), load_external_data=False)
+
+
 def _file_info(graph: Any, file: Path) -> dict[str, Any]:
     return {
         "path": str(file),
         "sha256": _sha256(file),
-        "external_data": [p.name for p in graph_file.external_files(graph, file.parent)],
+        "external_data": [p.name for p in graph_file.external_files(_bare(file), file.parent)],
         "producer": {"name": graph.producer_name, "version": graph.producer_version},
         "opsets": {imp.domain or "ai.onnx": int(imp.version) for imp in graph.opset_import},
         "exporter_hints": {
@@ -335,12 +341,13 @@ class _ReadGraph:
     shape: list[int | None]
     out_layout: str
     size: tuple[int, int] | None
+    output_index: int
 
     def model(self, net: nn.Module, num_classes: int, classes: Any, what: str) -> GraphModel:
         """``net`` (converted, or the runtime) in the graph's pipeline."""
         return GraphModel(
             net, num_classes, convention=self.convention, layout=self.out_layout,
-            classes=classes, batch=self.shape[0], what=what,
+            classes=classes, batch=self.shape[0], what=what, output_index=self.output_index,
         )  # fmt: skip
 
     def describe(self, policy: str) -> dict[str, Any]:
@@ -378,6 +385,7 @@ def _read(
         shape=shape,
         out_layout=given_layout or _runtime.output_layout(graph_file.output_shape(graph, names[1])),
         size=_fixed_size(shape, convention.layout),
+        output_index=[o.name for o in graph.graph.output].index(names[1]),
     )
 
 

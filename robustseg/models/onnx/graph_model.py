@@ -54,6 +54,8 @@ class GraphModel(SegModel):
         classes: a class map from the graph's classes, or ``None``.
         batch: the graph's static batch size, or ``None`` (dynamic).
         what: how errors name the graph.
+        output_index: the position of the logits among the graph's outputs (a converted
+            graph with several outputs returns them all).
     """
 
     def __init__(
@@ -66,11 +68,12 @@ class GraphModel(SegModel):
         classes: ClassMap | None,
         batch: int | None,
         what: str,
+        output_index: int = 0,
     ) -> None:
         super().__init__(num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), check_inputs=False)
         self.net = net
         self.convention, self.layout, self.batch, self.what = convention, layout, batch, what
-        self.classes = classes
+        self.classes, self.output_index = classes, output_index
 
     def raw(self, x01: torch.Tensor) -> torch.Tensor:
         """The graph's own logits ``[B, M, h, w]`` of images in [0, 1]."""
@@ -82,7 +85,10 @@ class GraphModel(SegModel):
                     hint=f"use a batch size that is a multiple of {self.batch}",
                 )
             return torch.cat([self.raw(part) for part in x01.split(self.batch)])
-        return to_nchw(self.net(self.convention.to_graph(x01)), self.layout, self.what)
+        output = self.net(self.convention.to_graph(x01))
+        if isinstance(output, (list, tuple)):
+            output = output[self.output_index]
+        return to_nchw(output, self.layout, self.what)
 
     def predict(self, x_normalized: torch.Tensor) -> torch.Tensor:
         """Dataset-class logits (the class map applied, the channel count checked)."""
