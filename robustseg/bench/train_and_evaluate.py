@@ -109,15 +109,20 @@ def train_one(
         "best_val_miou": outcome.best_metric,
         "checkpoint": (store.train_dir(train_hash).relative_to(store.root) / BEST).as_posix(),
     }
-    describe = getattr(model, "describe", None)
-    if callable(describe):  # where the model came from (the onnx entry: file, parity, ...)
-        record["model_info"] = json_ready(describe())
+    record.update(_model_info(model))
     if worker is not None:
         record["worker"] = worker
     if _dist.is_main():
         store.finish_training(train_hash, record)
     _dist.barrier()
     return record
+
+
+def _model_info(model: torch.nn.Module) -> dict[str, Any]:
+    """``{"model_info": model.describe()}`` where the model describes where it came from (the
+    ``onnx`` entry: its file, converter, parity), else nothing."""
+    describe = getattr(model, "describe", None)
+    return {"model_info": json_ready(describe())} if callable(describe) else {}
 
 
 def load_trained(prep: PreparedGrid, store: BenchStore, record: dict[str, Any]) -> torch.nn.Module:

@@ -248,10 +248,8 @@ def from_onnx(
         check_inputs: validate every input batch.
 
     Raises:
-        ConfigError: a bad argument or convention, a layout the input shape contradicts,
-            several inputs / outputs without a name, onnx not installed.
-        CheckpointError: a bad file (missing, not ONNX, truncated, external data missing,
-            invalid), a graph the converter cannot handle, a parity failure (with numbers).
+        ConfigError: a bad argument, convention or layout, several inputs / outputs and no name.
+        CheckpointError: a bad file, a graph the converter cannot handle, a parity failure.
     """
     check_positive_int(num_classes, "num_classes")
     for name, value, choices in (
