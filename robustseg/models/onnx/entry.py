@@ -223,7 +223,7 @@ def from_onnx(
     layer_aliases: Mapping[str, str] | None = None,
     check_inputs: bool = True,
 ) -> OnnxModel:
-    """An ONNX file as a :class:`SegModel` (docs/models.md, "onnx", has the whole story).
+    """An ONNX file as a :class:`SegModel` (docs/own-data.md, "A deployed ONNX file", has the whole story).
 
     Args:
         path: the ``.onnx`` file (external-data files next to it).
