@@ -55,6 +55,10 @@ class NumericalError(RobustSegError, ArithmeticError):
     """A model output or a training loss is NaN or infinite, so a score would be meaningless."""
 
 
+class ExportError(RobustSegError):
+    """An exported file (ONNX) could not be made, or does not compute what the model does."""
+
+
 class MissingDependencyError(RobustSegError, ImportError):
     """An optional dependency is needed for the requested feature but not installed."""
 

@@ -43,8 +43,8 @@ FLOORS = (
     ("attacks",),
     ("defenses",),
     ("engine",),
-    # certificates / evaluate corruptions / single runs / run dirs
-    ("certify", "corruptions", "inspection", "rundir"),
+    # certificates / evaluate corruptions / deployment files / single runs / run dirs
+    ("certify", "corruptions", "export", "inspection", "rundir"),
     ("bench",),
     ("report",),
     ("cli", "testing"),
