@@ -31,6 +31,7 @@ _COMMANDS = (
     "robustseg.cli.eval",
     "robustseg.cli.attack",
     "robustseg.cli.certify",
+    "robustseg.cli.export",
 )
 
 app = typer.Typer(

@@ -53,7 +53,7 @@ def _choice(argument: str, value: object, choices: tuple[str, ...]) -> str:
     if text not in choices:
         raise ConfigError(
             f"Expected `{argument}` to be one of {', '.join(choices)}, but got {value!r}",
-            hint=f"e.g. {argument}={choices[-1]} for a camera pipeline that gives them so",
+            hint="say how the camera pipeline hands over its images",
         )
     return str(text)
 

@@ -228,20 +228,17 @@ def export_onnx(
     """Export ``model`` to the ONNX file ``out``, checked against torch before it is in place.
 
     Args:
-        model: a :class:`~robustseg.models.SegModel` (exported in eval mode; its own mode is
-            restored after).
-        out: the ``.onnx`` file to write (folders are created; an existing file is replaced
-            only by a checked export).
+        model: a :class:`~robustseg.models.SegModel` (exported in eval mode, then restored).
+        out: the ``.onnx`` file (an existing one is replaced only by a checked export).
         opset: the ONNX opset.
         dynamic: free batch, height and width; ``False`` fixes them to the probe's.
-        value_range, channels, layout: the input convention
-            (:class:`~robustseg.export.convention.InputConvention`).
+        value_range, channels, layout: the input convention (:class:`InputConvention`).
         image_size: ``(height, width)`` of the probe (and of a static graph's input).
         exporter: ``"legacy"`` (TorchScript-based) or ``"dynamo"`` (torch.export-based).
-        check_parity: compare onnxruntime's logits with the model's before writing.
-        tolerance: the largest absolute logit difference accepted.
-        class_names: the class names to record (``None``: none recorded).
-        source: ``{"checkpoint": path, "sha256": digest}`` of the model's checkpoint.
+        check_parity, tolerance: compare onnxruntime's logits with the model's before
+            writing, accepting at most ``tolerance`` of absolute difference.
+        class_names, source: the class names and the checkpoint (``{"checkpoint": path,
+            "sha256": digest}``) to record.
 
     Returns:
         The :class:`ExportReport`.
@@ -252,60 +249,98 @@ def export_onnx(
             than ``tolerance`` (the numbers and the tolerance named; nothing is written).
         MissingDependencyError: onnx or onnxruntime is not installed.
     """
-    onnx = require("onnx")
     convention = InputConvention(value_range, channels, layout)
-    opset = check_int("opset", opset, minimum=7)
-    exporter = _check_choice("exporter", exporter, EXPORTERS)
-    tolerance = check_nonnegative_float("tolerance", tolerance)
-    size = _size(image_size)
-    axes = _axes(convention, dynamic)
-    spec = model_spec(model)
-    props = {
+    job = _Job(
+        model=model,
+        out=Path(out),
+        convention=convention,
+        opset=check_int("opset", opset, minimum=7),
+        exporter=_check_choice("exporter", exporter, EXPORTERS),
+        axes=_axes(convention, dynamic),
+        probes=_probes(_size(image_size), dynamic),
+        tolerance=check_nonnegative_float("tolerance", tolerance) if check_parity else None,
+        props=_props(model, convention, class_names, source),
+    )
+    t0 = time.perf_counter()
+    with eval_mode(model), unchecked_inputs(model):
+        parity = job.run()
+    return ExportReport(
+        path=Path(out), sha256=file_sha256(out), opset=job.opset, exporter=job.exporter,
+        dynamic_axes=job.axes, convention=convention, parity=parity,
+        seconds=time.perf_counter() - t0, source=dict(source or {}),
+    )  # fmt: skip
+
+
+def _props(
+    model: nn.Module,
+    convention: InputConvention,
+    class_names: Sequence[str] | None,
+    source: Mapping[str, Any] | None,
+) -> dict[str, str]:
+    """The metadata properties of the export (:mod:`robustseg.export.metadata`)."""
+    return {
         **convention.metadata(),
         **export_props(
             num_classes=int(getattr(model, "num_classes", 0)),
             class_names=class_names,
             source=source or {"checkpoint": None, "sha256": None},
-            spec=spec,
+            spec=model_spec(model),
         ),
     }
-    t0 = time.perf_counter()
-    probes = _probes(size, dynamic)
-    parity: list[Parity] = []
-    deployed = DeployedModel(model, convention)
 
-    def write(tmp: Path) -> None:
-        example = convention.from_robustseg(probes[0]).to(_device(model))
+
+@dataclass
+class _Job:
+    """One export: trace into a temporary file, record the metadata, check, put in place."""
+
+    model: nn.Module
+    out: Path
+    convention: InputConvention
+    opset: int
+    exporter: str
+    axes: dict[str, dict[int, str]]
+    probes: list[torch.Tensor]
+    tolerance: float | None
+    props: dict[str, str]
+
+    def run(self) -> Parity | None:
+        """Write the checked file (the model in eval mode, its input checks off)."""
+        reference = _reference(self.model, self.probes) if self.tolerance is not None else []
+        parity: list[Parity | None] = []
+        atomic_write(self.out, lambda tmp: parity.append(self.write(tmp, reference)))
+        return parity[0]
+
+    def write(self, tmp: Path, reference: list[np.ndarray]) -> Parity | None:
+        """Export into ``tmp`` and check it; raise to leave nothing behind."""
+        onnx = require("onnx")
+        example = self.convention.from_robustseg(self.probes[0]).to(_device(self.model))
         try:
-            _trace(deployed, example, tmp, opset, exporter, axes)
+            _trace(DeployedModel(self.model, self.convention), example, tmp, self.opset,
+                   self.exporter, self.axes)  # fmt: skip
         except Exception as exc:  # the exporters raise many types; the message is the news
+            first = str(exc).splitlines()[0] if str(exc) else ""
             raise ExportError(
-                f"torch's {exporter} ONNX exporter failed on {type(model).__name__} at opset "
-                f"{opset}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+                f"torch's {self.exporter} ONNX exporter failed on {type(self.model).__name__} "
+                f"at opset {self.opset}: {type(exc).__name__}: {first}",
                 hint="try the other --exporter or another --opset",
             ) from exc
         graph = onnx.load(os.fspath(tmp))
-        set_props(graph, props)
-        _name_axes(graph, axes)
+        set_props(graph, self.props)
+        _name_axes(graph, self.axes)
         onnx.save(graph, os.fspath(tmp))
-        if check_parity:
-            inputs = [convention.from_robustseg(p).numpy().astype(np.float32) for p in probes]
-            try:
-                got = run_file(tmp, inputs, label=f"the export for {out}")
-            except CheckpointError as exc:
-                raise ExportError(f"{exc.message}; nothing was written", hint=exc.hint) from None
-            parity.append(compare(got, reference, [i.shape for i in inputs], tolerance=tolerance))
-            if not parity[0].passed:
-                raise _refuse(parity[0], Path(out))
+        return None if self.tolerance is None else self.check(tmp, reference)
 
-    with eval_mode(model), unchecked_inputs(model):
-        reference = _reference(model, probes) if check_parity else []
-        atomic_write(out, write)
-    return ExportReport(
-        path=Path(out), sha256=file_sha256(out), opset=opset, exporter=exporter,
-        dynamic_axes=axes, convention=convention, parity=parity[0] if parity else None,
-        seconds=time.perf_counter() - t0, source=dict(source or {}),
-    )  # fmt: skip
+    def check(self, tmp: Path, reference: list[np.ndarray]) -> Parity:
+        """The file's parity with the torch logits; refused beyond the tolerance."""
+        inputs = [self.convention.from_robustseg(p).numpy().astype(np.float32) for p in self.probes]
+        try:
+            got = run_file(tmp, inputs, label=f"the export for {self.out}")
+        except CheckpointError as exc:
+            raise ExportError(f"{exc.message}; nothing was written", hint=exc.hint) from None
+        parity = compare(got, reference, [i.shape for i in inputs], tolerance=self.tolerance)
+        if not parity.passed:
+            raise _refuse(parity, self.out)
+        return parity
 
 
 def _device(model: nn.Module) -> torch.device:

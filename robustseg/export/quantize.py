@@ -266,19 +266,8 @@ def quantize_onnx(
     float_logits = run_file(source, inputs[:_PARITY_BATCHES] if not images else inputs)
     fmt = quant_format if mode == "static" else None
     settings = {"per_channel": per_channel, "quant_format": quant_format, "src": source}
-    with tempfile.TemporaryDirectory(prefix=".quantize.", dir=Path(out).parent) as folder:
-        prepared, preprocessed = _preprocess(source, Path(folder))
-        name = _input_name(prepared)
-        reader = _reader(name, inputs) if mode == "static" else None
-
-        def write(tmp: Path) -> None:
-            _quantize(mode, prepared, tmp, reader, settings)
-            onnx = require("onnx")
-            graph = onnx.load(os.fspath(tmp))
-            set_props(graph, {**props, QUANTIZATION_KEY: json_text({"mode": mode, "format": fmt})})
-            onnx.save(graph, os.fspath(tmp))
-
-        atomic_write(out, write)
+    props = {**props, QUANTIZATION_KEY: json_text({"mode": mode, "format": fmt})}
+    preprocessed = _write_int8(source, Path(out), mode, inputs, props, settings)
     compared = inputs[: len(float_logits)]
     got = run_file(out, compared)
     parity = compare(got, float_logits, [c.shape for c in compared], tolerance=None)
@@ -288,6 +277,30 @@ def quantize_onnx(
         num_calibration=sum(len(i) for i in images) if mode == "static" else 0,
         parity=parity, seconds=time.perf_counter() - t0,
     )  # fmt: skip
+
+
+def _write_int8(
+    source: Path,
+    out: Path,
+    mode: str,
+    inputs: list[np.ndarray],
+    props: dict[str, str],
+    settings: dict[str, Any],
+) -> bool:
+    """Quantise ``source`` into ``out`` atomically; whether ``quant_pre_process`` prepared it."""
+    onnx = require("onnx")
+    with tempfile.TemporaryDirectory(prefix=".quantize.", dir=out.parent) as folder:
+        prepared, preprocessed = _preprocess(source, Path(folder))
+        reader = _reader(_input_name(prepared), inputs) if mode == "static" else None
+
+        def write(tmp: Path) -> None:
+            _quantize(mode, prepared, tmp, reader, settings)
+            graph = onnx.load(os.fspath(tmp))
+            set_props(graph, props)
+            onnx.save(graph, os.fspath(tmp))
+
+        atomic_write(out, write)
+    return preprocessed
 
 
 def _input_name(path: Path) -> str:
