@@ -65,6 +65,7 @@ from robustseg.bench._config_values import (
 )
 from robustseg.bench.certify_settings import parse_certify
 from robustseg.bench.components import ComponentSpec
+from robustseg.bench.export_settings import parse_export
 from robustseg.validation import (
     check_int,
     check_seed,
@@ -141,6 +142,10 @@ class BenchConfig:
             ``n``, ``alpha``, ``radii``, ``correction``): one cell per training and sigma,
             certified by ``segcertify`` at every radius (see
             :mod:`robustseg.bench.certify_settings`); ``None`` (default): no such family.
+        export: write each training's best checkpoint as an ONNX file (and an INT8 copy)
+            under ``OUT/exports`` (``true`` or a table, see
+            :mod:`robustseg.bench.export_settings`); ``None`` (default): none. It changes no
+            score, so it is no part of the config hash or of any cache key.
 
     Raises:
         ConfigError: an unknown key or a bad value, naming the key.
@@ -178,6 +183,7 @@ class BenchConfig:
     corruptions: Annotated[tuple[str, ...], field_check(parse_corruptions)] = ()
     severities: Annotated[tuple[int, ...], field_check(parse_severities)] = (1, 2, 3, 4, 5)
     certify: Annotated[Mapping[str, Any] | None, field_check(parse_certify, optional=True)] = None
+    export: Annotated[Mapping[str, Any] | None, field_check(parse_export, optional=True)] = None
 
     @property
     def runs_diagnostics(self) -> bool:

@@ -174,9 +174,10 @@ def _train_settings(config: BenchConfig, *, device: str) -> dict[str, Any]:
     return train.hashed()
 
 
-#: Config keys that do not change any result: where results are written, and the memory
-#: budget of evaluation (micro-batching scores each image alone, at any batch size).
-UNHASHED_KEYS = ("out", "max_memory")
+#: Config keys that do not change any result: where results are written, the memory
+#: budget of evaluation (micro-batching scores each image alone, at any batch size), and
+#: the ONNX files written beside them.
+UNHASHED_KEYS = ("out", "max_memory", "export")
 
 
 def config_hash(config: BenchConfig) -> str:

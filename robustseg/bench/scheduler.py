@@ -162,6 +162,16 @@ class Scheduler:
 
     # ------------------------------------------------------------------ units
     def _training(self, model_spec: ComponentSpec, defense_spec: ComponentSpec) -> Any:
+        record = self._trained(model_spec, defense_spec)
+        if record is None or not self.prep.config.export:
+            return record
+        from robustseg.bench.exports import ensure_export
+
+        return _dist.run_on_main(partial(ensure_export, self.prep, self.store, record))
+
+    def _trained(self, model_spec: ComponentSpec, defense_spec: ComponentSpec) -> Any:
+        """The record of a finished training: cached, trained now, or ``None`` while
+        another worker trains it."""
         train_hash = self.prep.keys.train_hash(model_spec, defense_spec)
         done = partial(self.store.training_record, train_hash)
         record = _dist.run_on_main(done)

@@ -17,6 +17,8 @@
       cache/cells/<cell-hash>.universal.png  a universal cell's perturbation, amplified
       cache/claims/               the claims of workers sharing OUT
       cache/workers/<worker>.jsonl  what each worker computed
+      exports/<model>__<defense>.onnx (+ .int8.onnx)  with the bench's `export` key: each
+                                  training's best checkpoint as ONNX (and INT8)
 
 No record holds the output path: a results directory can be copied or moved. Every cached
 file records a digest, checked where it is read (:mod:`robustseg.rundir.store`,
@@ -25,6 +27,7 @@ file records a digest, checked where it is read (:mod:`robustseg.rundir.store`,
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from robustseg.errors import ConfigError
@@ -35,6 +38,7 @@ __all__ = ["METRICS_LOG", "RESULTS_FILE", "RunDir"]
 RESULTS_FILE = "results.json"
 #: The engine's per-epoch log in a training's folder.
 METRICS_LOG = "metrics.jsonl"
+_SAFE = re.compile(r"[^A-Za-z0-9._=-]+")
 
 
 class RunDir:
@@ -134,6 +138,17 @@ class RunDir:
     def universal_png(self, cell_hash: str) -> Path:
         """Where the perturbation of a universal cell is saved, amplified to be visible."""
         return self.cells / f"{cell_hash}.universal.png"
+
+    def export_file(self, model: str, defense: str, *, int8: bool = False) -> Path:
+        """Where a training's ONNX export goes (its INT8 copy with ``int8``); characters
+        other than letters, digits and ``._=-`` in the labels become ``_``.
+
+        Example:
+            >>> RunDir(Path("r")).export_file("segformer", "hidden-at", int8=True).as_posix()
+            'r/exports/segformer__hidden-at.int8.onnx'
+        """
+        stem = _SAFE.sub("_", f"{model}__{defense}")
+        return self.root / "exports" / (stem + (".int8.onnx" if int8 else ".onnx"))
 
     def worker_log(self, worker: str) -> Path:
         """The log of what one worker computed (``/`` in its name becomes ``_``)."""

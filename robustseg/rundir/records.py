@@ -208,7 +208,14 @@ def certified_key(model: str, defense: str, sigma: float, radius: float | None =
 
 @dataclass
 class TrainingRecord(_Record):
-    """One trained (model, defense)."""
+    """One trained (model, defense).
+
+    Attributes:
+        export: with the bench's ``export`` key, its ONNX file (``path`` relative to the
+            output directory, ``sha256``, ``source_sha256`` of the checkpoint, ``settings``,
+            ``parity``, and ``int8`` with its own ``path``, ``sha256`` and ``parity``);
+            ``None`` (left out of the dict) without.
+    """
 
     model: str
     defense: str
@@ -217,6 +224,15 @@ class TrainingRecord(_Record):
     epochs: int
     best_val_miou: float | None
     checkpoint: str
+    export: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (without ``export`` when there is none, as before the
+        key existed)."""
+        data = asdict(self)
+        if data["export"] is None:
+            del data["export"]
+        return data
 
 
 @dataclass
