@@ -30,6 +30,7 @@ nav:
   - Library use: library.md
   - Corruptions: corruptions.md
   - Certified segmentation: certify.md
+  - Export to ONNX: export.md
   - Reliability and security: reliability.md
   - Distributed and workers: distributed.md
   - Reference:

@@ -216,6 +216,7 @@ def test_to_dict_of_the_default_run_holds_every_key() -> None:
         "corruptions": [],
         "severities": [1, 2, 3, 4, 5],
         "certify": None,  # no part of the config hash while None
+        "export": None,  # no part of the config hash (it changes no score)
     }
     # Every field, at its default or not: no key is left out.
     names = [f.name for f in dataclasses.fields(BenchConfig)]
