@@ -221,6 +221,10 @@ class TrainingRecord(_Record):
     Attributes:
         model_info: the model's ``describe()`` where it has one (the ``onnx`` entry: its
             file, sha256, converter, parity, input convention), else ``None``.
+        export: with the bench's ``export`` key, its ONNX file (``path`` relative to the
+            output directory, ``sha256``, ``source_sha256`` of the checkpoint, ``settings``,
+            ``parity``, and ``int8`` with its own ``path``, ``sha256`` and ``parity``);
+            ``None`` (left out of the dict) without.
     """
 
     model: str
@@ -231,6 +235,15 @@ class TrainingRecord(_Record):
     best_val_miou: float | None
     checkpoint: str
     model_info: dict[str, Any] | None = None
+    export: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (without ``export`` when there is none, as before the
+        key existed)."""
+        data = asdict(self)
+        if data["export"] is None:
+            del data["export"]
+        return data
 
 
 @dataclass
