@@ -223,7 +223,7 @@ def from_onnx(
     layer_aliases: Mapping[str, str] | None = None,
     check_inputs: bool = True,
 ) -> OnnxModel:
-    """An ONNX file as a :class:`SegModel` (docs/own-data.md, "A deployed ONNX file", has the whole story).
+    """An ONNX file as a :class:`SegModel` (docs/own-data.md: "A deployed ONNX file").
 
     Args:
         path: the ``.onnx`` file (external-data files next to it).
