@@ -1,0 +1,1 @@
+"""Deployed ONNX graphs: load, convert to torch, score on onnxruntime."""

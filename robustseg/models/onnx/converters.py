@@ -1,0 +1,281 @@
+"""robustseg's own onnx2torch converters, for the ops onnx2torch lacks or gets wrong.
+
+What current exporters write and onnx2torch 1.5 does not convert (found by exporting SegFormer,
+DeepLabV3, PSPNet and Unet at opsets 16-18 with the legacy and the dynamo exporter):
+
+- ``LayerNormalization`` v17: onnx2torch sizes ``nn.LayerNorm`` from the input's inferred
+  shape, which is ``[0]`` on a dynamic axis; here the shape is taken from the input at run time.
+- ``Resize`` v18 / v19 (new ``axes``, ``antialias``, ``keep_aspect_ratio_policy`` attributes).
+- ``ReduceMean``, ``ReduceMax``, ... v18 (the axes moved from an attribute to an input).
+- ``Reshape`` with ``allowzero=1`` (the dynamo exporter writes it; a 0 in the shape is then
+  a zero-sized axis, not "keep this axis").
+- Versions that only widened the accepted types (``GreaterOrEqual`` v16, ``Constant`` v19,
+  ``Reshape`` v19, ...): onnx2torch's converter of the previous version is reused.
+
+:func:`register_converters` adds them once; calling it again does nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["register_converters"]
+
+# (op, version that only widened types) -> the earlier version whose converter still fits.
+_SAME_AS_EARLIER = {
+    ("Constant", 19): 13,
+    ("Constant", 21): 13,
+    ("GreaterOrEqual", 16): 12,
+    ("LessOrEqual", 16): 12,
+    ("Identity", 19): 16,
+    ("Identity", 21): 16,
+    ("Shape", 19): 15,
+    ("Shape", 21): 15,
+    ("Cast", 19): 13,
+    ("Cast", 21): 13,
+    ("Transpose", 21): 13,
+    ("Flatten", 21): 13,
+    ("Unsqueeze", 21): 13,
+    ("Equal", 19): 13,
+}
+_REDUCE_V18 = {
+    "ReduceMean": torch.mean,
+    "ReduceMax": torch.amax,
+    "ReduceMin": torch.amin,
+    "ReduceProd": None,
+    "ReduceL1": lambda x, dim, keepdim: x.abs().sum(dim=dim, keepdim=keepdim),
+    "ReduceL2": lambda x, dim, keepdim: x.square().sum(dim=dim, keepdim=keepdim).sqrt(),
+    "ReduceLogSum": lambda x, dim, keepdim: x.sum(dim=dim, keepdim=keepdim).log(),
+    "ReduceLogSumExp": torch.logsumexp,
+    "ReduceSumSquare": lambda x, dim, keepdim: x.square().sum(dim=dim, keepdim=keepdim),
+}
+_done = False
+
+
+def set_converter(op_type: str, version: int, converter: Callable[..., Any]) -> None:
+    """Register ``converter`` for ``op_type`` at ``version`` in onnx2torch, replacing any.
+
+    onnx2torch's public ``add_converter`` refuses to replace a converter, and the
+    LayerNormalization v17 one must be replaced, so this writes its registry directly.
+    """
+    from onnx2torch.node_converters import registry
+
+    key = registry.OperationDescription(domain="", operation_type=op_type, version=version)
+    registry._CONVERTER_REGISTRY[key] = converter
+
+
+def _result(module: nn.Module, node: Any, inputs: Sequence[str] | None = None) -> Any:
+    from onnx2torch.utils.common import OnnxMapping, OperationConverterResult
+
+    mapping = OnnxMapping(
+        inputs=tuple(node.input_values if inputs is None else inputs),
+        outputs=tuple(node.output_values),
+    )
+    return OperationConverterResult(torch_module=module, onnx_mapping=mapping)
+
+
+def _initializer(graph: Any, name: str) -> torch.Tensor | None:
+    tensor = graph.initializers.get(name) if name else None
+    return None if tensor is None else tensor.to_torch()
+
+
+class LayerNorm(nn.Module):
+    """ONNX ``LayerNormalization``: normalise over the input's axes from ``axis`` on.
+
+    The normalised shape is read from the input at run time (dynamic axes stay dynamic); the
+    scale and bias, when they are initializers, are parameters of this module.
+    """
+
+    def __init__(
+        self, axis: int, eps: float, weight: torch.Tensor | None, bias: torch.Tensor | None
+    ) -> None:
+        super().__init__()
+        self.axis, self.eps = axis, eps
+        self.weight = None if weight is None else nn.Parameter(weight.clone())
+        self.bias = None if bias is None else nn.Parameter(bias.clone())
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        weight: torch.Tensor | None = None,
+        bias: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Layer-normalised ``x`` (``weight``/``bias`` given when they are graph values)."""
+        shape = x.shape[self.axis :]
+        weight = self.weight if weight is None else weight
+        bias = self.bias if bias is None else bias
+        weight = None if weight is None else weight.expand(shape)
+        bias = None if bias is None else bias.expand(shape)
+        return F.layer_norm(x, shape, weight, bias, self.eps)
+
+
+def _layer_norm(node: Any, graph: Any) -> Any:
+    names = list(node.input_values) + [""] * (3 - len(node.input_values))
+    if any(node.output_values[1:]):
+        raise NotImplementedError("LayerNormalization's Mean / InvStdDev outputs")
+    weight, bias = _initializer(graph, names[1]), _initializer(graph, names[2])
+    attributes = node.attributes
+    axis, eps = attributes.get("axis", -1), attributes.get("epsilon", 1e-5)
+    if weight is not None and (bias is not None or not names[2]):
+        return _result(LayerNorm(axis, eps, weight, bias), node, [names[0]])
+    return _result(LayerNorm(axis, eps, None, None), node)
+
+
+class ReduceV18(nn.Module):
+    """ONNX ``Reduce*`` from opset 18 on, where the axes are an (optional) input."""
+
+    def __init__(self, op_type: str, keepdims: bool, noop_with_empty_axes: bool) -> None:
+        super().__init__()
+        self.op_type, self.keepdims, self.noop = op_type, keepdims, noop_with_empty_axes
+
+    def forward(self, x: torch.Tensor, axes: torch.Tensor | None = None) -> torch.Tensor:
+        """``x`` reduced over ``axes`` (all axes when none are given, unless a no-op)."""
+        if axes is None or axes.numel() == 0:
+            if self.noop:
+                return x
+            dims = list(range(x.dim()))
+        else:
+            dims = sorted(int(a) % x.dim() for a in axes.reshape(-1).tolist())
+        if self.op_type == "ReduceProd":
+            for dim in reversed(dims):
+                x = x.prod(dim=dim, keepdim=self.keepdims)
+            return x
+        reduce = _REDUCE_V18[self.op_type]
+        assert reduce is not None
+        result: torch.Tensor = reduce(x, dim=dims, keepdim=self.keepdims)
+        return result
+
+
+def _reduce_v18(node: Any, graph: Any) -> Any:
+    del graph
+    attributes = node.attributes
+    module = ReduceV18(
+        node.operation_type,
+        bool(attributes.get("keepdims", 1)),
+        bool(attributes.get("noop_with_empty_axes", 0)),
+    )
+    return _result(module, node)
+
+
+_LINEAR_MODES = {1: "linear", 2: "bilinear", 3: "trilinear"}
+
+
+def _torch_mode(attributes: dict[str, Any]) -> tuple[str, bool | None]:
+    """torch's ``interpolate`` mode and ``align_corners`` for a Resize node's attributes.
+
+    Raises:
+        NotImplementedError: a combination torch's interpolation does not reproduce.
+    """
+    mode = attributes.get("mode", "nearest")
+    transform = attributes.get("coordinate_transformation_mode", "half_pixel")
+    if attributes.get("antialias", 0) or attributes.get("exclude_outside", 0):
+        raise NotImplementedError("Resize with antialias or exclude_outside")
+    if attributes.get("keep_aspect_ratio_policy", "stretch") != "stretch":
+        raise NotImplementedError("Resize with keep_aspect_ratio_policy other than stretch")
+    if mode == "nearest":
+        nearest = attributes.get("nearest_mode", "round_prefer_floor")
+        if transform == "asymmetric" and nearest == "floor":
+            return "nearest", None
+        if transform in ("half_pixel", "pytorch_half_pixel") and nearest == "round_prefer_ceil":
+            return "nearest-exact", None
+        raise NotImplementedError(f"nearest Resize with {transform} / {nearest}")
+    if mode in ("linear", "cubic") and transform in ("half_pixel", "pytorch_half_pixel"):
+        return mode, False
+    if mode in ("linear", "cubic") and transform == "align_corners":
+        return mode, True
+    raise NotImplementedError(f"Resize mode {mode} with {transform}")
+
+
+class Resize(nn.Module):
+    """ONNX ``Resize`` (v11 to v19) on torch's ``interpolate``: nearest, (bi)linear, bicubic."""
+
+    def __init__(self, mode: str, align_corners: bool | None, axes: Sequence[int] | None) -> None:
+        super().__init__()
+        self.mode, self.align_corners = mode, align_corners
+        self.axes = None if axes is None else list(axes)
+
+    def _full(self, values: list[Any], rank: int, fill: Any) -> list[Any]:
+        if self.axes is None:
+            return values
+        full = [fill] * rank
+        for axis, value in zip(self.axes, values, strict=True):
+            full[axis % rank] = value
+        return full
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        roi: torch.Tensor | None = None,
+        scales: torch.Tensor | None = None,
+        sizes: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``x`` resized to ``sizes`` or by ``scales`` over its spatial axes."""
+        del roi  # only read by tf_crop_and_resize, which _torch_mode refuses
+        mode = self.mode
+        if mode in ("linear", "cubic"):
+            mode = _LINEAR_MODES[x.dim() - 2] if mode == "linear" else "bicubic"
+        if sizes is not None and sizes.numel():
+            full = self._full([int(s) for s in sizes.tolist()], x.dim(), None)
+            size = [int(s) if s is not None else x.shape[i] for i, s in enumerate(full)]
+            if size[:2] != list(x.shape[:2]):
+                raise NotImplementedError("Resize of the batch or channel axis")
+            return F.interpolate(x, size=size[2:], mode=mode, align_corners=self.align_corners)
+        assert scales is not None and scales.numel(), "Resize without scales or sizes"
+        factors = self._full([float(s) for s in scales.tolist()], x.dim(), 1.0)
+        if factors[:2] != [1.0, 1.0]:
+            raise NotImplementedError("Resize of the batch or channel axis")
+        return F.interpolate(
+            x, scale_factor=factors[2:], mode=mode, align_corners=self.align_corners
+        )
+
+
+def _resize(node: Any, graph: Any) -> Any:
+    del graph
+    mode, align_corners = _torch_mode(node.attributes)
+    return _result(Resize(mode, align_corners, node.attributes.get("axes")), node)
+
+
+class Reshape(nn.Module):
+    """ONNX ``Reshape``; with ``allowzero`` a 0 in the shape is a zero-sized axis."""
+
+    def __init__(self, allowzero: bool) -> None:
+        super().__init__()
+        self.allowzero = allowzero
+
+    def forward(self, x: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
+        """``x`` reshaped to ``shape`` (0 copies the input's axis unless ``allowzero``)."""
+        sizes = [int(size) for size in shape.tolist()]
+        if not self.allowzero:
+            sizes = [x.shape[i] if size == 0 else size for i, size in enumerate(sizes)]
+        return torch.reshape(x, sizes)
+
+
+def _reshape(node: Any, graph: Any) -> Any:
+    del graph
+    return _result(Reshape(bool(node.attributes.get("allowzero", 0))), node)
+
+
+def register_converters() -> None:
+    """Add robustseg's converters to onnx2torch's registry (once; later calls do nothing)."""
+    global _done
+    if _done:
+        return
+    from onnx2torch.node_converters import registry
+
+    set_converter("LayerNormalization", 17, _layer_norm)
+    for version in (18, 19):
+        set_converter("Resize", version, _resize)
+    for version in (14, 19, 21):
+        set_converter("Reshape", version, _reshape)
+    for op_type in _REDUCE_V18:
+        set_converter(op_type, 18, _reduce_v18)
+    for op_type in ("ReduceMax", "ReduceMin"):
+        set_converter(op_type, 20, _reduce_v18)
+    for (op_type, version), earlier in _SAME_AS_EARLIER.items():
+        set_converter(op_type, version, registry.get_converter(op_type, earlier))
+    _done = True
