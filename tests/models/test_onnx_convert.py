@@ -12,10 +12,10 @@ pytest.importorskip("onnxruntime")
 
 import onnx
 from onnx import TensorProto, helper
+from onnx_exports import STATIC_HW, export, run_onnxruntime, tiny_model
 
 from robustseg.errors import CheckpointError
 from robustseg.models.onnx.to_torch import to_torch
-from tests.models.onnx_exports import STATIC_HW, export, run_onnxruntime, tiny_model
 
 # (opset, dynamo exporter); the dynamo exporter writes opset 18.
 EXPORTS = [(16, False), (17, False), (18, False), (18, True)]

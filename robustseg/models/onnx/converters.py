@@ -7,6 +7,8 @@ DeepLabV3, PSPNet and Unet at opsets 16-18 with the legacy and the dynamo export
   shape, which is ``[0]`` on a dynamic axis; here the shape is taken from the input at run time.
 - ``Resize`` v18 / v19 (new ``axes``, ``antialias``, ``keep_aspect_ratio_policy`` attributes).
 - ``ReduceMean``, ``ReduceMax``, ... v18 (the axes moved from an attribute to an input).
+- ``Conv`` whose weight is a graph value, not an initializer (a quantised graph's
+  ``DequantizeLinear`` output): onnx2torch only converts a Conv with initializer weights.
 - ``Reshape`` with ``allowzero=1`` (the dynamo exporter writes it; a 0 in the shape is then
   a zero-sized axis, not "keep this axis").
 - Versions that only widened the accepted types (``GreaterOrEqual`` v16, ``Constant`` v19,
@@ -260,6 +262,52 @@ def _reshape(node: Any, graph: Any) -> Any:
     return _result(Reshape(bool(node.attributes.get("allowzero", 0))), node)
 
 
+class Conv(nn.Module):
+    """ONNX ``Conv`` whose weight (and bias) are inputs of the node, computed in the graph."""
+
+    def __init__(self, attributes: dict[str, Any], spatial: int) -> None:
+        super().__init__()
+        if attributes.get("auto_pad", "NOTSET") not in ("NOTSET", "VALID"):
+            raise NotImplementedError("Conv with a computed weight and auto_pad SAME_*")
+        pads = list(attributes.get("pads", [0] * 2 * spatial))
+        # F.pad takes the last axis first: (left, right, top, bottom, ...).
+        ends = reversed(range(spatial))
+        self.pads = [p for axis in ends for p in (pads[axis], pads[axis + spatial])]
+        self.stride = list(attributes.get("strides", [1] * spatial))
+        self.dilation = list(attributes.get("dilations", [1] * spatial))
+        self.groups = int(attributes.get("group", 1))
+        self.conv = {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}[spatial]
+
+    def forward(
+        self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The convolution of ``x`` with ``weight`` (zero padding as the node's pads)."""
+        x = F.pad(x, self.pads)
+        conv = self.conv
+        result: torch.Tensor = conv(x, weight, bias, self.stride, 0, self.dilation, self.groups)
+        return result
+
+
+def _conv(original: Callable[..., Any]) -> Callable[..., Any]:
+    """onnx2torch's Conv converter, or :class:`Conv` where the weight is not an initializer."""
+
+    def convert(node: Any, graph: Any) -> Any:
+        names = node.input_values
+        if all(name in graph.initializers for name in names[1:] if name):
+            return original(node, graph)
+        spatial = len(node.attributes.get("kernel_shape", [])) or _rank(graph, names) - 2
+        return _result(Conv(node.attributes, spatial), node)
+
+    return convert
+
+
+def _rank(graph: Any, names: Sequence[str]) -> int:
+    info = graph.value_info.get(names[1]) or graph.value_info.get(names[0])
+    if info is None or not info.type.tensor_type.HasField("shape"):
+        raise NotImplementedError("Conv with a computed weight of unknown rank")
+    return len(info.type.tensor_type.shape.dim)
+
+
 def register_converters() -> None:
     """Add robustseg's converters to onnx2torch's registry (once; later calls do nothing)."""
     global _done
@@ -272,6 +320,8 @@ def register_converters() -> None:
         set_converter("Resize", version, _resize)
     for version in (14, 19, 21):
         set_converter("Reshape", version, _reshape)
+    for version in (1, 11):
+        set_converter("Conv", version, _conv(registry.get_converter("Conv", version)))
     for op_type in _REDUCE_V18:
         set_converter(op_type, 18, _reduce_v18)
     for op_type in ("ReduceMax", "ReduceMin"):

@@ -1,9 +1,12 @@
 """Float stand-ins for quantised ONNX graphs: fake quantisation with straight-through gradients.
 
 A quantised file converts to a float module whose forward rounds and clamps like
-onnxruntime's INT8 kernels and whose gradient is that of the dequantised float graph (the
-rounding and clamping pass the gradient through unchanged, the usual straight-through
-estimator). Integers are carried in float tensors.
+onnxruntime's INT8 kernels and whose gradient is that of the dequantised float graph: the
+rounding passes the gradient through unchanged (the straight-through estimator), the clamp
+to the integer range zeroes it outside the range, as ``torch.fake_quantize_per_tensor_affine``
+does. That clamp must keep its gradient: onnxruntime's quantiser removes a ``Relu`` before a
+``QuantizeLinear`` whose range starts at 0, so the clamp is the graph's ReLU. Integers are
+carried in float tensors.
 
 - QDQ format (``quantize_static(..., quant_format=QuantFormat.QDQ)``): ``QuantizeLinear`` /
   ``DequantizeLinear``, per tensor or per axis. A ``DequantizeLinear`` of an integer
@@ -68,11 +71,6 @@ def ste_round(x: torch.Tensor) -> torch.Tensor:
     return x + (torch.round(x) - x).detach()
 
 
-def ste_clamp(x: torch.Tensor, low: float, high: float) -> torch.Tensor:
-    """``clamp(x, low, high)`` with the gradient of the identity."""
-    return x + (x.clamp(low, high) - x).detach()
-
-
 def _along(values: torch.Tensor, axis: int, rank: int) -> torch.Tensor:
     """A per-axis ``values`` vector shaped to broadcast along ``axis`` of a rank-``rank`` tensor."""
     if values.dim() == 0 or values.numel() == 1:
@@ -104,7 +102,7 @@ class QuantizeLinear(nn.Module):
         q = ste_round(x / _along(scale, self.axis, x.dim()))
         if zero_point is not None:
             q = q + _along(zero_point, self.axis, x.dim()).to(q.dtype)
-        return ste_clamp(q, self.low, self.high)
+        return q.clamp(self.low, self.high)
 
 
 class DequantizeLinear(nn.Module):
@@ -141,7 +139,7 @@ class DequantizedWeight(nn.Module):
 
     def forward(self) -> torch.Tensor:
         """The weight on its quantisation grid (straight-through for fine-tuning)."""
-        q = ste_clamp(ste_round(self.weight / self.scale) + self.zero_point, self.low, self.high)
+        q = (ste_round(self.weight / self.scale) + self.zero_point).clamp(self.low, self.high)
         return (q - self.zero_point) * self.scale
 
 
@@ -183,7 +181,7 @@ class DynamicQuantizeLinear(nn.Module):
         scale = (high - low) / 255.0
         scale = torch.where(scale == 0, torch.ones_like(scale), scale)
         zero_point = torch.round(-low / scale).clamp(0, 255)
-        y = ste_clamp(ste_round(x / scale) + zero_point, 0, 255)
+        y = (ste_round(x / scale) + zero_point).clamp(0, 255)
         return y, scale, zero_point
 
 
@@ -203,7 +201,7 @@ class IntegerWeight(nn.Module):
         zero_point = self.zero_point
         if rank_axis is not None:
             zero_point = _along(zero_point, rank_axis, self.weight.dim())
-        weight = ste_clamp(ste_round(self.weight), self.low, self.high)
+        weight = ste_round(self.weight).clamp(self.low, self.high)
         return weight - zero_point
 
 
