@@ -23,10 +23,28 @@ ARCHES: dict[str, dict[str, Any]] = {
     "pspnet": {"name": "pspnet", **PSPNet.tiny_kwargs},
     "unet": {"name": "smp", **SMPModel.tiny_kwargs},
 }
-#: Architectures whose graphs hold their H, W fixed: PSPNet's adaptive pooling (the legacy
-#: exporter refuses dynamic H, W; the dynamo exporter's graph is only right at the export
-#: size). The dynamo exporter specialises transformers' SegFormer to its H, W as well.
-STATIC_HW = {("pspnet", False), ("pspnet", True), ("segformer", True)}
+#: The dynamic axes a graph can have, by (architecture, dynamo exporter); others: batch, H, W.
+#: PSPNet's adaptive pooling: the legacy exporter cannot export robustseg's PSPNet at all
+#: (adaptive_avg_pool2d of a padded input), the dynamo exporter's graph is only right at the
+#: export H, W. The dynamo exporter specialises
+#: transformers' SegFormer to its H, W.
+DYNAMIC_AXES: dict[tuple[str, bool], tuple[int, ...]] = {
+    ("pspnet", False): (),
+    ("pspnet", True): (0,),
+    ("segformer", True): (0,),
+}
+
+
+def dynamic_axes(arch: str, dynamo: bool) -> tuple[int, ...]:
+    """The axes of ``images`` that stay dynamic in this architecture's export."""
+    return DYNAMIC_AXES.get((arch, dynamo), (0, 2, 3))
+
+
+def sample_images(arch: str, dynamo: bool, seed: int = 1) -> torch.Tensor:
+    """Images with another batch size and H, W than the export's, where the graph allows."""
+    axes = dynamic_axes(arch, dynamo)
+    shape = (3 if 0 in axes else 1, 3, *((64, 48) if 2 in axes else (32, 32)))
+    return torch.rand(shape, generator=torch.Generator().manual_seed(seed))
 
 
 def tiny_model(arch: str, **overrides: Any) -> torch.nn.Module:
@@ -38,18 +56,24 @@ def tiny_model(arch: str, **overrides: Any) -> torch.nn.Module:
 
 
 def export(
-    model: torch.nn.Module, path: Path, *, opset: int, dynamo: bool, static_hw: bool = False
+    model: torch.nn.Module,
+    path: Path,
+    *,
+    opset: int,
+    dynamo: bool,
+    axes_kept: tuple[int, ...] = (0, 2, 3),
 ) -> Path:
     """Write ``model`` to ``path`` with input ``images`` and output ``logits`` (32 px).
 
-    The batch axis is dynamic; H and W too unless ``static_hw``.
+    ``axes_kept`` are the dynamic axes (batch, H, W by default).
     """
-    axes = {0: "batch"} if static_hw else {0: "batch", 2: "height", 3: "width"}
+    names = {0: "batch", 2: "height", 3: "width"}
+    axes = {axis: names[axis] for axis in axes_kept}
     with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
         warnings.simplefilter("ignore")
         if dynamo:
             auto = torch.export.Dim.AUTO
-            shapes = {"x": {axis: auto for axis in axes}}
+            shapes = {"x": {axis: auto for axis in axes} or None}
             program = torch.onnx.export(
                 model, (torch.rand(2, 3, 32, 32),), None, dynamo=True, opset_version=opset,
                 input_names=["images"], output_names=["logits"], dynamic_shapes=shapes,

@@ -12,7 +12,7 @@ pytest.importorskip("onnxruntime")
 
 import onnx
 from onnx import TensorProto, helper
-from onnx_exports import STATIC_HW, export, run_onnxruntime, tiny_model
+from onnx_exports import dynamic_axes, export, run_onnxruntime, sample_images, tiny_model
 
 from robustseg.errors import CheckpointError
 from robustseg.models.onnx.to_torch import to_torch
@@ -29,13 +29,8 @@ CASES = [
     )
     for arch in ("segformer", "deeplabv3", "pspnet", "unet")
     for opset, dynamo in EXPORTS
+    if arch != "pspnet" or dynamo  # the legacy exporter cannot export PSPNet (onnx_exports)
 ]  # fmt: skip
-
-
-def _input(arch: str, dynamo: bool) -> torch.Tensor:
-    """Another batch size and, where the graph allows, another H, W than the export's."""
-    size = (32, 32) if (arch, dynamo) in STATIC_HW else (64, 48)
-    return torch.rand(3, 3, *size, generator=torch.Generator().manual_seed(1))
 
 
 def _buffers_left(module: torch.fx.GraphModule) -> list[str]:
@@ -57,14 +52,13 @@ def _buffers_left(module: torch.fx.GraphModule) -> list[str]:
 def test_converted_graph_matches_onnxruntime_with_gradients(
     arch: str, opset: int, dynamo: bool, tmp_path: Path
 ) -> None:
-    static_hw = (arch, dynamo) in STATIC_HW
     path = export(tiny_model(arch), tmp_path / "m.onnx", opset=opset, dynamo=dynamo,
-                  static_hw=static_hw)  # fmt: skip
+                  axes_kept=dynamic_axes(arch, dynamo))  # fmt: skip
     module = to_torch(onnx.load(str(path)), source=str(path))
-    x = _input(arch, dynamo).requires_grad_(True)
+    x = sample_images(arch, dynamo).requires_grad_(True)
     logits = module(x)
     expected = run_onnxruntime(path, x)
-    assert logits.shape == expected.shape == (3, 2, *x.shape[-2:])
+    assert logits.shape == expected.shape == (len(x), 2, *x.shape[-2:])
     assert (logits.detach() - expected).abs().max() < 1e-4
     (logits * torch.randn_like(logits)).sum().backward()
     assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
