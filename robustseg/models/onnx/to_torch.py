@@ -18,6 +18,7 @@ conversions of one file have the same ``state_dict`` keys.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -109,7 +110,7 @@ def _constant_tensor(node: Any) -> Any:
         tensor.CopyFrom(attribute.t)
         tensor.name = name
         return tensor
-    values = {
+    values: dict[str, Callable[[Any], np.ndarray]] = {
         "value_float": lambda a: np.array(a.f, dtype=np.float32),
         "value_floats": lambda a: np.array(list(a.floats), dtype=np.float32),
         "value_int": lambda a: np.array(a.i, dtype=np.int64),
