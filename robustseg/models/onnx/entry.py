@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import importlib
-import importlib.util
 import inspect
 import os
 from collections.abc import Mapping, Sequence
@@ -44,26 +43,19 @@ __all__ = ["OnnxModel", "RuntimeScorer", "from_onnx", "tiny_files"]
 
 #: The runtimes ``score_with`` accepts.
 SCORE_WITH = ("onnxruntime",)
-_CONVERTER = "robustseg.models.onnx.to_torch"
-
-
-def _converter() -> Any:
-    """robustseg's converter module where it is installed, else the plain stand-in."""
-    if importlib.util.find_spec(_CONVERTER) is not None:
-        return importlib.import_module(_CONVERTER)
-    from robustseg.models.onnx import _convert_fallback
-
-    return _convert_fallback
 
 
 def _convert(graph: Any, source: str) -> nn.Module:
     """The torch module of ``graph`` (``source`` names the file in errors)."""
-    module: nn.Module = _converter().to_torch(graph, source=source)
-    return module
+    from robustseg.models.onnx.to_torch import to_torch
+
+    return to_torch(graph, source=source)
 
 
 def _is_quantized(graph: Any) -> bool:
-    return bool(_converter().is_quantized(graph))
+    from robustseg.models.onnx.quantized_ops import is_quantized
+
+    return bool(is_quantized(graph))
 
 
 def _converter_name() -> str:
