@@ -214,6 +214,8 @@ def _is_weight(op_type: str, tensor: torch.Tensor) -> bool:
 
 def _promote_weights(module: nn.Module, model: Any) -> None:
     """Turn the floating initializer buffers that feed a weight op into parameters."""
+    if not hasattr(module, "initializers"):  # onnx2torch made every initializer a module's
+        return
     op_types = _op_types(model)
     container = module.get_submodule("initializers")
     graph = module.graph
