@@ -278,6 +278,34 @@ def bench_values(path: Path, cells: list[Cell]) -> list[float | None]:
     return values
 
 
+def measured_on(path: Path) -> str:
+    """Where a bench results.json was measured: processor, commit, torch threads."""
+    try:
+        machine = json.loads(path.read_text(encoding="utf-8")).get("machine", {})
+    except (OSError, ValueError, AttributeError):
+        return "not recorded"
+    if not isinstance(machine, dict) or not machine:
+        return "not recorded"
+    cpu = machine.get("cpu_model") or machine.get("processor") or "processor not recorded"
+    commit = machine.get("commit") or "not recorded"
+    threads = machine.get("torch_threads", "?")
+    return f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads, commit {commit}"
+
+
+def seed_spread(runs: list[list[float | None]]) -> float | None:
+    """The largest distance of one seed's value from the seeds' mean over all cells
+    (``None`` with one seed or a missing value)."""
+    if len(runs) < 2:
+        return None
+    largest = 0.0
+    for values in zip(*runs, strict=True):
+        if any(v is None or math.isnan(v) for v in values):
+            return None
+        mean = statistics.fmean(v for v in values if v is not None)
+        largest = max(largest, *(abs(v - mean) for v in values if v is not None))
+    return largest
+
+
 def threat_values(path: Path, cells: list[Cell]) -> list[float | None]:
     """The measured mIoU of each cell in benchmarks/threats.py's JSON (``None``: missing)."""
     import threats  # beside this script (on sys.path, see above)
@@ -389,6 +417,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"seed {seed}:", flush=True)
             run_seed(commands, args.root / results, args.root, args.reuse)
             runs.append(read(args.root / results, cells))
+            if spec.reader == "bench":
+                print(f"  measured on: {measured_on(args.root / results)}", flush=True)
     except ConfigError as exc:
         print(f"Error: {exc.message}" + (f"\n  {exc.hint}" if exc.hint else ""), file=sys.stderr)
         return 2
@@ -396,6 +426,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"Error: `{exc.cmd}` exited with status {exc.returncode}", file=sys.stderr)
         return 1
     within = print_comparison(spec, cells, runs)
+    spread = seed_spread(runs)
+    if spread is not None:
+        print(f"measured seed spread: {spread:.3f} (the largest distance of one seed from "
+              f"the {len(runs)}-seed mean over all cells); the table claims "
+              f"{spec.tolerance:g}")  # fmt: skip
     print(f"reproduce {spec.name}: {within} of {len(cells)} cells within tolerance")
     return 0 if within == len(cells) else 1
 

@@ -18,11 +18,13 @@ from typing import Any
 from robustseg._atomic import json_ready
 
 __all__ = [
+    "cpu_model",
     "defining_files",
     "is_release",
     "library_versions",
     "machine_info",
     "path_digest",
+    "source_commit",
     "source_digest",
     "stable_hash",
 ]
@@ -53,7 +55,12 @@ def library_versions() -> dict[str, str | None]:
 
 
 def machine_info() -> dict[str, Any]:
-    """The machine a result was measured on (for reports, never for hashes)."""
+    """The machine and the checkout a result was measured on (for reports, never for hashes).
+
+    ``cpu_model`` is the processor's name (float kernels, so the last digits of a result,
+    differ between processors); ``commit`` the git commit robustseg runs from (``+dirty``
+    with uncommitted changes to tracked files; ``None`` outside a git checkout).
+    """
     import os
 
     import torch
@@ -62,6 +69,8 @@ def machine_info() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "processor": platform.machine(),
+        "cpu_model": cpu_model(),
+        "commit": source_commit(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "cuda": torch.cuda.is_available(),
@@ -69,6 +78,46 @@ def machine_info() -> dict[str, Any]:
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
     return info
+
+
+def cpu_model() -> str:
+    """The processor's model name (Linux: ``/proc/cpuinfo``), else the platform's word for it."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                key, _, value = line.partition(":")
+                if key.strip() in ("model name", "Model", "Hardware") and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+@functools.lru_cache(maxsize=1)
+def source_commit() -> str | None:
+    """The short git commit of the checkout robustseg is imported from, ``+dirty`` when
+    tracked files differ from it; ``None`` for an installed copy (no git) or without git."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        done = subprocess.run(
+            ["git", "-C", str(_PACKAGE_DIR), *args],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
+        return done.stdout.strip()
+
+    try:
+        root = Path(git("rev-parse", "--show-toplevel")).resolve()
+        if root != _PACKAGE_DIR.parent:  # robustseg inside some other repository
+            return None
+        commit = git("rev-parse", "--short=7", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty else "")
 
 
 def stable_hash(obj: Any, length: int = 16) -> str:

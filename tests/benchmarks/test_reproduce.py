@@ -128,4 +128,14 @@ def test_rerun_compares_every_cell(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "--reuse: " in out and "runs/tiny/results.json exists" in out
     assert (tmp_path / "runs" / "tiny-seed1" / "results.json").is_file()
     assert re.search(r"^none +0\.1 +0\.685 +0\.\d{3} \(0\.\d{3}\.\.0\.\d{3}\) +no$", out, re.M)
+    # where each seed was measured, and the spread the seeds show against the claimed one
+    assert re.search(r"^  measured on: .+, \d+ cores, \d+ torch threads, commit ", out, re.M), out
+    spread = re.search(
+        r"^measured seed spread: (\d\.\d{3}) \(.*\); the table claims (\S+)$", out, re.M
+    )
+    assert spread is not None and float(spread.group(2)) > 0, out
+    # two seeds: the spread is half the widest min..max range of a cell (3-decimal rounding)
+    ranges = [(float(a), float(b)) for a, b in re.findall(r"\((\d\.\d{3})\.\.(\d\.\d{3})\)", out)]
+    assert len(ranges) == 3, out
+    assert abs(float(spread.group(1)) - max(b - a for a, b in ranges) / 2) <= 0.0011, out
     assert re.search(r"reproduce tiny: \d of 3 cells within tolerance\n$", out)
