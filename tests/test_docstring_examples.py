@@ -26,7 +26,6 @@ MODULES = [
     "robustseg.certify",
     "robustseg.certify.segcertify",
     "robustseg._digest",
-    "robustseg.export.convention",
     "robustseg.export.onnx_export",
     "robustseg.bench.export_settings",
     "robustseg.rundir.layout",

@@ -126,7 +126,7 @@ def export_command(
     written) and, with --int8, an INT8 copy; print the parity numbers and digests."""
     from robustseg.cli._checkpoints import resolve_checkpoint
     from robustseg.export.checkpoint_export import export_checkpoint
-    from robustseg.export.convention import InputConvention
+    from robustseg.models.onnx.convention import InputConvention
 
     try:
         InputConvention(input_range, channels, layout)  # bad values fail before loading

@@ -2,7 +2,8 @@
 (:func:`quantize_onnx`).
 
 An exported file takes a robot's images in its own convention (0-255 or 0-1, RGB or BGR,
-NCHW or NHWC; :mod:`robustseg.export.convention`) with the model's normalisation and class
+NCHW or NHWC; :class:`robustseg.models.onnx.convention.InputConvention`, which the ``onnx``
+model entry reads back) with the model's normalisation and class
 map inside, records where it came from in its metadata (:mod:`robustseg.export.metadata`),
 and is checked against the torch model on onnxruntime before it is written
 (:mod:`robustseg.export.parity`). onnx and onnxruntime are imported when a function is
@@ -26,7 +27,7 @@ _LAZY = {
     "ExportReport": "robustseg.export.onnx_export",
     "export_onnx": "robustseg.export.onnx_export",
     "export_checkpoint": "robustseg.export.checkpoint_export",
-    "InputConvention": "robustseg.export.convention",
+    "InputConvention": "robustseg.models.onnx.convention",
     "QuantizeReport": "robustseg.export.quantize",
     "quantize_onnx": "robustseg.export.quantize",
 }

@@ -3,7 +3,7 @@
 Every value is a string (ONNX ``metadata_props``); lists and tables are JSON:
 
 - ``robustseg.input_range``, ``robustseg.channels``, ``robustseg.layout``: the input
-  convention (:mod:`robustseg.export.convention`);
+  convention (:class:`~robustseg.models.onnx.convention.InputConvention`);
 - ``robustseg.mean`` / ``robustseg.std``: ``[0,0,0]`` / ``[1,1,1]``, since the model's own
   normalisation is part of the graph;
 - ``robustseg.num_classes``, ``robustseg.class_names`` (when the checkpoint records its

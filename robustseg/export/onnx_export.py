@@ -42,12 +42,12 @@ from robustseg._digest import file_sha256
 from robustseg._modes import eval_mode
 from robustseg.errors import CheckpointError, ConfigError, ExportError
 from robustseg.export._deps import require
-from robustseg.export.convention import InputConvention
 from robustseg.export.metadata import export_props, set_props
 from robustseg.export.parity import Parity, compare, run_file
 from robustseg.export.wrapper import DeployedModel
 from robustseg.models.base import unchecked_inputs
 from robustseg.models.build import model_spec
+from robustseg.models.onnx.convention import InputConvention
 from robustseg.validation import check_int, check_nonnegative_float
 
 __all__ = ["EXPORTERS", "INPUT_NAME", "OUTPUT_NAME", "ExportReport", "export_onnx"]
@@ -313,7 +313,7 @@ class _Job:
     def write(self, tmp: Path, reference: list[np.ndarray]) -> Parity | None:
         """Export into ``tmp`` and check it; raise to leave nothing behind."""
         onnx = require("onnx")
-        example = self.convention.from_robustseg(self.probes[0]).to(_device(self.model))
+        example = self.convention.to_graph(self.probes[0]).contiguous().to(_device(self.model))
         try:
             _trace(DeployedModel(self.model, self.convention), example, tmp, self.opset,
                    self.exporter, self.axes)  # fmt: skip
@@ -332,7 +332,9 @@ class _Job:
 
     def check(self, tmp: Path, reference: list[np.ndarray]) -> Parity:
         """The file's parity with the torch logits; refused beyond the tolerance."""
-        inputs = [self.convention.from_robustseg(p).numpy().astype(np.float32) for p in self.probes]
+        inputs = [
+            self.convention.to_graph(p).contiguous().numpy().astype(np.float32) for p in self.probes
+        ]
         try:
             got = run_file(tmp, inputs, label=f"the export for {self.out}")
         except CheckpointError as exc:

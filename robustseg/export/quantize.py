@@ -5,10 +5,10 @@ and quantises activations on the fly: it needs no data. ``static``
 (:func:`onnxruntime.quantization.quantize_static`) also fixes the activations' ranges from
 calibration images, a :class:`~robustseg.datasets.SegDataset` or an iterable of 0-1 RGB
 ``[B, 3, H, W]`` batches, converted to the file's input convention (its metadata, see
-:mod:`robustseg.export.convention`) and resized to a static input's size. The graph is first
-prepared with onnxruntime's ``quant_pre_process`` (shape inference and graph optimisation,
-what onnxruntime recommends before quantising); a file it cannot prepare is quantised as it
-is, and the report says which.
+:class:`~robustseg.models.onnx.convention.InputConvention`) and resized to a static
+input's size. The graph is first prepared with onnxruntime's ``quant_pre_process`` (shape
+inference and graph optimisation, what onnxruntime recommends before quantising); a file it
+cannot prepare is quantised as it is, and the report says which.
 
 The INT8 file differs from the float one by design, so nothing is refused: the report
 records the largest logit difference and the argmax agreement against the float file, on
@@ -36,9 +36,9 @@ from robustseg._digest import file_sha256
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError, ExportError
 from robustseg.export._deps import require
-from robustseg.export.convention import InputConvention
 from robustseg.export.metadata import QUANTIZATION_KEY, read_props, set_props
 from robustseg.export.parity import Parity, compare, run_file
+from robustseg.models.onnx.convention import InputConvention
 from robustseg.validation import check_int, parse_bool
 
 __all__ = ["MODES", "QuantizeReport", "quantize_onnx"]
@@ -143,7 +143,7 @@ def _in_convention(
     for images in batches:
         if size is not None and tuple(images.shape[-2:]) != size:
             images = F.interpolate(images, size=size, mode="bilinear", align_corners=False)
-        out.append(convention.from_robustseg(images.clamp(0, 1)).numpy().astype(np.float32))
+        out.append(convention.to_graph(images.clamp(0, 1)).contiguous().numpy().astype(np.float32))
     return out
 
 

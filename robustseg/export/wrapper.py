@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from robustseg.export.convention import InputConvention
+from robustseg.models.onnx.convention import InputConvention
 
 __all__ = ["DeployedModel"]
 
@@ -26,4 +26,4 @@ class DeployedModel(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Logits ``[B, num_classes, H, W]`` of images in the convention."""
-        return self.model(self.convention.to_robustseg(images))
+        return self.model(self.convention.from_graph(images))

@@ -14,10 +14,11 @@ import torch
 from torch import nn
 
 from robustseg.errors import ConfigError, ExportError
-from robustseg.export import InputConvention, export_onnx
+from robustseg.export import export_onnx
 from robustseg.export.parity import run_file
 from robustseg.models.base import SegModel
 from robustseg.models.build import build_model
+from robustseg.models.onnx.convention import InputConvention
 
 
 def _segformer() -> nn.Module:
@@ -34,7 +35,7 @@ def _unet() -> nn.Module:
 def _max_diff(path: Path, model: nn.Module, convention: InputConvention, shape: tuple) -> float:
     """The largest logit difference of the file and the model on one seeded batch."""
     images = torch.rand(*shape, generator=torch.Generator().manual_seed(1))
-    robot = convention.from_robustseg(images).numpy()
+    robot = convention.to_graph(images).contiguous().numpy()
     (got,) = run_file(path, [robot])
     with torch.no_grad():
         expected = model(images).numpy()

@@ -94,10 +94,14 @@ class InputConvention:
     sources: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in _CHOICES:
-            _choice(name, getattr(self, name), "the input convention's")
-        _triple("mean", self.mean, "the input convention's")
-        _triple("std", self.std, "the input convention's")
+        for name in _CHOICES:  # stored as checked: "BGR" is "bgr"
+            object.__setattr__(
+                self, name, _choice(name, getattr(self, name), "the input convention's")
+            )
+        for name in ("mean", "std"):
+            object.__setattr__(
+                self, name, _triple(name, getattr(self, name), "the input convention's")
+            )
 
     def to_graph(self, x: torch.Tensor) -> torch.Tensor:
         """The graph input of RGB images ``[B, 3, H, W]`` in [0, 1] (differentiable).
@@ -117,6 +121,42 @@ class InputConvention:
             x = x.permute(0, 2, 3, 1)
         return x
 
+    def from_graph(self, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`to_graph`: graph inputs as RGB ``[B, 3, H, W]`` in [0, 1]
+        (traceable torch ops, so an exported wrapper takes the robot's images as they come)."""
+        if self.layout == "nhwc":
+            x = x.permute(0, 3, 1, 2)
+        if self.std is not None:
+            x = x * torch.tensor(self.std, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        if self.mean is not None:
+            x = x + torch.tensor(self.mean, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        if self.channels == "bgr":
+            x = x[:, [2, 1, 0]]
+        return x / 255.0 if self.value_range == "0-255" else x
+
+    def size_axes(self) -> tuple[int, int]:
+        """The axes of height and width of a graph input in this convention."""
+        return (1, 2) if self.layout == "nhwc" else (2, 3)
+
+    def metadata(self) -> dict[str, str]:
+        """The file metadata properties recording this convention (:data:`METADATA_KEYS`;
+        ``mean`` / ``std`` only where set)."""
+        props = {METADATA_KEYS[name]: str(getattr(self, name)) for name in _CHOICES}
+        for name in ("mean", "std"):
+            value = getattr(self, name)
+            if value is not None:
+                props[METADATA_KEYS[name]] = json.dumps(list(value))
+        return props
+
+    @classmethod
+    def from_metadata(cls, props: Mapping[str, str], *, source: str) -> InputConvention:
+        """The convention a file's metadata properties record (keys absent: the defaults).
+
+        Raises:
+            ConfigError: a recorded value that is not allowed, naming ``source`` and the key.
+        """
+        return _resolve({}, _stored(props), source)
+
     def describe(self) -> dict[str, Any]:
         """The values and, for each, where it came from."""
         values = {name: getattr(self, name) for name in _DEFAULTS}
@@ -124,8 +164,8 @@ class InputConvention:
         return {**values, "sources": dict(self.sources)}
 
 
-def _metadata(graph: Any) -> dict[str, str]:
-    props = {p.key: p.value for p in getattr(graph, "metadata_props", ())}
+def _stored(props: Mapping[str, str]) -> dict[str, str]:
+    """The convention values among a file's metadata properties, by value name."""
     return {name: props[key] for name, key in METADATA_KEYS.items() if key in props}
 
 
@@ -143,7 +183,11 @@ def resolve_convention(graph: Any, path: str, **given: Any) -> InputConvention:
         ConfigError: a value that is not allowed (naming it, where it came from, and the
             allowed ones).
     """
-    stored = _metadata(graph)
+    props = {p.key: p.value for p in getattr(graph, "metadata_props", ())}
+    return _resolve(given, _stored(props), path)
+
+
+def _resolve(given: Mapping[str, Any], stored: Mapping[str, str], path: str) -> InputConvention:
     values: dict[str, Any] = {}
     sources: dict[str, str] = {}
     for name, default in _DEFAULTS.items():
