@@ -9,7 +9,8 @@ safety rates, one panel per further threat family (universal perturbations, patc
 patch itself and scenes with it placed, corruptions with their bars), the gallery of worst-hit
 test images, the sanity checks and diagnostics (a
 warning box when one failed) and the training curves; the configuration, versions, machine
-and timings come last. Charts are matplotlib SVG inlined in
+and timings come last, with, per ``onnx`` entry, where its gradients and scores come from
+(:mod:`~robustseg.report.model_sources`). Charts are matplotlib SVG inlined in
 the page, images are ``data:`` URIs: the file names no URL, needs no network and no
 JavaScript, and can be moved, mailed or printed. Every value is autoescaped.
 """
@@ -35,6 +36,7 @@ from robustseg.report.masking_panel import (
     failed_diagnostics,
     warning_messages,
 )
+from robustseg.report.model_sources import model_sources
 from robustseg.report.overview import defense_means, is_large, shape_line, worst_cells
 from robustseg.report.scores import DATASET_LEVEL, EXTRA_SCORES, dataset_level_attacks, has_score
 from robustseg.report.threat_panels import threat_panels
@@ -301,6 +303,7 @@ def _run(results: BenchResults) -> dict[str, Any]:
         "machine": key_values(results.machine.items()) or [("–", "not recorded")],
         "timings": _timing_rows(results),
         "trainings": trainings,
+        "sources": model_sources(results),
     }
 
 

@@ -12,6 +12,7 @@ from robustseg.report.masking_panel import (
     diagnostic_rows,
     failed_diagnostics,
 )
+from robustseg.report.model_sources import model_sources
 from robustseg.report.overview import defense_means, is_large, shape_line, worst_cells
 from robustseg.report.scores import (
     DATASET_LEVEL,
@@ -187,6 +188,10 @@ def _intro(results: BenchResults) -> list[str]:
         f"Dataset `{cfg['dataset']}` ({cfg['test_split']} split), image size "
         f"{cfg['image_size']}, seed {cfg['seed']}, config hash `{results.config_hash}`.",
     ]
+    sources = model_sources(results)
+    if sources:
+        lines += ["", "Model sources (gradients, scoring, parity):", ""]
+        lines += [f"- `{model}`: {line}" for model, line in sources]
     if not results.complete:
         lines.append(f"\n**Partial run**: {len(results.missing)} cells missing.")
     lines += ["", *[headline(results, model) for model in results.models]]
