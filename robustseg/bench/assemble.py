@@ -229,8 +229,17 @@ def _summaries(
                 keys = [(CLEAN, CLEAN, 0.0)]
             if all(key in cells for key in keys):
                 chosen = _worst([cells[key][1] for key in keys])
-                out.append(_summary_cell(prep, labels, (family, name, column), chosen, worst_of))
+                cell = _summary_cell(prep, labels, (family, name, column), chosen, worst_of)
+                cell.scored_with = _scored_with([cells[key][0] for key in keys])
+                out.append(cell)
     return out
+
+
+def _scored_with(records: list[dict[str, Any]]) -> str | None:
+    """The runtime every member of a worst case was scored with (its matrices are that
+    runtime's), or ``None`` where any member was scored with torch."""
+    names = {record.get("scored_with") for record in records}
+    return names.pop() if len(names) == 1 else None
 
 
 def _worst(matrices: list[np.ndarray]) -> np.ndarray:

@@ -78,6 +78,8 @@ class CellResult(_Record):
             (``patch``) or severity (``corruption``).
         scored_with: for a model scored on its deployed runtime (``score_with``), the
             runtime (``"onnxruntime"``): the scores above are the runtime's; else ``None``.
+            A ``worst-case`` row has it where every cell it is the worst of has it (it has
+            no ``torch_scores``: the cache keeps the runtime's per-image matrices only).
         torch_scores: then the converted torch model's ``miou``, ``pixel_accuracy`` and
             ``obstacle_as_free`` on the same images.
         runtime_minus_torch: then the runtime's mIoU minus the torch model's.

@@ -43,6 +43,8 @@ def test_cells_carry_runtime_and_torch_scores(tmp_path: Path) -> None:
         assert cell.torch_scores is not None and cell.runtime_minus_torch is not None
         assert cell.runtime_minus_torch == pytest.approx(cell.miou - cell.torch_scores["miou"])
         assert abs(cell.runtime_minus_torch) < 0.05  # the same graph, two runtimes
+    worst = [c for c in results.cells if c.worst_of is not None]
+    assert worst and all(c.scored_with == "onnxruntime" for c in worst)
 
 
 def test_score_with_and_the_file_key_the_cells(tmp_path: Path) -> None:
