@@ -3,8 +3,8 @@
 A training is keyed on the resolved description of each component that determines it:
 
 - the model: its registry entry's signature bound to the given arguments with every default
-  applied, a content digest of any local file or directory argument (``pretrained=DIR``),
-  and a digest of the source files that define it;
+  applied, a content digest of any local file or directory argument (``pretrained=DIR``;
+  an ONNX file's external-data files too), and a digest of the source files that define it;
 - the data: the ``describe()`` of the built training and validation splits (dataset class,
   size, transforms, augmentation, generator version, files...) and, for a dataset defined
   outside the shared pipeline (a plugin's), the digest of its source files (a built-in
@@ -86,13 +86,32 @@ def model_identity(spec: ComponentSpec, num_classes: int) -> dict[str, Any]:
     for key, value in args.items():
         # A local file or directory stands for its content, wherever it is.
         if isinstance(value, (str, os.PathLike)) and (digest := path_digest(value)) is not None:
-            args[key] = {"local_content": digest}
+            args[key] = {"local_content": digest, **_external_data(Path(value))}
     return {
         "name": spec.name,
         "args": args,
         "source": source_digest(component_files(entry)),
         "factory_source": _factory_source(entry, args),
     }
+
+
+def _external_data(file: Path) -> dict[str, Any]:
+    """``{"external_data": {name: digest}}`` of the external-data files an ONNX file's
+    weights are in (they are its content too; a missing one: ``None``), or ``{}`` (no such
+    files, not an ONNX file, or one that does not parse: the entry names that error)."""
+    if file.suffix.lower() != ".onnx" or not file.is_file():
+        return {}
+    try:
+        import onnx
+
+        from robustseg.models.onnx.graph_file import external_files
+
+        graph = onnx.load(str(file), load_external_data=False)
+        files = external_files(graph, file.parent)
+    except Exception:  # onnx missing or a bad file: the entry's own error, when built
+        return {}
+    digests = {f.relative_to(file.parent).as_posix(): path_digest(f) for f in files}
+    return {"external_data": digests} if digests else {}
 
 
 def _factory_source(entry: Any, args: Mapping[str, Any]) -> str | None:
