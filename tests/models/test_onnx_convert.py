@@ -33,17 +33,29 @@ CASES = [
 ]  # fmt: skip
 
 
+def _user_kind(module: torch.nn.Module) -> str:
+    """The class name of a graph node's module; a binary op's torch function for onnx2torch's
+    shared binary-op class (a divisor is a constant, an Add / Mul operand a weight)."""
+    function = getattr(module, "math_op_function", None)
+    return f"binary {function.__name__}" if function is not None else type(module).__name__
+
+
+#: Users of a floating buffer that is a constant of the graph, not a weight: Resize's scales,
+#: a divisor (the dynamo exporter's adaptive pooling divides by the counts of each bin).
+_CONSTANT_USERS = {"Resize", "OnnxResize", "binary _onnx_div"}
+
+
 def _buffers_left(module: torch.fx.GraphModule) -> list[str]:
     """Floating initializers of more than one value left as buffers, but for the input
-    normalisation's mean / std and Resize's scales (the weights must be parameters)."""
+    normalisation's mean / std and constants (the weights must be parameters)."""
     left = []
     for node in module.graph.nodes:
         if node.op != "get_attr" or node.target not in dict(module.named_buffers()):
             continue
         buffer = module.get_buffer(node.target)
-        users = {type(module.get_submodule(user.target)).__name__ for user in node.users}
+        users = {_user_kind(module.get_submodule(user.target)) for user in node.users}
         weight_like = buffer.is_floating_point() and buffer.numel() > 1
-        if weight_like and buffer.shape != (1, 3, 1, 1) and not users <= {"Resize", "OnnxResize"}:
+        if weight_like and buffer.shape != (1, 3, 1, 1) and not users <= _CONSTANT_USERS:
             left.append(f"{node.target} {tuple(buffer.shape)} -> {sorted(users)}")
     return left
 
