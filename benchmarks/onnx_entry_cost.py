@@ -14,11 +14,13 @@ Each pass runs once to warm up, then ``--repeats`` rounds interleaved (native, o
 onnx, ...) so that machine noise hits both; the best of the rounds is printed with the ratio
 onnx / native (target <= 1.2x). Then:
 
-- SegFormer-B0 at 512x512: the seconds of ``MODELS.create("onnx", ...)`` on its export
-  (read, conversion, onnxruntime session, parity check; target < 10 s);
+- SegFormer-B0 exported at 512x512: the seconds of ``MODELS.create("onnx", ...)`` on a
+  static file (parity probe 512x512) and a dynamic one (probe 64x64): read, conversion,
+  onnxruntime session, parity check (target < 10 s);
 - ``score_with="onnxruntime"`` (SegFormer-B0 at 128): the seconds per image a clean
-  evaluation adds over the same evaluation without it, against one plain onnxruntime forward
-  per image on the same file (target: the added cost is at most one forward).
+  evaluation adds over the same evaluation without it (and the part spent inside the runtime
+  scorer), against one plain onnxruntime forward per image on the same file (target: the
+  added cost is at most one forward); best of at least 5 rounds.
 
 One torch thread and one onnxruntime intra-op thread (the entry's session takes torch's
 thread count) unless ``--threads`` says otherwise.
@@ -127,50 +129,73 @@ def compare_entries(case: str, size: int, args: argparse.Namespace, folder: Path
 
 
 def build_seconds(folder: Path) -> None:
-    """Print the seconds the onnx entry takes to build SegFormer-B0's 512x512 export."""
+    """Print the seconds the onnx entry takes to build SegFormer-B0 exported at 512x512:
+    a static file (its parity probe is 512x512) and a dynamic one (a 64x64 probe)."""
     native = _native("segformer-b0", 2)
-    path = _export(native, "segformer-b0", 512, folder)
-    times = []
-    for _ in range(2):  # the second build sees warm caches, as a bench's later cells do
+    for dynamic in (False, True):
+        path = folder / f"b0_512_{'dynamic' if dynamic else 'static'}.onnx"
+        export_onnx(native, path, opset=17, dynamic=dynamic, image_size=(512, 512))
+        times = []
+        for _ in range(2):  # the second build sees warm caches, as a bench's later cells do
+            start = time.perf_counter()
+            model = MODELS.create("onnx", path=str(path), num_classes=2)
+            times.append(time.perf_counter() - start)
+        parity = model.describe()["parity"]
+        print(
+            f"segformer-b0 512x512 {'dynamic' if dynamic else 'static'} file, onnx entry build "
+            f"(read + convert + session + parity on {parity['probe_shape']}): {times[0]:.2f} s "
+            f"first, {times[1]:.2f} s second; max abs logit diff "
+            f"{parity['max_abs_logit_diff']:.1e} (target < 10 s)",
+            flush=True,
+        )
+
+
+class _TimedScorer:
+    """A runtime scorer that adds up the seconds its calls take."""
+
+    def __init__(self, scorer: Any) -> None:
+        self.scorer, self.name, self.seconds = scorer, scorer.name, 0.0
+
+    def __call__(self, x01: torch.Tensor) -> torch.Tensor:
         start = time.perf_counter()
-        model = MODELS.create("onnx", path=str(path), num_classes=2)
-        times.append(time.perf_counter() - start)
-    parity = model.describe()["parity"]
-    print(
-        f"segformer-b0 512x512 onnx entry build (read + convert + session + parity): "
-        f"{times[0]:.2f} s first, {times[1]:.2f} s second; max abs logit diff "
-        f"{parity['max_abs_logit_diff']:.1e} (target < 10 s)",
-        flush=True,
-    )
+        logits: torch.Tensor = self.scorer(x01)
+        self.seconds += time.perf_counter() - start
+        return logits
 
 
 def runtime_scoring_cost(args: argparse.Namespace, folder: Path) -> None:
-    """Print the seconds per image ``score_with="onnxruntime"`` adds to a clean evaluation,
-    against one plain onnxruntime forward per image."""
+    """Print the seconds per image ``score_with="onnxruntime"`` adds to a clean evaluation
+    (the difference of the evaluations, and the time inside the runtime scorer), against one
+    plain onnxruntime forward per image."""
     data = _data(128, args.images)
     path = _export(_native("segformer-b0", data.num_classes), "segformer-b0", 128, folder)
     plain = MODELS.create("onnx", path=str(path), num_classes=data.num_classes)
     scored = MODELS.create(
         "onnx", path=str(path), num_classes=data.num_classes, score_with="onnxruntime"
     )
-    images = torch.stack([data[i][0] for i in range(len(data))])
-    session = scored.runtime_scorer.runtime.session
-    array = images.numpy()
-
-    def forward() -> Any:
-        return session.run(None, {"images": array})
-
+    timed = _TimedScorer(scored.runtime_scorer)
+    scored.__dict__["_runtime_scorer"] = timed  # where OnnxModel keeps it
+    session = timed.scorer.runtime.session
+    array = torch.stack([data[i][0] for i in range(len(data))]).numpy()
     clean = _passes(data)["clean"]
-    best = interleaved(
-        {"plain": lambda: clean(plain), "scored": lambda: clean(scored), "ort": forward},
-        args.repeats,
-    )
+
+    def scored_run() -> Any:
+        timed.seconds = 0.0
+        result = clean(scored)
+        inside.append(timed.seconds)
+        return result
+
+    inside: list[float] = []
+    runs = {"plain": partial(clean, plain), "scored": scored_run}
+    runs["ort"] = lambda: session.run(None, {"images": array})
+    best = interleaved(runs, max(args.repeats, 5))
     n = len(data)
-    added, ort = (best["scored"] - best["plain"]) / n, best["ort"] / n
+    added, ort, scorer = (best["scored"] - best["plain"]) / n, best["ort"] / n, min(inside) / n
     print(
-        f"score_with=onnxruntime, segformer-b0 128x128: clean eval {best['plain'] / n:.4f} "
-        f"s/image plain, {best['scored'] / n:.4f} scored; added {added:.4f} s/image vs one "
-        f"onnxruntime forward {ort:.4f} s/image ({added / ort:.2f} forwards)",
+        f"score_with=onnxruntime, segformer-b0 128x128, {n} images: clean eval "
+        f"{best['plain'] / n:.4f} s/image plain, {best['scored'] / n:.4f} scored: added "
+        f"{added:.4f} s/image ({scorer:.4f} inside the scorer) vs one onnxruntime forward "
+        f"{ort:.4f} s/image: {added / ort:.2f} forwards ({scorer / ort:.2f} inside)",
         flush=True,
     )
 
