@@ -135,3 +135,19 @@ def test_score_with_onnxruntime_scores_the_same_images(tmp_path: Path) -> None:
     assert int(runtime.sum()) == int(result.per_image_confusion.sum())
     plain = evaluate(build_model("onnx", path=str(path), num_classes=2), data, batch_size=2)
     assert plain.runtime_per_image_confusion is None and plain.scored_with is None
+
+
+def test_runtime_scores_each_image_as_if_alone(tmp_path: Path) -> None:
+    """A dynamically quantised file's activation ranges come from its whole input: scored in
+    a batch, an image's logits would depend on the others; the robot runs one at a time."""
+    quantization = pytest.importorskip("onnxruntime.quantization")
+    path = tiny_file(tmp_path)
+    int8 = tmp_path / "tiny.int8.onnx"
+    quantization.quantize_dynamic(str(path), str(int8), op_types_to_quantize=["Conv"])
+    entry = build_model("onnx", path=str(int8), num_classes=2, score_with="onnxruntime")
+    dark, bright = 0.1 * _images(1, seed=1), _images(1, seed=2).clamp(min=0.5)
+    scorer = entry.runtime_scorer
+    alone = scorer(dark)
+    together = scorer(torch.cat([dark, bright]))
+    assert torch.equal(together[:1], alone)
+    assert not torch.equal(scorer.model(torch.cat([dark, bright]))[:1], alone)  # the batch would

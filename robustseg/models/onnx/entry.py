@@ -88,9 +88,14 @@ class RuntimeScorer:
         return "onnxruntime"
 
     def __call__(self, x01: torch.Tensor) -> torch.Tensor:
-        """Dataset-class logits ``[B, num_classes, H, W]`` of images in [0, 1]."""
-        with torch.no_grad():  # onnxruntime reads CPU arrays; the logits go back to x's device
-            return self.model(x01.detach().cpu()).to(x01.device)
+        """Dataset-class logits ``[B, num_classes, H, W]`` of images in [0, 1], one image per
+        run as a robot runs the file: a dynamically quantised graph takes its activation
+        ranges from the whole input tensor, so in a batch one image's score would depend on
+        the others."""
+        images = x01.detach().cpu()  # onnxruntime reads CPU arrays
+        with torch.no_grad():
+            logits = [self.model(images[i : i + 1]) for i in range(images.shape[0])]
+        return torch.cat(logits).to(x01.device)
 
 
 class OnnxModel(SegModel):
