@@ -5,7 +5,9 @@ DeepLabV3, PSPNet and Unet at opsets 16-18 with the legacy and the dynamo export
 
 - ``LayerNormalization`` v17: onnx2torch sizes ``nn.LayerNorm`` from the input's inferred
   shape, which is ``[0]`` on a dynamic axis; here the shape is taken from the input at run time.
-- ``Resize`` v18 / v19 (new ``axes``, ``antialias``, ``keep_aspect_ratio_policy`` attributes).
+- ``Resize`` v18 / v19 (new ``axes``, ``antialias``, ``keep_aspect_ratio_policy`` attributes),
+  and v11 / v13, whose onnx2torch module reads its ``sizes`` as Python ints: re-exported to
+  ONNX (a fine-tuned graph), they become constants of the traced size.
 - ``ReduceMean``, ``ReduceMax``, ... v18 (the axes moved from an attribute to an input).
 - ``Conv`` whose weight is a graph value, not an initializer (a quantised graph's
   ``DequantizeLinear`` output): onnx2torch only converts a Conv with initializer weights.
@@ -108,12 +110,31 @@ class LayerNorm(nn.Module):
         bias: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Layer-normalised ``x`` (``weight``/``bias`` given when they are graph values)."""
-        shape = x.shape[self.axis :]
         weight = self.weight if weight is None else weight
         bias = self.bias if bias is None else bias
+        if torch.onnx.is_in_onnx_export():
+            return _traceable_layer_norm(x, self.axis, weight, bias, self.eps)
+        shape = x.shape[self.axis :]
         weight = None if weight is None else weight.expand(shape)
         bias = None if bias is None else bias.expand(shape)
         return F.layer_norm(x, shape, weight, bias, self.eps)
+
+
+def _traceable_layer_norm(
+    x: torch.Tensor,
+    axis: int,
+    weight: torch.Tensor | None,
+    bias: torch.Tensor | None,
+    eps: float,
+) -> torch.Tensor:
+    """Layer norm from reductions, for torch's ONNX exporters: ``F.layer_norm`` needs a
+    constant normalised shape, which a shape read from a dynamic input is not."""
+    dims = tuple(range(axis % x.dim(), x.dim()))
+    mean = x.mean(dims, keepdim=True)
+    centred = x - mean
+    out = centred / torch.sqrt((centred * centred).mean(dims, keepdim=True) + eps)
+    out = out if weight is None else out * weight
+    return out if bias is None else out + bias
 
 
 def _layer_norm(node: Any, graph: Any) -> Any:
@@ -193,6 +214,15 @@ def _torch_mode(attributes: dict[str, Any]) -> tuple[str, bool | None]:
     raise NotImplementedError(f"Resize mode {mode} with {transform}")
 
 
+def _shape_values(values: torch.Tensor) -> list[Any]:
+    """A 1-D shape tensor's values as sizes: ints, or while torch exports to ONNX its traced
+    elements (ints read from a tensor would become constants of the exported graph, fixing
+    sizes that the converted graph computes from its input's shape)."""
+    if torch.onnx.is_in_onnx_export():
+        return [values[i] for i in range(values.shape[0])]
+    return [int(v) for v in values.tolist()]
+
+
 class Resize(nn.Module):
     """ONNX ``Resize`` (v11 to v19) on torch's ``interpolate``: nearest, (bi)linear, bicubic."""
 
@@ -222,9 +252,9 @@ class Resize(nn.Module):
         if mode in ("linear", "cubic"):
             mode = _LINEAR_MODES[x.dim() - 2] if mode == "linear" else "bicubic"
         if sizes is not None and sizes.numel():
-            full = self._full([int(s) for s in sizes.tolist()], x.dim(), None)
-            size = [int(s) if s is not None else x.shape[i] for i, s in enumerate(full)]
-            if size[:2] != list(x.shape[:2]):
+            full = self._full(_shape_values(sizes), x.dim(), None)
+            size = [s if s is not None else x.shape[i] for i, s in enumerate(full)]
+            if not torch.onnx.is_in_onnx_export() and size[:2] != list(x.shape[:2]):
                 raise NotImplementedError("Resize of the batch or channel axis")
             return F.interpolate(x, size=size[2:], mode=mode, align_corners=self.align_corners)
         assert scales is not None and scales.numel(), "Resize without scales or sizes"
@@ -251,6 +281,15 @@ class Reshape(nn.Module):
 
     def forward(self, x: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
         """``x`` reshaped to ``shape`` (0 copies the input's axis unless ``allowzero``)."""
+        if torch.onnx.is_in_onnx_export():
+            sizes = _shape_values(shape)
+            if not self.allowzero:  # a 0 copies the input's axis (traced)
+                sizes = [s + (s == 0).to(s.dtype) * x.shape[i] if i < x.dim() else s
+                         for i, s in enumerate(sizes)]  # fmt: skip
+            return torch.reshape(x, sizes)
+        return self._reshape(x, shape)
+
+    def _reshape(self, x: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
         sizes = [int(size) for size in shape.tolist()]
         if not self.allowzero:
             sizes = [x.shape[i] if size == 0 else size for i, size in enumerate(sizes)]
@@ -316,7 +355,7 @@ def register_converters() -> None:
     from onnx2torch.node_converters import registry
 
     set_converter("LayerNormalization", 17, _layer_norm)
-    for version in (18, 19):
+    for version in (11, 13, 18, 19):  # onnx2torch's v11 / v13 fix traced sizes on export
         set_converter("Resize", version, _resize)
     for version in (14, 19, 21):
         set_converter("Reshape", version, _reshape)
