@@ -246,7 +246,8 @@ def _run_bench(work: Path, name: str, text: str) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
            "PYTHONPATH": str(ROOT)}  # fmt: skip
     start = time.perf_counter()
-    command = [sys.executable, "-m", "robustseg", "bench", str(config), "--no-progress", "--overwrite"]
+    command = [sys.executable, "-m", "robustseg", "bench", str(config), "--no-progress"]
+    command.append("--overwrite")  # the script's config replaces an earlier one (a --smoke)
     subprocess.run(command, check=True, env=env, cwd=ROOT)
     print(f"{name}: {time.perf_counter() - start:.0f} s")
 
