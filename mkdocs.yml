@@ -31,6 +31,7 @@ nav:
   - Corruptions: corruptions.md
   - Certified segmentation: certify.md
   - Export to ONNX: export.md
+  - 'A deployed model, end to end': deployed.md
   - Reliability and security: reliability.md
   - Distributed and workers: distributed.md
   - Reference:

@@ -308,16 +308,36 @@ def _score_table(results: dict[str, Any], title: str) -> list[str]:
     return lines
 
 
+def _matrix_table(results: dict[str, Any]) -> list[str]:
+    """Entries as rows, eps as columns: the runtime-scored mIoU (torch-scored without one)."""
+    cells = [c for c in results["cells"] if c.get("attack") == "pgd"]
+    eps = sorted({c["eps"] for c in cells})
+    rows: dict[str, dict[float, float]] = {}
+    for cell in cells:
+        rows.setdefault(f"{cell['model']} / {cell['defense']}", {})[cell["eps"]] = cell["miou"]
+    lines = ["| mIoU (PGD) | " + " | ".join("clean" if e == 0 else f"{e:g}" for e in eps) + " |",
+             "|---|" + "---:|" * len(eps)]  # fmt: skip
+    for row, values in rows.items():
+        lines.append(f"| {row} | " + " | ".join(f"{values[e]:.3f}" for e in eps) + " |")
+    return lines
+
+
 def _parity_table(results: dict[str, Any]) -> list[str]:
-    lines = ["| model entry | quantized | gradient source | parity |", "|---|---|---|---|"]
+    """The parity check each onnx entry recorded (its training's ``model_info``)."""
+    lines = ["| model entry | quantized | gradients from | max abs logit diff | argmax agreement "
+             "| limit |", "|---|---|---|---:|---:|---|"]  # fmt: skip
     for record in results["trainings"]:
         info = record.get("model_info") or {}
-        if "parity" not in info:
+        parity = info.get("parity")
+        if not parity:
             continue
-        parity = {k: v for k, v in info["parity"].items() if not isinstance(v, (dict, list))}
         source = Path(info["gradient_source"]).name if info.get("gradient_source") else "itself"
-        lines.append(f"| {record['model']} | {info.get('quantized')} | {source} | "
-                     f"{json.dumps(parity)} |")  # fmt: skip
+        limit = (f"agreement >= {parity['parity_agreement']}" if parity.get("parity_agreement")
+                 else f"diff <= {parity['parity_tolerance']}")  # fmt: skip
+        lines.append(
+            f"| {record['model']} | {info.get('quantized')} | {source} | "
+            f"{parity['max_abs_logit_diff']:.2e} | {parity['argmax_agreement']:.4f} | {limit} |"
+        )
     return lines
 
 
@@ -335,8 +355,10 @@ def table(work: Path, settings: dict[str, Any]) -> None:
             continue
         results = json.loads(path.read_text())
         seconds = (results.get("seconds") or {}).get("total")
-        print("", *_score_table(results, f"{name} ({settings['max_test_items']} test images, "
-              f"PGD-{settings['steps']}, {seconds and round(seconds)} s)"), sep="\n")  # fmt: skip
+        title = (f"{name} ({settings['max_test_items']} test images, PGD-{settings['steps']}, "
+                 f"{seconds and round(seconds)} s)")  # fmt: skip
+        print("", f"**{title}**", "", *_matrix_table(results), sep="\n")
+        print("", *_score_table(results, f"{name}: torch- and runtime-scored"), sep="\n")
         parity = _parity_table(results)
         if len(parity) > 2:
             print("", f"**{name}: parity recorded (model_info)**", "", *parity, sep="\n")
