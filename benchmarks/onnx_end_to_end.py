@@ -341,6 +341,23 @@ def _parity_table(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _export_table(results: dict[str, Any]) -> list[str]:
+    """The bench's exports of each training (float against torch, INT8 against float)."""
+    lines = ["| training | file | against | max abs logit diff | argmax agreement | probes |",
+             "|---|---|---|---:|---:|---|"]  # fmt: skip
+    for record in results["trainings"]:
+        export = record.get("export") or {}
+        for item, against in ((export, "torch"), (export.get("int8") or {}, "float file")):
+            parity = item.get("parity")
+            if parity:
+                lines.append(
+                    f"| {record['defense']} | {Path(item['path']).name} | {against} | "
+                    f"{parity['max_abs_diff']:.2e} | {parity['argmax_agreement']:.4f} | "
+                    f"{parity['probes']} |"
+                )
+    return lines
+
+
 def table(work: Path, settings: dict[str, Any]) -> None:
     """Print the Markdown tables of the three benches and the deploy agreements."""
     deployed = _deployed(work)
@@ -359,6 +376,8 @@ def table(work: Path, settings: dict[str, Any]) -> None:
                  f"{seconds and round(seconds)} s)")  # fmt: skip
         print("", f"**{title}**", "", *_matrix_table(results), sep="\n")
         print("", *_score_table(results, f"{name}: torch- and runtime-scored"), sep="\n")
+        if any(record.get("export") for record in results["trainings"]):
+            print("", f"**{name}: exports**", "", *_export_table(results), sep="\n")
         parity = _parity_table(results)
         if len(parity) > 2:
             print("", f"**{name}: parity recorded (model_info)**", "", *parity, sep="\n")
