@@ -25,7 +25,7 @@ from typing import Any
 from robustseg._atomic import json_text
 from robustseg._version import __version__
 from robustseg.errors import CheckpointError
-from robustseg.export._deps import require
+from robustseg.models.onnx.dependencies import require
 
 __all__ = [
     "CLASS_NAMES_KEY",

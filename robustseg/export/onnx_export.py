@@ -41,13 +41,13 @@ from robustseg._atomic import atomic_write
 from robustseg._digest import file_sha256
 from robustseg._modes import eval_mode
 from robustseg.errors import CheckpointError, ConfigError, ExportError
-from robustseg.export._deps import require
 from robustseg.export.metadata import export_props, set_props
 from robustseg.export.parity import Parity, compare, run_file
 from robustseg.export.wrapper import DeployedModel
 from robustseg.models.base import unchecked_inputs
 from robustseg.models.build import model_spec
 from robustseg.models.onnx.convention import InputConvention
+from robustseg.models.onnx.dependencies import require
 from robustseg.validation import check_int, check_nonnegative_float
 
 __all__ = ["EXPORTERS", "INPUT_NAME", "OUTPUT_NAME", "ExportReport", "export_onnx"]

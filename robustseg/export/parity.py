@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from robustseg.errors import CheckpointError
-from robustseg.export._deps import require
+from robustseg.models.onnx.dependencies import require
+from robustseg.models.onnx.parity import logit_difference
 
 __all__ = ["Parity", "compare", "run_file", "session"]
 
@@ -119,9 +120,7 @@ def compare(
                 f"Expected logits of shape {list(theirs.shape)} from the ONNX file, but got "
                 f"{list(mine.shape)}"
             )
-        diff = np.abs(mine.astype(np.float64) - theirs.astype(np.float64))
-        worst = max(worst, float(np.nan_to_num(diff, nan=np.inf).max(initial=0.0)))
-        same += int((mine.argmax(axis=1) == theirs.argmax(axis=1)).sum())
-        total += mine.shape[0] * int(np.prod(mine.shape[2:]))
+        diff, agreeing, pixels = logit_difference(mine, theirs)
+        worst, same, total = max(worst, diff), same + agreeing, total + pixels
     agreement = same / total if total else 1.0
     return Parity(worst, agreement, tuple(tuple(p) for p in probes), tolerance)

@@ -35,10 +35,10 @@ from robustseg._atomic import atomic_write, json_text
 from robustseg._digest import file_sha256
 from robustseg.datasets.base import SegDataset
 from robustseg.errors import ConfigError, ExportError
-from robustseg.export._deps import require
 from robustseg.export.metadata import QUANTIZATION_KEY, read_props, set_props
 from robustseg.export.parity import Parity, compare, run_file
 from robustseg.models.onnx.convention import InputConvention
+from robustseg.models.onnx.dependencies import require
 from robustseg.validation import check_int, parse_bool
 
 __all__ = ["MODES", "QuantizeReport", "quantize_onnx"]

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from robustseg.errors import CheckpointError, ConfigError
-from robustseg.models.onnx._deps import require
+from robustseg.models.onnx.dependencies import require
 from robustseg.validation import close_names
 
 __all__ = ["external_files", "graph_io", "input_shape", "load_graph", "output_shape"]

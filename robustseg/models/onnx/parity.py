@@ -13,13 +13,20 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from robustseg.errors import CheckpointError
 from robustseg.validation import check_float
 
-__all__ = ["DEFAULT_AGREEMENT", "DEFAULT_TOLERANCE", "check_parity", "probe_images"]
+__all__ = [
+    "DEFAULT_AGREEMENT",
+    "DEFAULT_TOLERANCE",
+    "check_parity",
+    "logit_difference",
+    "probe_images",
+]
 
 #: The default max-abs logit tolerance of a float graph.
 DEFAULT_TOLERANCE = 1e-3
@@ -36,6 +43,17 @@ def probe_images(size: Sequence[int], batch: int = 2, seed: int = _PROBE_SEED) -
     coarse = torch.rand(batch, 3, 8, 8, generator=gen)
     images = F.interpolate(coarse, size=tuple(size), mode="bilinear", align_corners=False)
     return images.clamp(0.0, 1.0)
+
+
+def logit_difference(ours: np.ndarray, theirs: np.ndarray) -> tuple[float, int, int]:
+    """``(max abs logit difference, pixels whose argmax agrees, pixels)`` of two logits
+    arrays ``[B, C, H, W]`` of the same shape (NaN counts as an infinite difference)."""
+    if ours.size == 0:
+        return 0.0, 0, 0
+    diff = np.abs(ours.astype(np.float64) - theirs.astype(np.float64))
+    worst = float(np.nan_to_num(diff, nan=np.inf).max())
+    same = int((ours.argmax(axis=1) == theirs.argmax(axis=1)).sum())
+    return worst, same, ours.shape[0] * int(np.prod(ours.shape[2:]))
 
 
 def _limits(
@@ -90,8 +108,8 @@ def check_parity(
             f"onnxruntime outputs {list(theirs.shape)}",
             hint="the converter does not support this graph; report it with the file",
         )
-    diff = float((ours - theirs).abs().max()) if ours.numel() else 0.0
-    agree = float((ours.argmax(1) == theirs.argmax(1)).float().mean()) if ours.numel() else 1.0
+    diff, same, total = logit_difference(ours.cpu().numpy(), theirs.cpu().numpy())
+    agree = same / total if total else 1.0
     report = {
         "max_abs_logit_diff": diff,
         "argmax_agreement": agree,

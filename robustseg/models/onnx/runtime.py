@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 
 from robustseg.errors import ConfigError
-from robustseg.models.onnx._deps import require
 from robustseg.models.onnx.convention import InputConvention
+from robustseg.models.onnx.dependencies import require
 
 __all__ = ["OnnxRuntime", "output_layout", "to_nchw"]
 
