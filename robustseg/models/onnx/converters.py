@@ -21,6 +21,7 @@ DeepLabV3, PSPNet and Unet at opsets 16-18 with the legacy and the dynamo export
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -29,6 +30,25 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["register_converters"]
+
+
+@functools.cache
+def _export_flags() -> Callable[[], bool] | None:
+    """The flags :func:`torch.onnx.is_in_onnx_export` reads, found once (it imports two
+    modules on every call, and the converted graph asks once per node)."""
+    try:
+        from torch.onnx._internal.exporter import _flags
+        from torch.onnx._internal.torchscript_exporter._globals import GLOBALS
+    except ImportError:  # another torch layout: ask torch every time
+        return None
+    return lambda: bool(GLOBALS.in_onnx_export or _flags._is_onnx_exporting)
+
+
+def _exporting() -> bool:
+    """Whether an ONNX export is tracing the converted graph (sizes must stay traced)."""
+    flags = _export_flags()
+    return flags() if flags is not None else torch.onnx.is_in_onnx_export()
+
 
 # (op, version that only widened types) -> the earlier version whose converter still fits.
 _SAME_AS_EARLIER = {
@@ -112,7 +132,7 @@ class LayerNorm(nn.Module):
         """Layer-normalised ``x`` (``weight``/``bias`` given when they are graph values)."""
         weight = self.weight if weight is None else weight
         bias = self.bias if bias is None else bias
-        if torch.onnx.is_in_onnx_export():
+        if _exporting():
             return _traceable_layer_norm(x, self.axis, weight, bias, self.eps)
         shape = x.shape[self.axis :]
         weight = None if weight is None else weight.expand(shape)
@@ -218,7 +238,7 @@ def _shape_values(values: torch.Tensor) -> list[Any]:
     """A 1-D shape tensor's values as sizes: ints, or while torch exports to ONNX its traced
     elements (ints read from a tensor would become constants of the exported graph, fixing
     sizes that the converted graph computes from its input's shape)."""
-    if torch.onnx.is_in_onnx_export():
+    if _exporting():
         return [values[i] for i in range(values.shape[0])]
     return [int(v) for v in values.tolist()]
 
@@ -254,7 +274,7 @@ class Resize(nn.Module):
         if sizes is not None and sizes.numel():
             full = self._full(_shape_values(sizes), x.dim(), None)
             size = [s if s is not None else x.shape[i] for i, s in enumerate(full)]
-            if not torch.onnx.is_in_onnx_export() and size[:2] != list(x.shape[:2]):
+            if not _exporting() and size[:2] != list(x.shape[:2]):
                 raise NotImplementedError("Resize of the batch or channel axis")
             return F.interpolate(x, size=size[2:], mode=mode, align_corners=self.align_corners)
         assert scales is not None and scales.numel(), "Resize without scales or sizes"
@@ -281,7 +301,7 @@ class Reshape(nn.Module):
 
     def forward(self, x: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
         """``x`` reshaped to ``shape`` (0 copies the input's axis unless ``allowzero``)."""
-        if torch.onnx.is_in_onnx_export():
+        if _exporting():
             sizes = _shape_values(shape)
             if not self.allowzero:  # a 0 copies the input's axis (traced)
                 sizes = [s + (s == 0).to(s.dtype) * x.shape[i] if i < x.dim() else s
