@@ -326,25 +326,56 @@ class Conv(nn.Module):
 
     def __init__(self, attributes: dict[str, Any], spatial: int) -> None:
         super().__init__()
-        if attributes.get("auto_pad", "NOTSET") not in ("NOTSET", "VALID"):
-            raise NotImplementedError("Conv with a computed weight and auto_pad SAME_*")
-        pads = list(attributes.get("pads", [0] * 2 * spatial))
-        # F.pad takes the last axis first: (left, right, top, bottom, ...).
-        ends = reversed(range(spatial))
-        self.pads = [p for axis in ends for p in (pads[axis], pads[axis + spatial])]
-        self.stride = list(attributes.get("strides", [1] * spatial))
-        self.dilation = list(attributes.get("dilations", [1] * spatial))
-        self.groups = int(attributes.get("group", 1))
-        self.conv = {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}[spatial]
+        self.settings = ConvSettings.of(attributes, spatial, "Conv with a computed weight")
 
     def forward(
         self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
     ) -> torch.Tensor:
         """The convolution of ``x`` with ``weight`` (zero padding as the node's pads)."""
+        return self.settings.apply(x, weight, bias)
+
+
+class ConvSettings:
+    """An ONNX convolution node's padding, strides, dilations and groups, applied in torch
+    (``Conv`` with a computed weight here, ``ConvInteger`` in the INT8 stand-in)."""
+
+    def __init__(
+        self,
+        pads: list[int],
+        stride: list[int],
+        dilation: list[int],
+        groups: int,
+        conv: Callable[..., torch.Tensor],
+    ) -> None:
+        self.pads, self.stride, self.dilation, self.groups = pads, stride, dilation, groups
+        self.conv = conv
+
+    @classmethod
+    def of(cls, attributes: dict[str, Any], spatial: int, what: str) -> ConvSettings:
+        """The settings of a node's attributes (``what`` names the node in the error).
+
+        Raises:
+            NotImplementedError: ``auto_pad`` SAME_UPPER / SAME_LOWER.
+        """
+        if attributes.get("auto_pad", "NOTSET") not in ("NOTSET", "VALID"):
+            raise NotImplementedError(f"{what} and auto_pad SAME_*")
+        pads = list(attributes.get("pads", [0] * 2 * spatial))
+        # F.pad takes the last axis first: (left, right, top, bottom, ...).
+        ends = reversed(range(spatial))
+        return cls(
+            [p for axis in ends for p in (pads[axis], pads[axis + spatial])],
+            list(attributes.get("strides", [1] * spatial)),
+            list(attributes.get("dilations", [1] * spatial)),
+            int(attributes.get("group", 1)),
+            {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}[spatial],
+        )
+
+    def apply(
+        self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The convolution, with the node's zero padding done first."""
         x = F.pad(x, self.pads)
-        conv = self.conv
-        result: torch.Tensor = conv(x, weight, bias, self.stride, 0, self.dilation, self.groups)
-        return result
+        return self.conv(x, weight, bias, self.stride, 0, self.dilation, self.groups)
 
 
 def _conv(original: Callable[..., Any]) -> Callable[..., Any]:

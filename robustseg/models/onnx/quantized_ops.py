@@ -26,10 +26,9 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from robustseg.models.onnx.converters import _initializer, _result, set_converter
+from robustseg.models.onnx.converters import ConvSettings, _initializer, _result, set_converter
 
 __all__ = ["QUANTIZED_OPS", "is_quantized", "register_quantized_ops"]
 
@@ -225,25 +224,13 @@ class ConvInteger(nn.Module):
     def __init__(self, weight: IntegerWeight, attributes: dict[str, Any]) -> None:
         super().__init__()
         self.w = weight
-        spatial = weight.weight.dim() - 2
-        if attributes.get("auto_pad", "NOTSET") not in ("NOTSET", "VALID"):
-            raise NotImplementedError("ConvInteger with auto_pad SAME_*")
-        pads = list(attributes.get("pads", [0] * 2 * spatial))
-        # F.pad takes the last axis first: (left, right, top, bottom, ...).
-        ends = reversed(range(spatial))
-        self.pads = [p for axis in ends for p in (pads[axis], pads[axis + spatial])]
-        self.stride = list(attributes.get("strides", [1] * spatial))
-        self.dilation = list(attributes.get("dilations", [1] * spatial))
-        self.groups = int(attributes.get("group", 1))
-        self.conv = {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}[spatial]
+        self.settings = ConvSettings.of(attributes, weight.weight.dim() - 2, "ConvInteger")
 
     def forward(self, x: torch.Tensor, x_zero_point: torch.Tensor | None = None) -> torch.Tensor:
         """``conv(x - x_zero_point, w - w_zero_point)`` (padding holds the zero point)."""
         if x_zero_point is not None:
             x = x - x_zero_point.to(x.dtype)
-        x = F.pad(x, self.pads)
-        weight = self.w.centred(rank_axis=0)
-        return self.conv(x, weight, None, self.stride, 0, self.dilation, self.groups)
+        return self.settings.apply(x, self.w.centred(rank_axis=0), None)
 
 
 def _integer_op(node: Any, graph: Any) -> Any:
