@@ -51,7 +51,11 @@ def _image_size(text: str | None) -> tuple[int, int]:
             "Expected `--image-size` as SIDE or HxW for an export, but got 'native'",
             hint="an export's probe (and a --static-shape input) has one size",
         )
-    return (size, size) if isinstance(size, int) else (size[0], size[1])
+    from robustseg.datasets.transforms import parse_size  # sides up to MAX_SIDE
+
+    pair = parse_size(size, name="--image-size")
+    assert pair is not None  # 'native' was refused above
+    return pair
 
 
 def _calibration(

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from robustseg._atomic import atomic_write, json_text
 from robustseg._digest import file_sha256
 from robustseg.datasets.base import SegDataset
-from robustseg.errors import ConfigError, ExportError
+from robustseg.errors import ConfigError, ExportError, RobustSegError
 from robustseg.export.metadata import QUANTIZATION_KEY, read_props, set_props
 from robustseg.export.parity import Parity, compare, run_file
 from robustseg.models.onnx.convention import InputConvention
@@ -289,7 +289,15 @@ def _write_int8(
 ) -> bool:
     """Quantise ``source`` into ``out`` atomically; whether ``quant_pre_process`` prepared it."""
     onnx = require("onnx")
-    with tempfile.TemporaryDirectory(prefix=".quantize.", dir=out.parent) as folder:
+    try:  # the preprocessed graph lies beside ``out`` until the INT8 file is in place
+        out.parent.mkdir(parents=True, exist_ok=True)
+        scratch = tempfile.TemporaryDirectory(prefix=".quantize.", dir=out.parent)
+    except OSError as exc:
+        raise RobustSegError(
+            f"Cannot write the INT8 file '{out}': {exc.strerror or exc}",
+            hint="give an output path in a writable directory",
+        ) from None
+    with scratch as folder:
         prepared, preprocessed = _preprocess(source, Path(folder))
         reader = _reader(_input_name(prepared), inputs) if mode == "static" else None
 

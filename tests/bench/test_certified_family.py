@@ -208,6 +208,7 @@ def test_a_config_without_certify_plans_and_hashes_as_before(tmp_path: Path) -> 
     config = tiny_config(tmp_path)
     assert config.certify is None
     typed = {k: v for k, v in config.to_dict().items() if k not in ("out", "max_memory")}
+    assert typed.pop("export") is None  # an unhashed key (robustseg.bench.identity)
     assert typed.pop("certify") is None  # hashed as before the key existed:
     before = {"config": typed, "versions": versions_key(), "cache_format": CACHE_FORMAT}
     assert config_hash(config) == stable_hash(before)

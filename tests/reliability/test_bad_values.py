@@ -49,6 +49,7 @@ from typer.testing import CliRunner
 from robustseg.bench import _config_values as bench_checks
 from robustseg.bench.certify_settings import parse_certify
 from robustseg.bench.config import BenchConfig
+from robustseg.bench.export_settings import parse_export
 from robustseg.cli.app import DEBUG_ENV, app, main
 from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, save_model
@@ -352,6 +353,9 @@ COMMANDS: dict[str, Command] = {
         ("certify", "--out={fresh}/certify", "--model-arg=variant=tiny", "--num-images=1",
          "--n0=2", "--n=20", "--batch-size=8", "--radius=0", *TINY_DATA)
     ),
+    "export": Command(
+        ("export", "--checkpoint={checkpoint}", "--out={fresh}/model.onnx", "--image-size=32")
+    ),
 }  # fmt: skip
 
 
@@ -378,6 +382,14 @@ CONTEXT: dict[tuple[str, str], Context] = {
     ("eval", "data_root"): _FILES,
     ("certify", "data_root"): _FILES,
     ("bench", "data_root"): Context(_FILES.add, arguments={"config": "{files_toml}"}),
+    # export: the calibration options act only with a static INT8 copy
+    ("export", "int8_out"): Context(("--int8=dynamic",)),
+    ("export", "calibration"): Context(("--int8=static",)),
+    ("export", "dataset_arg"): Context(("--int8=static", "--calibration=synthetic-indoor")),
+    ("export", "data_root"): Context(("--int8=static", "--calibration=freespace-folder")),
+    ("export", "num_calibration"): Context(
+        ("--int8=static", "--calibration=synthetic-indoor", *TINY_DATA)
+    ),
 }
 
 #: Parameters that take no bad value, and why.
@@ -637,6 +649,14 @@ TEXT_KINDS: dict[str, Bad] = {
     "freeze": Bad(["no.such.layer", "encoder.stage1,encoder.stage1"], NOT_A_NAME),
     "correction": Bad(["zqbogus", "", "HOLM"], NOT_A_NAME),
     "data_root": Bad([Ref("fresh", "/missing"), Ref("afile"), Ref("afile", "/sub")], None),
+    # export: the input convention, the exporter, the INT8 copy and its calibration set
+    "training": Bad(["zq/bogus", "segformer/none", ""], NOT_A_NAME),
+    "input_range": Bad(["0-2", "255", ""], NOT_A_NAME),
+    "channels": Bad(["rbg", "rgba", ""], NOT_A_NAME),
+    "layout": Bad(["nhcw", "chw", ""], NOT_A_NAME),
+    "exporter": Bad(["zqbogus", "onnx", ""], NOT_A_NAME),
+    "int8": Bad(["int4", "zqbogus", ""], NOT_A_NAME),
+    "calibration": _names(),
 }
 PATH_BAD = Bad(
     [Ref("afile", "/sub")],  # a regular file used as a folder: neither readable nor writable
@@ -770,6 +790,14 @@ def _certify_bad(check: Check) -> Bad:
     return Bad(sure, keyed | st.dictionaries(NOT_A_NAME, st.integers(), min_size=1, max_size=1))
 
 
+def _export_bad(check: Check) -> Bad:
+    """``export``: not a bool or table, an unknown key, or a bad value of one of its keys."""
+    sure: list[Any] = [3, "yes", [], {"zqkey": 1}, {"opst": 17}, {"opset": 0}, {"opset": "17"}]
+    sure += [{"int8": "int4"}, {"int8": True}, {"input_range": "0-2"}, {"channels": "rbg"}]
+    sure += [{"layout": "chw"}, {"exporter": "onnx"}, {"dynamic": "maybe"}, {"tolerance": -1}]
+    return Bad(sure, st.integers() | NOT_A_NAME | st.builds(dict, opset=st.integers(max_value=6)))
+
+
 TOML_BAD: dict[Callable[..., Any], Callable[[Check], Bad]] = {
     check_int: _int_bad,
     check_seed: _int_bad,
@@ -784,6 +812,7 @@ TOML_BAD: dict[Callable[..., Any], Callable[[Check], Bad]] = {
     bench_checks.parse_table: _table_bad,
     bench_checks.parse_train: _train_bad,
     parse_certify: _certify_bad,
+    parse_export: _export_bad,
     bench_checks.parse_components: _components_bad,
     bench_checks.parse_image_size: lambda c: Bad(
         [15, "16x", 4097, 0, 32.5, True, [16], [16, 16, 16], [0, 32], [32, 100000], {"k": 1}],
