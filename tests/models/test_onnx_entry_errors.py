@@ -56,8 +56,8 @@ def test_parity_failure_prints_both_numbers(
     """A converter that computes something else than the file is refused, with numbers."""
     convert = onnx_entry._convert
 
-    def wrong(graph: object, source: str) -> torch.nn.Module:
-        module = convert(graph, source)
+    def wrong(graph: object, source: str, keep: object = ()) -> torch.nn.Module:
+        module = convert(graph, source, keep)
         with torch.no_grad():
             module.get_submodule("head/Conv").bias.add_(0.5)
         return module

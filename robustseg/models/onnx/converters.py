@@ -13,6 +13,8 @@ DeepLabV3, PSPNet and Unet at opsets 16-18 with the legacy and the dynamo export
   ``DequantizeLinear`` output): onnx2torch only converts a Conv with initializer weights.
 - ``Reshape`` with ``allowzero=1`` (the dynamo exporter writes it; a 0 in the shape is then
   a zero-sized axis, not "keep this axis").
+- ``NonZero`` v9 / v13: onnx2torch returns ``torch.nonzero``'s ``[count, rank]``, ONNX's
+  output is ``[rank, count]``.
 - Versions that only widened the accepted types (``GreaterOrEqual`` v16, ``Constant`` v19,
   ``Reshape`` v19, ...): onnx2torch's converter of the previous version is reused.
 
@@ -29,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["register_converters"]
+__all__ = ["is_exporting", "register_converters"]
 
 
 @functools.cache
@@ -44,7 +46,7 @@ def _export_flags() -> Callable[[], bool] | None:
     return lambda: bool(GLOBALS.in_onnx_export or _flags._is_onnx_exporting)
 
 
-def _exporting() -> bool:
+def is_exporting() -> bool:
     """Whether an ONNX export is tracing the converted graph (sizes must stay traced)."""
     flags = _export_flags()
     return flags() if flags is not None else torch.onnx.is_in_onnx_export()
@@ -132,7 +134,7 @@ class LayerNorm(nn.Module):
         """Layer-normalised ``x`` (``weight``/``bias`` given when they are graph values)."""
         weight = self.weight if weight is None else weight
         bias = self.bias if bias is None else bias
-        if _exporting():
+        if is_exporting():
             return _traceable_layer_norm(x, self.axis, weight, bias, self.eps)
         shape = x.shape[self.axis :]
         weight = None if weight is None else weight.expand(shape)
@@ -238,7 +240,7 @@ def _shape_values(values: torch.Tensor) -> list[Any]:
     """A 1-D shape tensor's values as sizes: ints, or while torch exports to ONNX its traced
     elements (ints read from a tensor would become constants of the exported graph, fixing
     sizes that the converted graph computes from its input's shape)."""
-    if _exporting():
+    if is_exporting():
         return [values[i] for i in range(values.shape[0])]
     return [int(v) for v in values.tolist()]
 
@@ -274,7 +276,7 @@ class Resize(nn.Module):
         if sizes is not None and sizes.numel():
             full = self._full(_shape_values(sizes), x.dim(), None)
             size = [s if s is not None else x.shape[i] for i, s in enumerate(full)]
-            if not _exporting() and size[:2] != list(x.shape[:2]):
+            if not is_exporting() and size[:2] != list(x.shape[:2]):
                 raise NotImplementedError("Resize of the batch or channel axis")
             return F.interpolate(x, size=size[2:], mode=mode, align_corners=self.align_corners)
         assert scales is not None and scales.numel(), "Resize without scales or sizes"
@@ -301,7 +303,7 @@ class Reshape(nn.Module):
 
     def forward(self, x: torch.Tensor, shape: torch.Tensor) -> torch.Tensor:
         """``x`` reshaped to ``shape`` (0 copies the input's axis unless ``allowzero``)."""
-        if _exporting():
+        if is_exporting():
             sizes = _shape_values(shape)
             if not self.allowzero:  # a 0 copies the input's axis (traced)
                 sizes = [s + (s == 0).to(s.dtype) * x.shape[i] if i < x.dim() else s
@@ -319,6 +321,19 @@ class Reshape(nn.Module):
 def _reshape(node: Any, graph: Any) -> Any:
     del graph
     return _result(Reshape(bool(node.attributes.get("allowzero", 0))), node)
+
+
+class NonZero(nn.Module):
+    """ONNX ``NonZero``: the indices of the nonzero entries as ``[rank, count]``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The indices of ``x``'s nonzero entries, one row per axis."""
+        return torch.nonzero(x).t()
+
+
+def _nonzero(node: Any, graph: Any) -> Any:
+    del graph
+    return _result(NonZero(), node)
 
 
 class Conv(nn.Module):
@@ -410,6 +425,8 @@ def register_converters() -> None:
         set_converter("Resize", version, _resize)
     for version in (14, 19, 21):
         set_converter("Reshape", version, _reshape)
+    for version in (9, 13):
+        set_converter("NonZero", version, _nonzero)
     for version in (1, 11):
         set_converter("Conv", version, _conv(registry.get_converter("Conv", version)))
     for op_type in _REDUCE_V18:

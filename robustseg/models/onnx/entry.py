@@ -14,7 +14,7 @@ import hashlib
 import importlib
 import inspect
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,11 +45,20 @@ __all__ = ["OnnxModel", "RuntimeScorer", "from_onnx", "tiny_files"]
 SCORE_WITH = ("onnxruntime",)
 
 
-def _convert(graph: Any, source: str) -> nn.Module:
-    """The torch module of ``graph`` (``source`` names the file in errors)."""
+def _convert(graph: Any, source: str, keep: Collection[str] = ()) -> nn.Module:
+    """The torch module of ``graph`` (``source`` names the file in errors; ``keep``: module
+    paths left unfused, the hidden-layer taps)."""
     from robustseg.models.onnx.to_torch import to_torch
 
-    return to_torch(graph, source=source)
+    return to_torch(graph, source=source, keep=keep)
+
+
+def _tap_paths(layer_aliases: object) -> list[str]:
+    """The module paths ``layer_aliases`` taps (checked later, by check_layer_aliases)."""
+    if not isinstance(layer_aliases, Mapping):
+        return []
+    paths = [getattr(target, "path", target) for target in layer_aliases.values()]
+    return [path for path in paths if isinstance(path, str)]
 
 
 def _is_quantized(graph: Any) -> bool:
@@ -293,7 +302,7 @@ def _build(
         output_layout,
     )  # fmt: skip
     source_graph, source = _gradient_graph(gradient_source, read.graph, read.names)
-    net = _convert(source_graph, source or str(path))
+    net = _convert(source_graph, source or str(path), keep=_tap_paths(layer_aliases))
     classes = _class_map(class_map, num_classes, model_classes)
     torch_side = read.model(net, num_classes, classes, f"the ONNX file '{path}'")
     runtime = OnnxRuntime(

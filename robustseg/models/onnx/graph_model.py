@@ -20,6 +20,7 @@ from robustseg.models.base import SegModel
 from robustseg.models.class_map import ClassMap
 from robustseg.models.onnx.convention import InputConvention
 from robustseg.models.onnx.runtime import OnnxRuntime, to_nchw
+from robustseg.models.onnx.shape_folding import ShapeFolding
 from robustseg.models.sliding_window import SlidingWindow
 
 __all__ = ["FIXED_SIZE_POLICIES", "GraphModel", "ResizedModel", "RuntimeNet", "fixed_size_model"]
@@ -74,6 +75,8 @@ class GraphModel(SegModel):
         self.net = net
         self.convention, self.layout, self.batch, self.what = convention, layout, batch, what
         self.classes, self.output_index = classes, output_index
+        # A converted graph runs its shape computation once per input shape.
+        self.folding = ShapeFolding.of(net)
 
     def raw(self, x01: torch.Tensor) -> torch.Tensor:
         """The graph's own logits ``[B, M, h, w]`` of images in [0, 1]."""
@@ -85,7 +88,8 @@ class GraphModel(SegModel):
                     hint=f"use a batch size that is a multiple of {self.batch}",
                 )
             return torch.cat([self.raw(part) for part in x01.split(self.batch)])
-        output = self.net(self.convention.to_graph(x01))
+        run = self.net if self.folding is None else self.folding
+        output = run(self.convention.to_graph(x01))
         if isinstance(output, (list, tuple)):
             output = output[self.output_index]
         return to_nchw(output, self.layout, self.what)

@@ -18,13 +18,15 @@ conversions of one file have the same ``state_dict`` keys.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 import torch
 from torch import nn
 
 from robustseg.errors import CheckpointError, ConfigError
+from robustseg.models.onnx.fusion import fuse_decompositions
+from robustseg.models.onnx.shape_folding import KEEP_KEY, OP_TYPES_KEY
 
 __all__ = ["to_torch"]
 
@@ -46,15 +48,20 @@ _BIAS_OPS = frozenset({"Add", "Mul"})
 _INSTALL = 'pip install "robustseg[onnx]"'
 
 
-def to_torch(graph: Any, *, source: str) -> nn.Module:
+def to_torch(graph: Any, *, source: str, keep: Collection[str] = ()) -> nn.Module:
     """A torch module computing the ONNX ``graph`` (a ``ModelProto``), with gradients.
 
     Quantised graphs (QDQ or dynamic INT8) convert to their float stand-in: fake
-    quantisation in the forward, the dequantised float graph's gradient.
+    quantisation in the forward, the dequantised float graph's gradient. The exporters'
+    decompositions of linear layers and GELU are fused back into one op each
+    (:mod:`~robustseg.models.onnx.fusion`); the module's ``meta`` keeps its nodes' ONNX op
+    types (for :class:`~robustseg.models.onnx.shape_folding.ShapeFolding`).
 
     Args:
         graph: the loaded ONNX model.
         source: where the graph came from (a file path), named in error messages.
+        keep: module paths (of the converted graph) to leave as they are: hidden-layer
+            taps, whose hooks must keep firing.
 
     Returns:
         A ``torch.fx.GraphModule`` in eval mode; it takes the graph's inputs in order and
@@ -75,7 +82,12 @@ def to_torch(graph: Any, *, source: str) -> nn.Module:
             f"Could not convert the ONNX graph in {source} to torch: {type(exc).__name__}: {exc}",
             hint="re-export with torch.onnx.export(..., dynamo=False, opset_version=17)",
         ) from exc
-    _promote_weights(module, prepared)
+    op_types = _op_types(prepared)
+    _promote_weights(module, op_types)
+    if isinstance(module, torch.fx.GraphModule):
+        fuse_decompositions(module, op_types, frozenset(keep))
+        module.meta[OP_TYPES_KEY] = op_types
+        module.meta[KEEP_KEY] = frozenset(keep)
     return module.eval()
 
 
@@ -212,11 +224,10 @@ def _is_weight(op_type: str, tensor: torch.Tensor) -> bool:
     return op_type in _WEIGHT_OPS or (op_type in _BIAS_OPS and tensor.numel() > 1)
 
 
-def _promote_weights(module: nn.Module, model: Any) -> None:
+def _promote_weights(module: nn.Module, op_types: dict[str, str]) -> None:
     """Turn the floating initializer buffers that feed a weight op into parameters."""
     if not hasattr(module, "initializers"):  # onnx2torch made every initializer a module's
         return
-    op_types = _op_types(model)
     container = module.get_submodule("initializers")
     graph = module.graph
     assert isinstance(graph, torch.fx.Graph)
