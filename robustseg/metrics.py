@@ -45,8 +45,19 @@ __all__ = [
     "mean_iou",
     "per_image_confusion",
     "per_image_miou",
+    "predicted_labels",
     "scores_from_confusion",
 ]
+
+
+def predicted_labels(logits: torch.Tensor) -> torch.Tensor:
+    """The predicted class of each pixel: ``[B, H, W]`` of logits ``[B, C, H, W]``.
+
+    The same indices as ``logits.argmax(dim=1)`` (the first maximum; NaN counts as the
+    maximum), computed with ``torch.max``, which on CPU reduces the class axis many times
+    faster than ``argmax`` does.
+    """
+    return logits.max(dim=1).indices
 
 
 def _as_labels(prediction: torch.Tensor, num_classes: int) -> torch.Tensor:
@@ -56,7 +67,7 @@ def _as_labels(prediction: torch.Tensor, num_classes: int) -> torch.Tensor:
                 f"Expected logits of shape [B, {num_classes}, H, W], "
                 f"but got {list(prediction.shape)}"
             )
-        return prediction.argmax(dim=1)
+        return predicted_labels(prediction)
     return prediction
 
 

@@ -15,6 +15,7 @@ from robustseg.metrics import (
     mean_image_miou,
     per_image_confusion,
     per_image_miou,
+    predicted_labels,
     scores_from_confusion,
 )
 
@@ -156,3 +157,20 @@ def test_mean_image_miou_from_predictions_matches_per_image_loop() -> None:
         for p, t in zip(pred[1:], target[1:], strict=True)
     ]
     assert mean_image_miou(per_image) == pytest.approx(float(np.mean(expected)))
+
+
+@pytest.mark.parametrize("classes", [2, 3, 19])
+@pytest.mark.parametrize("dtype", [torch.float16, torch.float32, torch.float64])
+def test_predicted_labels_are_argmax_with_ties_and_non_finite(
+    classes: int, dtype: torch.dtype
+) -> None:
+    """Ties go to the first class, NaN wins, layouts and dtypes as argmax."""
+    generator = torch.Generator().manual_seed(classes)
+    logits = torch.randint(-2, 3, (3, classes, 9, 11), generator=generator).to(dtype)
+    logits[:, :, ::2] = 0.0
+    logits[:, 1:, ::3, ::2] = -0.0
+    logits[0, -1, 0, 0] = float("inf")
+    logits[1, -1, 1, 1] = float("nan")
+    assert torch.equal(predicted_labels(logits), logits.argmax(dim=1))
+    channels_last = logits.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    assert torch.equal(predicted_labels(channels_last), logits.argmax(dim=1))

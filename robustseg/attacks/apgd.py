@@ -26,7 +26,7 @@ from robustseg.attacks.steps import (
     wants_clean_logits,
 )
 from robustseg.errors import ConfigError
-from robustseg.metrics import per_image_confusion, per_image_miou
+from robustseg.metrics import per_image_confusion, per_image_miou, predicted_labels
 from robustseg.registry import ATTACKS
 from robustseg.seeding import RandomSource
 from robustseg.validation import check_bool, check_int, unknown_choice
@@ -147,7 +147,7 @@ def _score(logits: Tensor, labels: Tensor, args: dict[str, Any], best: str) -> T
     ignore_index, targeted = args["ignore_index"], args["targeted"]
     if best == "accuracy" or targeted:
         return per_image_score(logits, labels, ignore_index=ignore_index, targeted=targeted)
-    confusion = per_image_confusion(logits.argmax(dim=1), labels, logits.shape[1], ignore_index)
+    confusion = per_image_confusion(predicted_labels(logits), labels, logits.shape[1], ignore_index)
     return (1.0 - per_image_miou(confusion)).nan_to_num_(nan=0.0).float()
 
 

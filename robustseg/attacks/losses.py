@@ -51,6 +51,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robustseg.errors import ConfigError
+from robustseg.metrics import predicted_labels
 from robustseg.registry import LOSSES
 
 __all__ = [
@@ -186,7 +187,7 @@ def segpgd_loss(
     """
     lam = (step - 1) / (2 * steps)
     ce = F.cross_entropy(logits, labels, ignore_index=ignore_index, reduction="none")
-    hit = logits.detach().argmax(dim=1) == labels
+    hit = predicted_labels(logits.detach()) == labels
     # Untargeted: correct (= not fooled) pixels weigh 1 - lam. Targeted: pixels already at
     # the target (= fooled) weigh lam.
     weight_hit, weight_miss = (lam, 1.0 - lam) if targeted else (1.0 - lam, lam)
@@ -252,7 +253,7 @@ def _unfooled_ce(logits: Tensor, labels: Tensor, *, ignore_index: int, targeted:
     pixels not yet predicted as their target. The mask is detached.
     """
     ce = F.cross_entropy(logits, labels, ignore_index=ignore_index, reduction="none")
-    at_label = logits.detach().argmax(dim=1) == labels
+    at_label = predicted_labels(logits.detach()) == labels
     keep = (at_label if not targeted else ~at_label) & (labels != ignore_index)
     return ce * keep
 

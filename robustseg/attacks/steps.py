@@ -29,6 +29,7 @@ from typing import Any
 
 import torch
 
+from robustseg.metrics import predicted_labels
 from robustseg.seeding import RandomSource
 
 __all__ = [
@@ -346,7 +347,7 @@ def per_image_score(
         ``[B]`` floats: the fraction of valid pixels misclassified (untargeted) or
         predicted as their target (targeted).
     """
-    pred = logits.argmax(dim=1)
+    pred = predicted_labels(logits)
     valid = labels != ignore_index
     hit = (pred == labels) if targeted else (pred != labels)
     count = valid.sum(dim=(1, 2)).clamp_(min=1)

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from robustseg.attacks.sea_selection import dataset_level_worst, per_image_worst
 from robustseg.engine import distributed as _dist
-from robustseg.metrics import per_image_confusion, scores_from_confusion
+from robustseg.metrics import per_image_confusion, predicted_labels, scores_from_confusion
 
 __all__ = ["RunsAttack", "dataset_level", "has_runs"]
 
@@ -74,7 +74,7 @@ class RunsAttack:
             matrices = torch.stack(
                 [
                     per_image_confusion(
-                        model(adv).argmax(dim=1), labels, self.num_classes, self.ignore_index
+                        predicted_labels(model(adv)), labels, self.num_classes, self.ignore_index
                     )
                     for adv in stacked
                 ]

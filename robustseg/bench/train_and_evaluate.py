@@ -27,7 +27,7 @@ from robustseg.bench.fitted_cells import fit_or_load, save_patch_images
 from robustseg.bench.grid import PreparedGrid
 from robustseg.engine import distributed as _dist
 from robustseg.engine.runtime_scoring import runtime_scorer
-from robustseg.metrics import per_image_confusion, scores_from_confusion
+from robustseg.metrics import per_image_confusion, predicted_labels, scores_from_confusion
 from robustseg.registry import DEFENSES
 from robustseg.rundir.gallery import GALLERY_SIZE, GalleryData, save_gallery, select_worst
 from robustseg.rundir.store import BenchStore
@@ -335,4 +335,4 @@ def _predict(
         adv = attack(model, images, labels, sample_ids=indices) if indices else images
         score = scorer if scorer is not None else model
         with torch.no_grad():
-            return adv.detach(), score(images).argmax(dim=1), score(adv).argmax(dim=1)
+            return adv.detach(), predicted_labels(score(images)), predicted_labels(score(adv))

@@ -24,6 +24,7 @@ from torch import nn
 
 from robustseg.engine.microbatch import MicroBatcher
 from robustseg.errors import ConfigError, NumericalError
+from robustseg.metrics import predicted_labels
 from robustseg.models.base import unchecked_inputs
 from robustseg.seeding import derive_seed
 
@@ -75,7 +76,7 @@ def noisy_predictions(
     noise = torch.empty((count, *image.shape), device=image.device, dtype=image.dtype)
     noisy = sample_noise(noise, seed=seed, sample_id=sample_id, first=first).mul_(sigma)
     with torch.no_grad(), unchecked_inputs(model):
-        return model(noisy.add_(image)).argmax(dim=1)
+        return predicted_labels(model(noisy.add_(image)))
 
 
 class Sampler:
@@ -166,4 +167,4 @@ class Sampler:
             )
         pixels = logits.shape[-2] * logits.shape[-1]
         where = torch.arange(pixels, device=logits.device)
-        return logits.argmax(dim=1).view(size, pixels) * pixels + where
+        return predicted_labels(logits).view(size, pixels) * pixels + where

@@ -40,7 +40,7 @@ from robustseg.engine.loaders import eval_shard, make_loader
 from robustseg.engine.microbatch import MicroBatcher, estimate_bytes, parse_memory
 from robustseg.engine.runtime_scoring import runtime_scorer
 from robustseg.errors import AttackError, ConfigError, NumericalError
-from robustseg.metrics import per_image_confusion
+from robustseg.metrics import per_image_confusion, predicted_labels
 from robustseg.validation import check_positive_int
 
 __all__ = ["EvalResult", "evaluate"]
@@ -275,7 +275,7 @@ class _Run:
             with torch.no_grad():
                 logits = self.model(images)
         _check_finite(logits, self.label, index, self.amp)
-        pred = logits.argmax(dim=1)
+        pred = predicted_labels(logits)
         info = self.info
         matrix = per_image_confusion(pred, masks, info.num_classes, info.ignore_index)
         self.matrices.append(matrix.cpu())
@@ -294,7 +294,7 @@ class _Run:
         logits = self.scorer(images.detach().float())
         _check_finite(logits, f"{self.label} ({self.scorer.name})", index, False)
         info = self.info
-        pred = logits.argmax(dim=1).to(masks.device)
+        pred = predicted_labels(logits).to(masks.device)
         self.runtime_matrices.append(
             per_image_confusion(pred, masks, info.num_classes, info.ignore_index).cpu()
         )

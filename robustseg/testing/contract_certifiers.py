@@ -24,6 +24,7 @@ import torch
 from robustseg.certify.base import ABSTAIN, Certifier
 from robustseg.certify.result import CertifiedResult
 from robustseg.errors import ConfigError
+from robustseg.metrics import predicted_labels
 from robustseg.models.base import SegModel
 from robustseg.registry import CERTIFIERS
 from robustseg.testing.expect import expect
@@ -105,7 +106,7 @@ def test_certifier_certifies_a_constant_model_everywhere(name: str) -> None:
     model = _Constant().eval()
     result = make_certifier(name)(model, images, radius=0.0, sample_ids=[0])
     with torch.no_grad():
-        expected = model(images).argmax(dim=1)
+        expected = predicted_labels(model(images))
     expect(
         torch.equal(result.prediction, expected),
         f"'{name}' does not certify every pixel of a model that ignores its input",
