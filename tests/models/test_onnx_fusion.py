@@ -14,10 +14,11 @@ pytest.importorskip("onnx2torch")
 pytest.importorskip("onnxruntime")
 
 import onnx
+import onnxruntime
 from onnx import TensorProto, helper
 from onnx_exports import dynamic_axes, export, run_onnxruntime, tiny_model
 
-from robustseg.models.onnx.fusion import Gelu, Linear
+from robustseg.models.onnx.fusion import Attention, Gelu, Linear
 from robustseg.models.onnx.shape_folding import OP_TYPES_KEY
 from robustseg.models.onnx.to_torch import to_torch
 
@@ -43,11 +44,11 @@ def test_fused_segformer_computes_the_native_function_and_gradients(
     module = to_torch(onnx.load(str(path)), source=str(path))
     kinds = _kinds(module)
     native_kinds = Counter(type(m).__name__ for m in native.modules())
-    # Every nn.Linear and GELU of the native model is one op again; attention's two
-    # MatMuls per block stay.
+    # Every nn.Linear, attention and GELU of the native model is one op again.
     assert kinds[Linear.__name__] == native_kinds["Linear"] > 0
     assert kinds[Gelu.__name__] == native_kinds["GELUActivation"] > 0
-    assert kinds["OnnxErf"] == 0 and kinds["OnnxMatMul"] == 2 * native_kinds["SegformerLayer"]
+    assert kinds[Attention.__name__] == native_kinds["SegformerLayer"] > 0
+    assert kinds["OnnxErf"] == kinds["OnnxMatMul"] == kinds["Softmax"] == 0
     x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
     x_native, x_graph = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
     expected, logits = native(x_native), module(x_graph)
@@ -111,3 +112,38 @@ def test_only_the_gelu_formula_fuses(
     assert (_kinds(module)["Gelu"] == 1) is fused
     x = torch.linspace(-4, 4, 10).view(2, 5)
     torch.testing.assert_close(module(x), run_onnxruntime(path, x), atol=1e-6, rtol=1e-5)
+
+
+def _attention_graph(axis: int) -> onnx.ModelProto:
+    """y = softmax(q @ k_t / 4, axis) @ v: the eager attention of a model exported as is."""
+    inputs = [
+        helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+        for name, shape in (("q", [2, 3, 5, 4]), ("k_t", [2, 3, 4, 6]), ("v", [2, 3, 6, 4]))
+    ]
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    nodes = [
+        helper.make_node("MatMul", ["q", "k_t"], ["scores"], name="scores"),
+        helper.make_node("Div", ["scores", "four"], ["scaled"], name="scale"),
+        helper.make_node("Softmax", ["scaled"], ["weights"], axis=axis, name="softmax"),
+        helper.make_node("MatMul", ["weights", "v"], ["y"], name="mix"),
+    ]
+    four = helper.make_tensor("four", TensorProto.FLOAT, [], [4.0])
+    graph = helper.make_graph(nodes, "attention", inputs, [y], [four])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+@pytest.mark.parametrize(("axis", "fused"), [(-1, True), (2, False)], ids=["last", "other"])
+def test_eager_attention_fuses_over_the_last_axis_only(
+    axis: int, fused: bool, tmp_path: Path
+) -> None:
+    path = tmp_path / "attention.onnx"
+    onnx.save(_attention_graph(axis), str(path))
+    module = to_torch(onnx.load(str(path)), source=str(path))
+    assert (_kinds(module)["Attention"] == 1) is fused
+    generator = torch.Generator().manual_seed(0)
+    q, k_t, v = (
+        torch.randn(s, generator=generator) for s in ([2, 3, 5, 4], [2, 3, 4, 6], [2, 3, 6, 4])
+    )
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (expected,) = session.run(None, {"q": q.numpy(), "k_t": k_t.numpy(), "v": v.numpy()})
+    torch.testing.assert_close(module(q, k_t, v), torch.from_numpy(expected), atol=1e-6, rtol=1e-5)

@@ -1,19 +1,23 @@
 """Fuse the decompositions an exporter writes back into the torch ops they came from.
 
-An exporter writes ``nn.Linear`` as ``MatMul`` + ``Add`` and exact GELU as ``Div`` /
-``Erf`` / ``Add`` / ``Mul`` / ``Mul``; converted node by node, each becomes several torch
-ops and as many autograd nodes, where the native model runs one fused kernel. The rewrites
+An exporter writes ``nn.Linear`` as ``MatMul`` + ``Add``, attention as ``Mul`` / ``MatMul``
+/ ``Softmax`` / ``MatMul`` and exact GELU as ``Div`` / ``Erf`` / ``Add`` / ``Mul`` / ``Mul``;
+converted node by node, each becomes several torch ops and as many autograd nodes, where
+the native model runs one fused kernel. The rewrites
 here compute the same function (the same formula, with the graph's own weights as
 parameters, so gradients and fine-tuning are unchanged) in the native op:
 
 - ``MatMul(x, W)`` whose only user is ``Add(b, .)``, ``W`` a 2-D and ``b`` a 1-D
   parameter: ``F.linear(x, W.T, b)``;
+- ``softmax((q * a) @ (k_t * b) * c) @ v`` (each scale optional, a ``Div`` or ``Mul`` by a
+  constant; softmax over the last axis): ``F.scaled_dot_product_attention``;
 - ``x / sqrt(2) -> Erf -> + 1 -> * x -> * 0.5`` (the legacy exporter; the dynamo exporter
   multiplies by 0.5 first, other writers may compute ``x * 0.5`` first or ``x * (1 /
   sqrt(2))``): ``F.gelu(x)``.
 
-Only plain float patterns match: a quantised graph's weights come from DequantizeLinear
-nodes, not parameters, and are left as they are. The entry's parity check against
+A linear layer fuses only with parameter weights (a quantised graph's come from
+DequantizeLinear nodes and stay as they are); attention fuses whatever computes its q, k and
+v (the fake quantisation before it stays in place). The entry's parity check against
 onnxruntime runs on the fused graph.
 """
 
@@ -26,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import fx, nn
 
-__all__ = ["Gelu", "Linear", "fuse_decompositions"]
+__all__ = ["Attention", "Gelu", "Linear", "fuse_decompositions"]
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -45,6 +49,19 @@ class Gelu(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """GELU of ``x``."""
         return F.gelu(x)
+
+
+class Attention(nn.Module):
+    """Scaled dot-product attention ``softmax(q @ k_t * scale) @ v`` as one op (``k_t`` is
+    the keys transposed, as the graph computes them)."""
+
+    def __init__(self, scale: float) -> None:
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, q: torch.Tensor, k_t: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The attention output."""
+        return F.scaled_dot_product_attention(q, k_t.transpose(-2, -1), v, scale=self.scale)
 
 
 class _Graph:
@@ -80,6 +97,15 @@ class _Graph:
             and tensor.numel() == 1
             and math.isclose(float(tensor), value, rel_tol=1e-6)
         )
+
+    def scalar(self, node: object) -> float | None:
+        """The value of a one-element floating constant, else None."""
+        if not isinstance(node, fx.Node) or node.op != "get_attr":
+            return None
+        if str(node.target) in self.parameters:
+            return None
+        tensor = self.gm.get_buffer(str(node.target))
+        return float(tensor) if tensor.is_floating_point() and tensor.numel() == 1 else None
 
     def parameter(self, node: object, ndim: int) -> torch.Tensor | None:
         if not isinstance(node, fx.Node) or node.op != "get_attr":
@@ -188,10 +214,57 @@ def _fuse_gelu(graph: _Graph) -> int:
     return fused
 
 
+def _first_input_is(node: fx.Node, value: fx.Node) -> bool:
+    return bool(node.args) and node.args[0] is value
+
+
+def _scaled(graph: _Graph, node: object, consumer: fx.Node) -> tuple[object, float]:
+    """``(x, c)`` where ``node`` is ``x * c`` or ``x / c`` used only by ``consumer``; ``(node,
+    1.0)`` where it is no such product."""
+    if not isinstance(node, fx.Node) or _only_user(node) is not consumer:
+        return (node, 1.0)
+    if graph.binary(node, "Div"):
+        divisor = graph.scalar(node.args[1])
+        if divisor is not None and divisor != 0.0:
+            return (node.args[0], 1.0 / divisor)
+    if graph.binary(node, "Mul"):
+        for x in node.args:
+            factor = graph.scalar(_other(node, x))
+            if factor is not None:
+                return (x, factor)
+    return (node, 1.0)
+
+
+def _fuse_attention(graph: _Graph) -> int:
+    fused = 0
+    for softmax in list(graph.gm.graph.nodes):
+        if graph.op(softmax) != "Softmax" or len(softmax.args) != 1:
+            continue
+        if getattr(graph.gm.get_submodule(str(softmax.target)), "dim", None) != -1:
+            continue
+        scores = softmax.args[0]
+        out = _only_user(softmax)
+        if not isinstance(scores, fx.Node) or out is None or graph.op(out) != "MatMul":
+            continue
+        if not _first_input_is(out, softmax):
+            continue
+        logits, scale = _scaled(graph, scores, softmax)  # a Div / Mul after q @ k_t, or none
+        consumer: fx.Node = softmax if logits is scores else scores
+        if not isinstance(logits, fx.Node) or graph.op(logits) != "MatMul":
+            continue
+        if len(logits.args) != 2 or _only_user(logits) is not consumer:
+            continue
+        q, q_scale = _scaled(graph, logits.args[0], logits)
+        k_t, k_scale = _scaled(graph, logits.args[1], logits)
+        _replace(graph.gm, out, Attention(scale * q_scale * k_scale), (q, k_t, out.args[1]))
+        fused += 1
+    return fused
+
+
 def fuse_decompositions(
     gm: fx.GraphModule, op_types: dict[str, str], keep: frozenset[str] = frozenset()
 ) -> dict[str, int]:
-    """Fuse ``gm``'s MatMul + Add and erf-GELU decompositions, in place.
+    """Fuse ``gm``'s linear, attention and erf-GELU decompositions, in place.
 
     The fused op takes the module path of the pattern's last node; the modules of the
     other nodes are deleted (a hook on one of them would never fire again).
@@ -203,10 +276,14 @@ def fuse_decompositions(
             holding one is fused.
 
     Returns:
-        How many of each were fused (``{"linear": n, "gelu": m}``).
+        How many of each were fused (``{"linear": n, "gelu": m, "attention": k}``).
     """
     graph = _Graph(gm, op_types, keep)
-    counts = {"linear": _fuse_linear(graph), "gelu": _fuse_gelu(graph)}
+    counts = {
+        "linear": _fuse_linear(graph),
+        "gelu": _fuse_gelu(graph),
+        "attention": _fuse_attention(graph),
+    }
     if any(counts.values()):
         gm.graph.lint()
         gm.delete_all_unused_submodules()
