@@ -105,8 +105,10 @@ def per_image_confusion(
         torch.arange(batch, device=target.device).view(batch, 1, 1) * num_classes * num_classes
     )
     index = offsets + target.clamp(0, num_classes - 1) * num_classes + labels.long()
-    counts = torch.bincount(index[valid], minlength=batch * num_classes * num_classes)
-    return counts.view(batch, num_classes, num_classes)
+    # Ignored pixels go to one extra bin, dropped after (faster than masking them out).
+    cells = batch * num_classes * num_classes
+    counts = torch.bincount(torch.where(valid, index, cells).flatten(), minlength=cells + 1)
+    return counts[:cells].view(batch, num_classes, num_classes)
 
 
 def confusion_matrix(
