@@ -19,8 +19,9 @@ onnx / native (target <= 1.2x). Then:
   onnxruntime session, parity check (target < 10 s);
 - ``score_with="onnxruntime"`` (SegFormer-B0 at 128): the seconds per image a clean
   evaluation adds over the same evaluation without it (and the part spent inside the runtime
-  scorer), against one plain onnxruntime forward per image on the same file (target: the
-  added cost is at most one forward); best of at least 5 rounds.
+  scorer), against plain onnxruntime forwards on the same file: one run per image (batch 1,
+  as the scorer and a robot run the file) and the per-image share of one batched run
+  (target: the added cost is at most one forward per image); best of at least 5 rounds.
 
 One torch thread and one onnxruntime intra-op thread (the entry's session takes torch's
 thread count) unless ``--threads`` says otherwise.
@@ -187,15 +188,19 @@ def runtime_scoring_cost(args: argparse.Namespace, folder: Path) -> None:
 
     inside: list[float] = []
     runs = {"plain": partial(clean, plain), "scored": scored_run}
-    runs["ort"] = lambda: session.run(None, {"images": array})
+    runs["ort"] = lambda: [session.run(None, {"images": image[None]}) for image in array]
+    runs["ort_batched"] = lambda: session.run(None, {"images": array})
     best = interleaved(runs, max(args.repeats, 5))
     n = len(data)
-    added, ort, scorer = (best["scored"] - best["plain"]) / n, best["ort"] / n, min(inside) / n
+    added, scorer = (best["scored"] - best["plain"]) / n, min(inside) / n
+    ort, batched = best["ort"] / n, best["ort_batched"] / n
     print(
         f"score_with=onnxruntime, segformer-b0 128x128, {n} images: clean eval "
         f"{best['plain'] / n:.4f} s/image plain, {best['scored'] / n:.4f} scored: added "
         f"{added:.4f} s/image ({scorer:.4f} inside the scorer) vs one onnxruntime forward "
-        f"{ort:.4f} s/image: {added / ort:.2f} forwards ({scorer / ort:.2f} inside)",
+        f"per image {ort:.4f} s: {added / ort:.2f} forwards ({scorer / ort:.2f} inside); vs "
+        f"the per-image share of one batched forward {batched:.4f} s: {added / batched:.2f} "
+        f"({scorer / batched:.2f} inside)",
         flush=True,
     )
 

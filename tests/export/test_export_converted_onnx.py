@@ -51,3 +51,19 @@ def test_a_converted_segformer_with_layer_norms_exports_with_dynamic_axes(tmp_pa
     assert report.parity is not None
     assert report.parity.max_abs_diff <= 1e-4  # the probe includes another batch and size
     assert report.parity.argmax_agreement == 1.0
+
+
+def test_a_reexported_file_adds_no_normalisation_of_its_own(tmp_path: Path) -> None:
+    """The entry takes images in [0, 1] as they are: the image input of the export feeds
+    the file's own first op, not a no-op Sub / Div in front of it."""
+    import onnx
+
+    def image_users(path: Path) -> list[str]:
+        graph = onnx.load(str(path)).graph
+        return sorted(n.op_type for n in graph.node if graph.input[0].name in n.input)
+
+    source = _segformer_file(tmp_path)
+    export_onnx(from_onnx(str(source), num_classes=2), tmp_path / "again.onnx", image_size=(32, 32))
+    assert image_users(source) == ["Conv"]  # the patch embedding
+    assert "Sub" not in image_users(tmp_path / "again.onnx")
+    assert "Conv" in image_users(tmp_path / "again.onnx")

@@ -31,6 +31,7 @@ from robustseg.models.onnx.graph_model import (
     FIXED_SIZE_POLICIES,
     GraphModel,
     RuntimeNet,
+    UnnormalizedModel,
     fixed_size_model,
 )
 from robustseg.models.onnx.parity import DYNAMIC_PROBE, check_parity
@@ -107,7 +108,7 @@ class RuntimeScorer:
         return torch.cat(logits).to(x01.device)
 
 
-class OnnxModel(SegModel):
+class OnnxModel(UnnormalizedModel):
     """An ONNX file's converted module under the SegModel contract (see :func:`from_onnx`).
 
     Attributes:
@@ -126,9 +127,7 @@ class OnnxModel(SegModel):
         runtime_scorer: RuntimeScorer | None = None,
         check_inputs: bool = True,
     ) -> None:
-        super().__init__(
-            num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), check_inputs=check_inputs
-        )
+        super().__init__(num_classes, check_inputs=check_inputs)
         self.graph = graph
         self._aliases = aliases
         self._info = info

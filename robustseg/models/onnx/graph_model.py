@@ -23,7 +23,14 @@ from robustseg.models.onnx.runtime import OnnxRuntime, to_nchw
 from robustseg.models.onnx.shape_folding import ShapeFolding
 from robustseg.models.sliding_window import SlidingWindow
 
-__all__ = ["FIXED_SIZE_POLICIES", "GraphModel", "ResizedModel", "RuntimeNet", "fixed_size_model"]
+__all__ = [
+    "FIXED_SIZE_POLICIES",
+    "GraphModel",
+    "ResizedModel",
+    "RuntimeNet",
+    "UnnormalizedModel",
+    "fixed_size_model",
+]
 
 #: How a graph with a static input size takes images of another size.
 FIXED_SIZE_POLICIES = ("resize", "window")
@@ -41,7 +48,22 @@ class RuntimeNet(nn.Module):
         return self.runtime.run(graph_input)
 
 
-class GraphModel(SegModel):
+class UnnormalizedModel(SegModel):
+    """A SegModel whose ``predict`` takes images in [0, 1] as they are: mean 0, std 1, and no
+    normalisation step at all (a graph's own normalisation is part of its input convention;
+    an export of such a model writes no no-op ``Sub`` / ``Div``)."""
+
+    def __init__(self, num_classes: int, *, check_inputs: bool = False) -> None:
+        super().__init__(
+            num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), check_inputs=check_inputs
+        )
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` itself."""
+        return x
+
+
+class GraphModel(UnnormalizedModel):
     """``net`` (a converted module or :class:`RuntimeNet`) under the SegModel contract.
 
     Its mean is 0 and std 1 (its ``predict`` gets images in [0, 1]): the graph's own
@@ -71,7 +93,7 @@ class GraphModel(SegModel):
         what: str,
         output_index: int = 0,
     ) -> None:
-        super().__init__(num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), check_inputs=False)
+        super().__init__(num_classes)
         self.net = net
         self.convention, self.layout, self.batch, self.what = convention, layout, batch, what
         self.classes, self.output_index = classes, output_index
@@ -108,14 +130,12 @@ class GraphModel(SegModel):
         return logits
 
 
-class ResizedModel(SegModel):
+class ResizedModel(UnnormalizedModel):
     """A fixed-size ``model`` taking any size: images resized to ``size`` (bilinear,
     differentiable), logits resized back by the SegModel contract."""
 
     def __init__(self, model: GraphModel, size: Sequence[int]) -> None:
-        super().__init__(
-            model.num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), check_inputs=False
-        )
+        super().__init__(model.num_classes)
         self.model = model
         self.size = (int(size[0]), int(size[1]))
 
