@@ -21,7 +21,8 @@ onnx / native (target <= 1.2x). Then:
   evaluation adds over the same evaluation without it (and the part spent inside the runtime
   scorer), against plain onnxruntime forwards on the same file: one run per image (batch 1,
   as the scorer and a robot run the file) and the per-image share of one batched run
-  (target: the added cost is at most one forward per image); best of at least 5 rounds.
+  (target: the added cost is at most one forward per image); at least 8 images, best of at
+  least 7 rounds.
 
 One torch thread and one onnxruntime intra-op thread (the entry's session takes torch's
 thread count) unless ``--threads`` says otherwise.
@@ -168,7 +169,9 @@ def runtime_scoring_cost(args: argparse.Namespace, folder: Path) -> None:
     """Print the seconds per image ``score_with="onnxruntime"`` adds to a clean evaluation
     (the difference of the evaluations, and the time inside the runtime scorer), against one
     plain onnxruntime forward per image."""
-    data = _data(128, args.images)
+    # The added cost is a difference of two evaluations: 8 images and 7 rounds at least,
+    # or the machine's noise is as large as the difference.
+    data = _data(128, max(args.images, 8))
     path = _export(_native("segformer-b0", data.num_classes), "segformer-b0", 128, folder)
     plain = MODELS.create("onnx", path=str(path), num_classes=data.num_classes)
     scored = MODELS.create(
@@ -190,7 +193,7 @@ def runtime_scoring_cost(args: argparse.Namespace, folder: Path) -> None:
     runs = {"plain": partial(clean, plain), "scored": scored_run}
     runs["ort"] = lambda: [session.run(None, {"images": image[None]}) for image in array]
     runs["ort_batched"] = lambda: session.run(None, {"images": array})
-    best = interleaved(runs, max(args.repeats, 5))
+    best = interleaved(runs, max(args.repeats, 7))
     n = len(data)
     added, scorer = (best["scored"] - best["plain"]) / n, min(inside) / n
     ort, batched = best["ort"] / n, best["ort_batched"] / n
