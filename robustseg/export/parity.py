@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 
 from robustseg.errors import CheckpointError
-from robustseg.models.onnx.dependencies import require
 from robustseg.models.onnx.parity import logit_difference
+from robustseg.models.onnx.runtime import open_session
 
-__all__ = ["Parity", "compare", "run_file", "session"]
+__all__ = ["Parity", "compare", "run_file"]
 
 
 @dataclass(frozen=True)
@@ -54,24 +54,6 @@ class Parity:
         )
 
 
-def session(path: str | os.PathLike[str], *, label: str | None = None) -> Any:
-    """An onnxruntime CPU session of the file ``path`` (its own error log silenced: a
-    failure is raised, naming ``label``, default the path).
-
-    Raises:
-        CheckpointError: onnxruntime cannot load the file, naming it and its message.
-    """
-    ort = require("onnxruntime")
-    options = ort.SessionOptions()
-    options.log_severity_level = 4  # fatal only: errors are raised with the file named
-    try:
-        return ort.InferenceSession(
-            os.fspath(path), sess_options=options, providers=["CPUExecutionProvider"]
-        )
-    except Exception as exc:  # onnxruntime raises its own exception types
-        raise CheckpointError(f"onnxruntime cannot load '{label or path}': {exc}") from None
-
-
 def run_file(
     path: str | os.PathLike[str], batches: Sequence[np.ndarray], *, label: str | None = None
 ) -> list[np.ndarray]:
@@ -85,7 +67,7 @@ def run_file(
     Raises:
         CheckpointError: the file cannot be loaded or run on a batch (its shape named).
     """
-    runner = session(path, label=label)
+    runner = open_session(path, label=label)
     name = runner.get_inputs()[0].name
     outputs = []
     for batch in batches:

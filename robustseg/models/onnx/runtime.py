@@ -1,7 +1,9 @@
-"""Running an ONNX file on onnxruntime: :class:`OnnxRuntime`.
+"""Running an ONNX file on onnxruntime: :func:`open_session` and :class:`OnnxRuntime`.
 
-One ``InferenceSession`` per file: on the CPU (``CPUExecutionProvider``, as many intra-op
-threads as torch uses), or on CUDA where asked for and onnxruntime has the provider. Its
+One ``InferenceSession`` per file (:func:`open_session`, the one place robustseg opens
+them: the entry's runtime, an export's parity check, an INT8 file's report): on the CPU
+(``CPUExecutionProvider``, as many intra-op threads as torch uses), or on CUDA where asked
+for and onnxruntime has the provider. Its
 logits are returned as torch tensors ``[B, C, H, W]`` on the device of the input, whatever
 the graph's own layout, upsampled bilinearly to the input size as a SegModel's are.
 """
@@ -15,11 +17,39 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from robustseg.errors import ConfigError
+from robustseg.errors import CheckpointError, ConfigError
 from robustseg.models.onnx.convention import InputConvention
 from robustseg.models.onnx.dependencies import require
 
-__all__ = ["OnnxRuntime", "output_layout", "to_nchw"]
+__all__ = ["OnnxRuntime", "open_session", "output_layout", "to_nchw"]
+
+
+def open_session(
+    path: str | os.PathLike[str], *, device: str = "cpu", label: str | None = None
+) -> Any:
+    """An onnxruntime session of the file ``path`` (its own error log silenced: a failure
+    is raised, naming ``label``, default the path).
+
+    Args:
+        path: the ONNX file (its external data next to it).
+        device: ``"cuda"`` prefers onnxruntime's CUDA provider where it has one.
+        label: how the error names the file.
+
+    Raises:
+        ConfigError: onnxruntime is not installed.
+        CheckpointError: onnxruntime cannot load the file, naming it and its message.
+    """
+    ort = require("onnxruntime")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(1, torch.get_num_threads())
+    options.log_severity_level = 4  # fatal only: errors are raised with the file named
+    providers = ["CPUExecutionProvider"]
+    if device == "cuda" and "CUDAExecutionProvider" in ort.get_available_providers():
+        providers.insert(0, "CUDAExecutionProvider")
+    try:
+        return ort.InferenceSession(os.fspath(path), sess_options=options, providers=providers)
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise CheckpointError(f"onnxruntime cannot load '{label or path}': {exc}") from None
 
 
 def output_layout(shape: Sequence[int | None]) -> str:
@@ -57,6 +87,7 @@ class OnnxRuntime:
 
     Raises:
         ConfigError: onnxruntime is not installed.
+        CheckpointError: onnxruntime cannot load the file.
     """
 
     def __init__(
@@ -69,14 +100,8 @@ class OnnxRuntime:
         layout: str = "nchw",
         device: str = "cpu",
     ) -> None:
-        ort = require("onnxruntime")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = max(1, torch.get_num_threads())
-        providers = ["CPUExecutionProvider"]
-        if device == "cuda" and "CUDAExecutionProvider" in ort.get_available_providers():
-            providers.insert(0, "CUDAExecutionProvider")
         self.path = str(path)
-        self.session: Any = ort.InferenceSession(self.path, options, providers=providers)
+        self.session: Any = open_session(self.path, device=device)
         self.input_name, self.output_name = input_name, output_name
         self.convention, self.layout = convention, layout
 
