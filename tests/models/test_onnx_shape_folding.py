@@ -173,3 +173,32 @@ def test_a_tapped_shape_module_runs_every_call(tmp_path: Path) -> None:
     for _ in range(3):
         torch.testing.assert_close(folding(x), module(x))
     assert calls[0] == 3 + 3
+
+
+def _scaled_by_a_shaped_constant() -> onnx.ModelProto:
+    """y = x * ConstantOfShape(Shape(x), 2): a shape-only float value the Mul saves for
+    backward."""
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["batch", 3])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    two = helper.make_tensor("two", TensorProto.FLOAT, [1], [2.0])
+    nodes = [
+        helper.make_node("Shape", ["x"], ["shape"], name="shape"),
+        helper.make_node("ConstantOfShape", ["shape"], ["twos"], value=two, name="twos"),
+        helper.make_node("Mul", ["x", "twos"], ["y"], name="scale"),
+    ]
+    graph = helper.make_graph(nodes, "scaled", [x], [y])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_values_recorded_under_inference_mode_serve_gradient_calls() -> None:
+    """An evaluation loop under inference_mode, then an attack with gradients (robustseg's
+    attacks turn inference_mode off) on the same input shape."""
+    module = to_torch(_scaled_by_a_shaped_constant(), source="scaled.onnx")
+    folding = ShapeFolding.of(module)
+    assert folding is not None and folding.moved == 2
+    x = _images(4, 3)
+    with torch.inference_mode():
+        torch.testing.assert_close(folding(x), 2 * x)
+    y = x.clone().requires_grad_(True)
+    folding(y).sum().backward()
+    assert y.grad is not None and torch.equal(y.grad, torch.full_like(x, 2.0))

@@ -152,7 +152,14 @@ class _Recorder(fx.Interpreter):
 
 
 def _detached(value: Any) -> Any:
-    return value.detach() if isinstance(value, torch.Tensor) else value
+    """``value`` without autograd history; recorded under ``torch.inference_mode`` a copy
+    that later calls with gradients may save for backward."""
+    if not isinstance(value, torch.Tensor):
+        return value
+    if value.is_inference():
+        with torch.inference_mode(False):
+            return value.clone()
+    return value.detach()
 
 
 def _signature(value: Any) -> Any:
