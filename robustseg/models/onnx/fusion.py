@@ -87,16 +87,8 @@ class _Graph:
 
     def constant(self, node: object, value: float) -> bool:
         """Whether ``node`` is a one-element floating constant equal to ``value``."""
-        if not isinstance(node, fx.Node) or node.op != "get_attr":
-            return False
-        if str(node.target) in self.parameters:
-            return False
-        tensor = self.gm.get_buffer(str(node.target))
-        return (
-            tensor.is_floating_point()
-            and tensor.numel() == 1
-            and math.isclose(float(tensor), value, rel_tol=1e-6)
-        )
+        found = self.scalar(node)
+        return found is not None and math.isclose(found, value, rel_tol=1e-6)
 
     def scalar(self, node: object) -> float | None:
         """The value of a one-element floating constant, else None."""
