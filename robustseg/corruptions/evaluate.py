@@ -2,7 +2,9 @@
 
 Each (corruption, severity) is one :func:`robustseg.engine.evaluate` run whose "attack" is
 the corruption: the images of every batch are corrupted before the model sees them, with the
-dataset indices as ``sample_ids`` (an image's corruption does not depend on its batch).
+dataset indices as ``sample_ids`` (an image's corruption does not depend on its batch). A
+:class:`~robustseg.corruptions.cache.CorruptionCache` shared by the evaluations of several
+models corrupts each batch once.
 The mean corruption mIoU is the mean over the evaluated (corruption, severity) cells of a
 family: the -C benchmarks' mCE-style summary over the 15 common corruptions at severities 1-5
 when all of them are evaluated (:attr:`CorruptionResults.complete`), and separately over the
@@ -22,6 +24,7 @@ from torch.utils.data import Dataset
 
 from robustseg.corruptions import CORRUPTIONS
 from robustseg.corruptions.base import SEVERITIES, Corruption, check_severity
+from robustseg.corruptions.cache import CorruptionCache
 from robustseg.corruptions.common import COMMON
 from robustseg.engine.eval_result import EvalResult
 from robustseg.engine.evaluation import evaluate
@@ -43,16 +46,29 @@ class CorruptedImages:
         severity: 1 to 5.
         seed: the seed of its randomness.
         name: its registry name; default its ``name`` attribute.
+        cache: where corrupted batches are kept for the next model evaluated on the same
+            images (default: none kept).
     """
 
     def __init__(
-        self, corruption: Corruption, severity: int, seed: int = 0, *, name: str | None = None
+        self,
+        corruption: Corruption,
+        severity: int,
+        seed: int = 0,
+        *,
+        name: str | None = None,
+        cache: CorruptionCache | None = None,
     ) -> None:
         self.corruption = corruption
         self.severity = check_severity(severity)
         self.seed = check_int("seed", seed)
         self.corruption_name = name or str(getattr(corruption, "name", type(corruption).__name__))
         self.name = f"{self.corruption_name}@{self.severity}"
+        if cache is not None and not isinstance(cache, CorruptionCache):
+            raise ConfigError(
+                f"Expected argument `cache` to be a CorruptionCache or None, but got {cache!r}"
+            )
+        self.cache = cache
 
     def __call__(
         self,
@@ -63,7 +79,17 @@ class CorruptedImages:
         sample_ids: Sequence[int] | Tensor | None = None,
     ) -> Tensor:
         """The corrupted ``images`` (see :meth:`Corruption.__call__`)."""
-        return self.corruption(images, self.severity, seed=self.seed, sample_ids=sample_ids)
+
+        def corrupt() -> Tensor:
+            return self.corruption(images, self.severity, seed=self.seed, sample_ids=sample_ids)
+
+        if self.cache is None:
+            return corrupt()
+        kind = type(self.corruption)
+        identity = {"type": f"{kind.__module__}.{kind.__qualname__}", **self.describe()}
+        return self.cache.get_or_corrupt(
+            identity, self.severity, self.seed, images, sample_ids, corrupt
+        )
 
     def describe(self) -> dict[str, Any]:
         """The corruption's description with its severity and seed."""
@@ -155,6 +181,7 @@ def evaluate_corruptions(
     seed: int = 0,
     limit: int | None = None,
     progress: bool = False,
+    cache: CorruptionCache | None = None,
 ) -> CorruptionResults:
     """Evaluate ``model`` on ``dataset`` clean and under every corruption at every severity.
 
@@ -168,6 +195,8 @@ def evaluate_corruptions(
         seed: the corruptions' seed.
         limit: evaluate only the first ``limit`` items.
         progress: show a progress bar per evaluation.
+        cache: corrupted batches kept across calls: pass the same cache to the evaluations
+            of several models on the same data to corrupt each batch once (same results).
 
     Returns:
         The :class:`CorruptionResults`.
@@ -196,7 +225,7 @@ def evaluate_corruptions(
             severity: evaluate(
                 model,
                 dataset,
-                attack=CorruptedImages(corruption, severity, seed, name=name),
+                attack=CorruptedImages(corruption, severity, seed, name=name, cache=cache),
                 description=f"{name} severity {severity}",
                 **options,
             )
