@@ -279,7 +279,8 @@ def bench_values(path: Path, cells: list[Cell]) -> list[float | None]:
 
 
 def measured_on(path: Path) -> str:
-    """Where a bench results.json was measured: processor, commit, torch threads."""
+    """Where a results file (bench or threats.py JSON) was measured: processor, commit,
+    torch threads."""
     try:
         machine = json.loads(path.read_text(encoding="utf-8")).get("machine", {})
     except (OSError, ValueError, AttributeError):
@@ -417,8 +418,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"seed {seed}:", flush=True)
             run_seed(commands, args.root / results, args.root, args.reuse)
             runs.append(read(args.root / results, cells))
-            if spec.reader == "bench":
-                print(f"  measured on: {measured_on(args.root / results)}", flush=True)
+            print(f"  measured on: {measured_on(args.root / results)}", flush=True)
     except ConfigError as exc:
         print(f"Error: {exc.message}" + (f"\n  {exc.hint}" if exc.hint else ""), file=sys.stderr)
         return 2

@@ -1,11 +1,13 @@
 """Threats a robot meets, measured (docs/results.md, "Patches, universal perturbations and
 corruptions"): every defense under floor patches, universal perturbations and corruptions.
 
-For synthetic-indoor and CamVid binary free space, the models are the seed-0 trainings of
-benchmarks/study_hidden_sea.py (``none``, ``at``, ``mixed-at``, ``hidden-at``: SegFormer-B0
-from scratch, the hidden-loss study's protocol) plus ``patch-at`` (adversarial training
-against a floor patch, area 0.05, untargeted, half clean loss), trained here by the bench
-with the same data and settings. Each model is then measured on the test split:
+For synthetic-indoor and CamVid binary free space, the models are the trainings of
+benchmarks/study_hidden_sea.py at one seed (``--seed``, default 0: ``none``, ``at``,
+``mixed-at``, ``hidden-at``: SegFormer-B0 from scratch, the hidden-loss study's protocol)
+plus ``patch-at`` (adversarial training against a floor patch, area 0.05, untargeted, half
+clean loss), trained here by the bench with the same data, settings and seed. Each model is
+then measured on the test split (the patches', perturbations' and corruptions' randomness
+from the same seed):
 
 - ``patch``: one patch per (area, goal), fitted on the training split (``--patch-steps``
   Adam steps, batches of 16 shuffled scenes, EOT with the default ranges: floor
@@ -18,14 +20,19 @@ with the same data and settings. Each model is then measured on the test split:
 
 On CamVid, transfer too: the patches and universal perturbations fitted on the SegFormer
 ``none`` model applied to the DeepLabV3-ResNet18 ``none`` model of the same protocol
-(camvid-deeplabv3, seed 0), next to DeepLabV3's own (white-box) ones.
+(camvid-deeplabv3 at the same seed, where the SEA study trains one), next to DeepLabV3's own
+(white-box) ones. The corrupted test images are computed once per run and shared by the
+models (a :class:`~robustseg.corruptions.cache.CorruptionCache`: same numbers, a fifth of
+the corruption time).
 
     .venv/bin/python benchmarks/threats.py run synthetic      # after study_hidden_sea.py run
+    .venv/bin/python benchmarks/threats.py run synthetic --seed 1
     .venv/bin/python benchmarks/threats.py run camvid
     .venv/bin/python benchmarks/threats.py report
 
-Results: ``robustseg-runs/threats/<setting>.json`` (written after every model, so a rerun
-resumes), ``docs/threats/results.json`` and the tables in docs/results.md.
+Results: ``robustseg-runs/threats/<setting>.json`` (seed 0; ``<setting>-seed<K>.json`` for
+another seed; written after every model, so a rerun resumes), ``docs/threats/results.json``
+and the tables in docs/results.md (seed 0, and the mean and range over the seeds measured).
 """
 
 from __future__ import annotations
@@ -66,17 +73,32 @@ def _checkpoints(run: Path) -> dict[str, Path]:
     return {t["defense"]: run / t["checkpoint"] for t in data["trainings"]}
 
 
-def models_of(setting: str) -> dict[str, Path]:
-    """Checkpoint of each defense: the SEA study's seed-0 run plus patch-at (trained now)."""
+def _tag(setting: str, seed: int) -> str:
+    """``setting`` for seed 0 (the published runs' names), ``setting-seedK`` otherwise."""
+    return setting if seed == 0 else f"{setting}-seed{seed}"
+
+
+def results_path(setting: str, seed: int) -> Path:
+    """Where the measurements of ``setting`` at ``seed`` are written."""
+    return OUT / f"{_tag(setting, seed)}.json"
+
+
+def models_of(setting: str, seed: int) -> dict[str, Path]:
+    """Checkpoint of each defense: the SEA study's run at ``seed`` plus patch-at (trained
+    now, same seed)."""
     from robustseg.bench import run_bench
     from robustseg.report import publish_report
 
-    run = study_hidden_sea.ROOT / f"{SETTINGS[setting]}-seed0"
+    study = SETTINGS[setting]
+    run = study_hidden_sea.ROOT / f"{study}-seed{seed}"
     if not (run / "results.json").exists():
-        sys.exit(f"no {run}/results.json: run benchmarks/study_hidden_sea.py run first")
+        sys.exit(
+            f"no {run}/results.json: run benchmarks/study_hidden_sea.py run {study} "
+            f"--seeds {seed} first"
+        )
     found = _checkpoints(run)
-    patch_run = OUT / f"{setting}-patch-at"
-    config = study_hidden_sea.config_for(SETTINGS[setting], 0).with_overrides(
+    patch_run = OUT / f"{_tag(setting, seed)}-patch-at"
+    config = study_hidden_sea.config_for(study, seed).with_overrides(
         out=str(patch_run), defenses=[PATCH_AT], attacks=[{"name": "pgd"}], eps=[0.0, 0.01]
     )
     publish_report(run_bench(config, overwrite=True, progress=False), config.out)
@@ -84,10 +106,10 @@ def models_of(setting: str) -> dict[str, Path]:
     return found
 
 
-def _splits(setting: str) -> tuple[Any, Any]:
+def _splits(setting: str, seed: int) -> tuple[Any, Any]:
     from robustseg.bench.splits import build_split
 
-    config = study_hidden_sea.config_for(SETTINGS[setting], 0)
+    config = study_hidden_sea.config_for(SETTINGS[setting], seed)
     return build_split(config, "train", train=False), build_split(config, "test", train=False)
 
 
@@ -100,14 +122,14 @@ def _scores(result: Any) -> dict[str, float]:
     }
 
 
-def _fit(attack: Any, model: Any, train: Any) -> float:
+def _fit(attack: Any, model: Any, train: Any, seed: int) -> float:
     import torch
     from torch.utils.data import DataLoader
 
     from robustseg._modes import eval_mode
 
     loader = DataLoader(
-        train, batch_size=16, shuffle=True, generator=torch.Generator().manual_seed(0)
+        train, batch_size=16, shuffle=True, generator=torch.Generator().manual_seed(seed)
     )
     start = time.perf_counter()
     with eval_mode(model):
@@ -115,33 +137,36 @@ def _fit(attack: Any, model: Any, train: Any) -> float:
     return time.perf_counter() - start
 
 
-def fitted_attacks(train: Any, steps: int) -> dict[str, Any]:
+def fitted_attacks(train: Any, steps: int, seed: int) -> dict[str, Any]:
     """Every fitted attack of the protocol, unfitted, by name ``patch@AREA:GOAL`` /
-    ``universal@EPS``."""
+    ``universal@EPS``, seeded with ``seed``."""
     from robustseg import ATTACKS
 
     attacks: dict[str, Any] = {}
     for area in AREAS:
         for goal in GOALS:
             attacks[f"patch@{area:g}:{goal}"] = ATTACKS.create(
-                "patch", area=area, target=goal, steps=steps, lr=0.03, seed=0,
+                "patch", area=area, target=goal, steps=steps, lr=0.03, seed=seed,
                 free_class=train.free_class,
             )  # fmt: skip
     for eps in UNIVERSAL_EPS:
-        attacks[f"universal@{eps:g}"] = ATTACKS.create("universal", eps=eps, steps=steps, seed=0)
+        attacks[f"universal@{eps:g}"] = ATTACKS.create("universal", eps=eps, steps=steps, seed=seed)
     return attacks
 
 
-def measure(model: Any, train: Any, test: Any, steps: int) -> tuple[dict[str, Any], dict]:
-    """Clean, fitted-attack and corruption scores of one model; and its fitted attacks."""
+def measure(
+    model: Any, train: Any, test: Any, steps: int, seed: int, cache: Any = None
+) -> tuple[dict[str, Any], dict]:
+    """Clean, fitted-attack and corruption scores of one model; and its fitted attacks.
+    ``cache``: a CorruptionCache shared with the other models of the run."""
     from robustseg.corruptions import CORRUPTIONS
     from robustseg.corruptions.evaluate import evaluate_corruptions
     from robustseg.engine import evaluate
 
     row: dict[str, Any] = {"clean": _scores(evaluate(model, test, batch_size=48))}
-    attacks = fitted_attacks(train, steps)
+    attacks = fitted_attacks(train, steps, seed)
     for name, attack in attacks.items():
-        seconds = _fit(attack, model, train)
+        seconds = _fit(attack, model, train, seed)
         row[name] = {**_scores(evaluate(model, test, attack=attack, batch_size=48))}
         row[name]["fit_seconds"] = seconds
         if hasattr(attack, "mean_coverage"):
@@ -149,7 +174,7 @@ def measure(model: Any, train: Any, test: Any, steps: int) -> tuple[dict[str, An
         print(f"   {name}: mIoU {row[name]['miou']:.3f} ({seconds:.0f} s fit)", flush=True)
     start = time.perf_counter()
     corrupted = evaluate_corruptions(
-        model, test, CORRUPTIONS.list(), SEVERITIES, batch_size=48, seed=0
+        model, test, CORRUPTIONS.list(), SEVERITIES, batch_size=48, seed=seed, cache=cache
     )
     row["corruptions"] = {
         name: {str(sev): result.miou for sev, result in by_severity.items()}
@@ -175,46 +200,71 @@ def _save(path: Path, content: dict[str, Any]) -> None:
     atomic_write_json(path, content)
 
 
-def run(setting: str, steps: int) -> None:
-    """Measure every defense of ``setting`` (resuming: models already measured are kept)."""
+def run(setting: str, steps: int, seed: int = 0) -> None:
+    """Measure every defense of ``setting`` at ``seed`` (resuming: models already measured
+    are kept)."""
+    from robustseg._provenance import machine_info
+    from robustseg.corruptions.cache import CorruptionCache
     from robustseg.engine import load_model
 
-    path = OUT / f"{setting}.json"
+    path = results_path(setting, seed)
     done: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {}
     done.setdefault("models", {})
-    done["patch_steps"] = steps
-    train, test = _splits(setting)
-    checkpoints = models_of(setting)
+    kept = (done.get("seed", 0), done.get("patch_steps", steps))
+    if done["models"] and kept != (seed, steps):
+        sys.exit(
+            f"{path} holds seed {kept[0]} with {kept[1]} patch steps, not seed {seed} with "
+            f"{steps}: move it away to measure again"
+        )
+    done.update(seed=seed, patch_steps=steps, machine=machine_info())  # the last run's machine
+    train, test = _splits(setting, seed)
+    checkpoints = models_of(setting, seed)
+    cache = CorruptionCache()  # the test split's corrupted batches, shared by the models
     for defense in DEFENSES:
         if defense in done["models"]:
             continue
-        print(f"== {setting} / {defense}", flush=True)
+        print(f"== {_tag(setting, seed)} / {defense}", flush=True)
         model, _ = load_model(checkpoints[defense])
-        done["models"][defense], attacks = measure(model, train, test, steps)
-        if defense == "none":  # kept for the transfer, and pictured
+        done["models"][defense], attacks = measure(model, train, test, steps, seed, cache)
+        if defense == "none":  # kept for the transfer, and pictured (the published seed)
             for name, attack in attacks.items():
-                attack.save(_fitted_path(setting, name))
-            _save_pictures(setting, attacks, test)
+                attack.save(_fitted_path(setting, seed, name))
+            if seed == 0:
+                _save_pictures(setting, attacks, test)
         _save(path, done)
-    deeplab_run = study_hidden_sea.ROOT / "camvid-deeplabv3-seed0"
     if setting == "camvid" and "transfer" not in done:
-        if not (deeplab_run / "results.json").exists():
-            sys.exit(f"no {deeplab_run}: train it (study_hidden_sea.py), then run again")
-        from robustseg.attacks import load_fitted
-
-        kept = {name: load_fitted(_fitted_path(setting, name)) for name in fitted_attacks(train, 1)}
-        deeplab = _checkpoints(deeplab_run)["none"]
-        target, _ = load_model(deeplab)
-        print("== camvid / deeplabv3 none: own and transferred", flush=True)
-        own, _ = measure(target, train, test, steps)
-        done["deeplabv3_none"] = own
-        done["transfer"] = transfer(kept, target, test)
+        _measure_transfer(done, train, test, steps, seed, cache)
         _save(path, done)
 
 
-def _fitted_path(setting: str, name: str) -> Path:
-    """Where the undefended model's fitted attack ``name`` is saved."""
-    folder = OUT / f"{setting}-none-fitted"
+def _measure_transfer(
+    done: dict[str, Any], train: Any, test: Any, steps: int, seed: int, cache: Any
+) -> None:
+    """DeepLabV3 ``none`` of the same seed: its own scores and those of the SegFormer ``none``
+    model's fitted attacks (skipped where the SEA study trains no DeepLabV3 at ``seed``)."""
+    from robustseg.attacks import load_fitted
+    from robustseg.engine import load_model
+
+    if seed not in study_hidden_sea.SETTINGS["camvid-deeplabv3"][2]:
+        print(f"== no transfer at seed {seed}: the SEA study trains no DeepLabV3 there")
+        return
+    deeplab_run = study_hidden_sea.ROOT / f"camvid-deeplabv3-seed{seed}"
+    if not (deeplab_run / "results.json").exists():
+        sys.exit(
+            f"no {deeplab_run}: train it (study_hidden_sea.py run camvid-deeplabv3 --seeds "
+            f"{seed}), then run again"
+        )
+    names = fitted_attacks(train, 1, seed)
+    kept = {name: load_fitted(_fitted_path("camvid", seed, name)) for name in names}
+    target, _ = load_model(_checkpoints(deeplab_run)["none"])
+    print("== camvid / deeplabv3 none: own and transferred", flush=True)
+    done["deeplabv3_none"], _ = measure(target, train, test, steps, seed, cache)
+    done["transfer"] = transfer(kept, target, test)
+
+
+def _fitted_path(setting: str, seed: int, name: str) -> Path:
+    """Where the undefended model's fitted attack ``name`` at ``seed`` is saved."""
+    folder = OUT / f"{_tag(setting, seed)}-none-fitted"
     folder.mkdir(parents=True, exist_ok=True)
     return folder / f"{name.replace(':', '_')}.safetensors"
 
@@ -401,13 +451,16 @@ def main() -> None:
     parser.add_argument("stage", choices=["run", "report"])
     parser.add_argument("setting", nargs="?", choices=list(SETTINGS))
     parser.add_argument("--patch-steps", type=int, default=60)
+    parser.add_argument(
+        "--seed", type=int, default=0, help="run: the SEA study's trainings of this seed"
+    )
     args = parser.parse_args()
     if args.stage == "report":
         report()
     elif args.setting is None:
         parser.error("run needs a setting")
     else:
-        run(args.setting, args.patch_steps)
+        run(args.setting, args.patch_steps, args.seed)
 
 
 if __name__ == "__main__":

@@ -82,9 +82,27 @@ def test_unknown_name_lists_the_known_ones(capsys: pytest.CaptureFixture) -> Non
     assert all(name in err for name in NAMES)
 
 
-def test_seeds_without_a_seed_override_are_refused(capsys: pytest.CaptureFixture) -> None:
-    assert reproduce.main(["threats-synthetic", "--seeds", "2", "--dry-run"]) == 2
+def test_seeds_without_a_seed_override_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    text = (FIXTURE / "specs" / "tiny.toml").read_text()
+    assert "[seed_override]" in text
+    head, override = text.split("[seed_override]")
+    one_seed = head + override[override.index("[[table]]") :]
+    (tmp_path / "one-seed.toml").write_text(one_seed)
+    args = ["one-seed", "--specs", str(tmp_path), "--root", str(FIXTURE), "--dry-run"]
+    assert reproduce.main(args) == 0
+    assert reproduce.main([*args, "--seeds", "2"]) == 2
     assert "has no [seed_override]" in capsys.readouterr().err
+
+
+def test_threat_seeds_go_to_their_own_results(capsys: pytest.CaptureFixture) -> None:
+    assert reproduce.main(["threats-synthetic", "--seeds", "3", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    for seed in (1, 2):
+        assert f"study_hidden_sea.py run synthetic-segformer --seeds {seed}\n" in out
+        assert f"threats.py run synthetic --seed {seed}\n" in out
+        assert f"seed {seed}: writes robustseg-runs/threats/synthetic-seed{seed}.json" in out
 
 
 def test_seeds_go_to_their_own_out_dirs(capsys: pytest.CaptureFixture) -> None:
