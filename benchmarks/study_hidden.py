@@ -15,8 +15,13 @@ Stages, each a real bench run whose cache makes every training happen once:
 4. ``report``: docs/study-hidden/results.json (every cell of every run), the tables of
    docs/study-hidden.md (derived from that file only; a test re-derives them) and the plots.
 
+``recheck DATASET [--seeds K]`` retrains the headline rows (the baselines, the centre and
+the chosen default) with the code as it is now, into ``robustseg-runs/study-hidden-recheck/``,
+and prints each of their cells against the published one (the study's own runs untouched).
+
     .venv/bin/python benchmarks/study_hidden.py all          # every stage, then the report
     .venv/bin/python benchmarks/study_hidden.py report       # tables + plots from results
+    .venv/bin/python benchmarks/study_hidden.py recheck synthetic   # the headline rows, now
 
 Run from the repository root. Outputs: ``robustseg-runs/study-hidden/<run>/`` (bench
 directories), ``docs/study-hidden/`` (results.json, plots) and the tables in
@@ -153,6 +158,52 @@ def deeplab(seeds: tuple[int, ...] = DEEPLAB_SEEDS, *, baselines_only: bool = Fa
                 defenses=[specs[label] for label in chosen],
             )
         )
+
+
+#: The headline rows a recheck retrains: the baselines, the centre and the chosen default.
+RECHECK_ROWS = (*BASELINES, "hidden-at", "hidden-at[detach]")
+RECHECK_ROOT = Path("robustseg-runs/study-hidden-recheck")
+
+
+def recheck(dataset: str, seed: int = 0) -> int:
+    """Retrain the headline rows of ``dataset`` (:data:`RECHECK_ROWS`, SegFormer) at ``seed``
+    with the code as it is now, into their own directory, and print every cell of theirs
+    (per attack and eps, and the robust score) against the published one in
+    docs/study-hidden/results.json; returns how many differ by more than the spread the
+    seed-0 tables claim (0.007)."""
+    specs = _specs_by_label(dataset)
+    out = RECHECK_ROOT / f"{dataset}-segformer-seed{seed}"
+    config = _stage1_config(dataset).with_overrides(
+        seed=seed, out=str(out), defenses=[specs[label] for label in RECHECK_ROWS]
+    )
+    _bench(config)
+    published = _table_from(json.loads((DOCS / "results.json").read_text()))
+    data = json.loads((out / "results.json").read_text())
+    measured: dict[str, dict[tuple[str, float], float]] = defaultdict(dict)
+    for cell in data["cells"]:
+        measured[cell["defense"]][(cell["attack"], cell["eps"])] = cell["miou"]
+    machine = data.get("machine", {})
+    print(f"\nrecheck {dataset}, seed {seed}: commit {machine.get('commit')}, "
+          f"{machine.get('cpu_model')}; published -> measured (difference)")  # fmt: skip
+    beyond = total = 0
+    for label in RECHECK_ROWS:
+        old = published.get((dataset, "segformer", seed, label))
+        if old is None:
+            print(f"{label}: not published at seed {seed}")
+            continue
+        new = measured[label]
+        pairs = [(f"{a} {e:g}", old[(a, e)], new.get((a, e), math.nan)) for a, e in sorted(old)]
+        pairs.append(("robust", robust_score(old), robust_score(new)))
+        total += len(pairs)
+        beyond += sum(not abs(now - before) <= SEED0_SPREAD for _, before, now in pairs)
+        shown = ", ".join(f"{n} {b:.3f}->{m:.3f} ({m - b:+.3f})" for n, b, m in pairs[-5:])
+        print(f"{label}: {shown}")
+    print(f"recheck {dataset}: {total - beyond} of {total} cells within {SEED0_SPREAD:g}")
+    return beyond
+
+
+#: The seed spread the seed-0 tables of docs/study-hidden.md tell the reader to assume.
+SEED0_SPREAD = 0.007
 
 
 # ---------------------------------------------------------------------------- results
@@ -483,7 +534,7 @@ def _lambda_of(label: str, distance: str) -> float | None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("stage", choices=["sweep", "seeds", "deeplab", "report", "all"])
+    parser.add_argument("stage", choices=["sweep", "seeds", "deeplab", "report", "all", "recheck"])
     parser.add_argument("dataset", nargs="?", choices=DATASETS)
     parser.add_argument("--baselines-only", action="store_true", help="deeplab: only the baselines")
     parser.add_argument(
@@ -493,7 +544,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     chosen = None if args.seeds is None else tuple(int(s) for s in args.seeds.split(","))
-    if args.stage in ("sweep", "seeds") and args.dataset is None:
+    if args.stage in ("sweep", "seeds", "recheck") and args.dataset is None:
         parser.error(f"`{args.stage}` needs a dataset: {', '.join(DATASETS)}")
     if args.stage == "sweep":
         sweep(args.dataset)
@@ -503,6 +554,9 @@ def main() -> None:
         deeplab(chosen or DEEPLAB_SEEDS, baselines_only=args.baselines_only)
     elif args.stage == "report":
         report()
+    elif args.stage == "recheck":
+        for seed in chosen or (0,):
+            recheck(args.dataset, seed)
     else:
         sweep("camvid")
         seeds("camvid")
