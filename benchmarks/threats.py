@@ -289,12 +289,23 @@ def _save_pictures(setting: str, attacks: dict[str, Any], test: Any) -> None:
 
 # ---------------------------------------------------------------------------- report
 def collect() -> dict[str, Any]:
-    """Every setting's measurements, in one dict (docs/threats/results.json)."""
-    return {
-        setting: json.loads((OUT / f"{setting}.json").read_text())
-        for setting in SETTINGS
-        if (OUT / f"{setting}.json").exists()
-    }
+    """Every measurement, in one dict (docs/threats/results.json): by setting for seed 0,
+    by ``setting-seedK`` for the other seeds."""
+    found = {}
+    for setting in SETTINGS:
+        paths = [OUT / f"{setting}.json", *sorted(OUT.glob(f"{setting}-seed*.json"))]
+        for path in (p for p in paths if p.exists()):
+            found[path.stem] = json.loads(path.read_text())
+    return found
+
+
+def seeds_of(summary: dict[str, Any], setting: str) -> dict[int, dict[str, Any]]:
+    """The measurements of ``setting`` in ``summary`` by seed (seed 0 first)."""
+    runs = {0: summary[setting]} if setting in summary else {}
+    for tag, data in summary.items():
+        if tag.startswith(f"{setting}-seed"):
+            runs[int(tag.rsplit("-seed", 1)[1])] = data
+    return dict(sorted(runs.items()))
 
 
 def _f(value: float | None) -> str:
@@ -365,6 +376,20 @@ def _universal_and_corruption_table(models: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _over_seeds_table(runs: dict[int, dict[str, Any]]) -> list[str]:
+    """The universal-and-corruption table as mean (min-max) over the seeds of ``runs``, for
+    the defenses every seed measured."""
+    header = ["defense", *(h for h, _ in UNIVERSAL_COLUMNS)]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for defense in (d for d in DEFENSES if all(d in r["models"] for r in runs.values())):
+        cells = [f"`{defense}`"]
+        for _, key in UNIVERSAL_COLUMNS:
+            values = [column_value(r["models"][defense], key) for r in runs.values()]
+            cells.append(f"{statistics.fmean(values):.3f} ({min(values):.3f}-{max(values):.3f})")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def _per_corruption_table(models: dict[str, Any]) -> list[str]:
     names = sorted(next(iter(models.values()))["corruptions"])
     header = ["corruption (mean over severities)", *(f"`{d}`" for d in models)]
@@ -407,7 +432,7 @@ def render_tables(summary: dict[str, Any]) -> str:
     """The Markdown tables of docs/results.md's threat section, from :func:`collect` only."""
     lines: list[str] = []
     for setting in (s for s in SETTINGS if s in summary):
-        data = summary[setting]
+        data, runs = summary[setting], seeds_of(summary, setting)
         models = {d: data["models"][d] for d in DEFENSES if d in data["models"]}
         title = TITLES[setting]
         lines += [f"\n#### {title}: floor patches (fitted on train, {data['patch_steps']} steps)\n"]
@@ -417,6 +442,10 @@ def render_tables(summary: dict[str, Any]) -> str:
         lines += _universal_and_corruption_table(models)
         if setting in REPRODUCE:
             lines += ["", reproduce.doc_line(reproduce.load_spec(REPRODUCE[setting]))]
+        if len(runs) > 1:
+            seeds = ", ".join(str(k) for k in runs)
+            lines += [f"\n#### {title}: the same, mean (min-max) over seeds {seeds}\n"]
+            lines += _over_seeds_table(runs)
         lines += [f"\n#### {title}: per corruption\n"]
         lines += _per_corruption_table(models)
         if "transfer" in data:
@@ -433,12 +462,21 @@ BEGIN, END = (
 
 
 def report() -> None:
-    """Write docs/threats/results.json and the tables into docs/results.md."""
+    """Write docs/threats/results.json and the tables into docs/results.md: the runs under
+    robustseg-runs/threats/, and for the settings and seeds without one there, the
+    committed measurements."""
     from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
 
-    summary = collect()
-    if not summary:  # never overwrite the committed results with none
+    measured = collect()
+    if not measured:  # never overwrite the committed results with none
         sys.exit(f"no results under {OUT}: run the measurements first")
+    committed = DOCS / "results.json"
+    summary = json.loads(committed.read_text()) if committed.exists() else {}
+    kept = sorted(set(summary) - set(measured))
+    if kept:  # a partial rerun replaces what it measured, and only that
+        print(f"kept from {committed} (no run under {OUT}): {', '.join(kept)}")
+    summary.update(measured)
+    summary = {tag: summary[tag] for tag in sorted(summary)}
     DOCS.mkdir(parents=True, exist_ok=True)
     (DOCS / "results.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     tables = render_tables(summary)
