@@ -22,8 +22,8 @@ On CamVid, transfer too: the patches and universal perturbations fitted on the S
 ``none`` model applied to the DeepLabV3-ResNet18 ``none`` model of the same protocol
 (camvid-deeplabv3 at the same seed, where the SEA study trains one), next to DeepLabV3's own
 (white-box) ones. The corrupted test images are computed once per run and shared by the
-models (a :class:`~robustseg.corruptions.cache.CorruptionCache`: same numbers, a fifth of
-the corruption time).
+models (a :class:`~robustseg.corruptions.cache.CorruptionCache`: the same numbers; what it
+saves is the corrupting, not the models' forward passes).
 
     .venv/bin/python benchmarks/threats.py run synthetic      # after study_hidden_sea.py run
     .venv/bin/python benchmarks/threats.py run synthetic --seed 1
