@@ -428,6 +428,22 @@ def _transfer_table(data: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _measured_line(setting: str, data: dict[str, Any]) -> str:
+    """Where a setting no reproduce spec reruns was measured, from its results' machine."""
+    nearest = reproduce.load_spec(REPRODUCE["synthetic"])
+    machine = data.get("machine") or {}
+    commit = machine.get("commit")
+    where = f"commit `{commit}`" if commit else "commit not recorded"
+    cpu = machine.get("cpu_model") or "processor not recorded"
+    return (
+        f"Measured: {where}, {cpu} ({machine.get('cpu_count', '?')} cores, "
+        f"{machine.get('torch_threads', '?')} torch threads), `.venv/bin/python "
+        f"benchmarks/threats.py run {setting}`, tolerance: one seed, not measured over seeds "
+        f"(the nearest measured: ±{nearest.tolerance:g} over the seeds of the {nearest.name} "
+        "table)."
+    )
+
+
 def render_tables(summary: dict[str, Any]) -> str:
     """The Markdown tables of docs/results.md's threat section, from :func:`collect` only."""
     lines: list[str] = []
@@ -442,6 +458,8 @@ def render_tables(summary: dict[str, Any]) -> str:
         lines += _universal_and_corruption_table(models)
         if setting in REPRODUCE:
             lines += ["", reproduce.doc_line(reproduce.load_spec(REPRODUCE[setting]))]
+        else:
+            lines += ["", _measured_line(setting, data)]
         if len(runs) > 1:
             seeds = ", ".join(str(k) for k in runs)
             lines += [f"\n#### {title}: the same, mean (min-max) over seeds {seeds}\n"]
