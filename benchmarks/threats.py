@@ -435,9 +435,10 @@ def _measured_line(setting: str, data: dict[str, Any]) -> str:
     commit = machine.get("commit")
     where = f"commit `{commit}`" if commit else "commit not recorded"
     cpu = machine.get("cpu_model") or "processor not recorded"
+    if machine:
+        cpu += f" ({machine.get('cpu_count')} cores, {machine.get('torch_threads')} torch threads)"
     return (
-        f"Measured: {where}, {cpu} ({machine.get('cpu_count', '?')} cores, "
-        f"{machine.get('torch_threads', '?')} torch threads), `.venv/bin/python "
+        f"Measured: {where}, {cpu}, `.venv/bin/python "
         f"benchmarks/threats.py run {setting}`, tolerance: one seed, not measured over seeds "
         f"(the nearest measured: ±{nearest.tolerance:g} over the seeds of the {nearest.name} "
         "table)."

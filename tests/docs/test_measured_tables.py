@@ -76,9 +76,15 @@ def test_sea_results_cover_the_protocol() -> None:
 def test_threat_results_cover_the_protocol() -> None:
     threats = _script("threats")
     summary = json.loads((ROOT / "docs" / "threats" / "results.json").read_text())
-    assert set(summary) == set(threats.SETTINGS)
-    for setting, data in summary.items():
-        assert set(data["models"]) == set(threats.DEFENSES), setting
+    assert set(threats.SETTINGS) <= set(summary)  # seed 0 of each, other seeds by tag
+    for setting in threats.SETTINGS:
+        assert list(threats.seeds_of(summary, setting))[0] == 0
+    assert sorted(threats.seeds_of(summary, "synthetic")) == [0, 1, 2]  # the spread measured
+    for tag, data in summary.items():
+        assert tag.partition("-seed")[0] in threats.SETTINGS, tag
+        seed = int(tag.partition("-seed")[2] or 0)
+        assert data.get("seed", 0) == seed, tag  # the file's own record matches its name
+        assert set(data["models"]) == set(threats.DEFENSES), tag
         for row in data["models"].values():
             for area in threats.AREAS:
                 for goal in threats.GOALS:
