@@ -90,6 +90,8 @@ def models_of(setting: str, seed: int) -> dict[str, Path]:
     from robustseg.report import publish_report
 
     study = SETTINGS[setting]
+    if seed not in (known := study_hidden_sea.SETTINGS[study][2]):
+        sys.exit(f"--seed {seed}: the SEA study trains {study} at seeds {known} only")
     run = study_hidden_sea.ROOT / f"{study}-seed{seed}"
     if not (run / "results.json").exists():
         sys.exit(
