@@ -297,13 +297,16 @@ def capture_gallery(
         if not np.array_equal(again.cpu().numpy(), cached[indices]):
             logger.warning(
                 "gallery of %s / %s, %s eps=%g: the recomputed %s predictions of images %s "
-                "differ from the evaluated ones (a nondeterministic model or attack)",
+                "differ from the evaluated ones: their batch of %d rounds differently from "
+                "the evaluated batches (a sign step can flip pixels; docs/reliability.md), or "
+                "the model or attack is nondeterministic",
                 record["model"],
                 record["defense"],
                 attack_spec.display,
                 eps,
                 name,
                 indices,
+                len(indices),
             )
     data = GalleryData(
         attack=attack_spec.display,
