@@ -2,8 +2,8 @@
 
 Two SegFormer-B0 models (random weights) on synthetic-indoor test images: the second model's
 ``evaluate_corruptions`` timed without a cache and with the cache the first model filled,
-interleaved over ``--repeats`` rounds after a warm-up (medians), plus the corrupting alone. Prints the
-seconds and the ratio cached / uncached, and checks that both give the same numbers.
+interleaved over ``--repeats`` rounds after a warm-up (medians), plus the corrupting alone.
+Prints the seconds and the ratio cached / uncached, and checks that both give the same numbers.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/corruption_cache.py
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/corruption_cache.py --size 96x128

@@ -78,7 +78,7 @@ def test_threat_results_cover_the_protocol() -> None:
     summary = json.loads((ROOT / "docs" / "threats" / "results.json").read_text())
     assert set(threats.SETTINGS) <= set(summary)  # seed 0 of each, other seeds by tag
     for setting in threats.SETTINGS:
-        assert list(threats.seeds_of(summary, setting))[0] == 0
+        assert min(threats.seeds_of(summary, setting)) == 0
     assert sorted(threats.seeds_of(summary, "synthetic")) == [0, 1, 2]  # the spread measured
     for tag, data in summary.items():
         assert tag.partition("-seed")[0] in threats.SETTINGS, tag
