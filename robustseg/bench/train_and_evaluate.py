@@ -259,6 +259,13 @@ def _runtime_fields(
     }
 
 
+_GALLERY_DIFFERS = (
+    "gallery of %s: the recomputed %s predictions of images %s differ from the evaluated "
+    "ones: their batch of %d rounds differently from the evaluated batches (a sign step can "
+    "flip pixels; docs/reliability.md), or the model or attack is nondeterministic"
+)
+
+
 def capture_gallery(
     prep: PreparedGrid,
     store: BenchStore,
@@ -295,19 +302,8 @@ def capture_gallery(
     for name, pred, cached in (("clean", clean_pred, clean[1]), ("attacked", adv_pred, matrices)):
         again = per_image_confusion(pred, labels, test_set.num_classes, test_set.ignore_index)
         if not np.array_equal(again.cpu().numpy(), cached[indices]):
-            logger.warning(
-                "gallery of %s / %s, %s eps=%g: the recomputed %s predictions of images %s "
-                "differ from the evaluated ones: their batch of %d rounds differently from "
-                "the evaluated batches (a sign step can flip pixels; docs/reliability.md), or "
-                "the model or attack is nondeterministic",
-                record["model"],
-                record["defense"],
-                attack_spec.display,
-                eps,
-                name,
-                indices,
-                len(indices),
-            )
+            where = f"{record['model']} / {record['defense']}, {attack_spec.display} eps={eps:g}"
+            logger.warning(_GALLERY_DIFFERS, where, name, indices, len(indices))
     data = GalleryData(
         attack=attack_spec.display,
         eps=float(eps),

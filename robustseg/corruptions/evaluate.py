@@ -195,8 +195,7 @@ def evaluate_corruptions(
         seed: the corruptions' seed.
         limit: evaluate only the first ``limit`` items.
         progress: show a progress bar per evaluation.
-        cache: corrupted batches kept across calls: pass the same cache to the evaluations
-            of several models on the same data to corrupt each batch once (same results).
+        cache: shared by several models' calls on the same data, each batch corrupted once.
 
     Returns:
         The :class:`CorruptionResults`.
@@ -212,12 +211,8 @@ def evaluate_corruptions(
         raise ConfigError(
             "Expected argument `severities` to list at least one of 1..5, but got none"
         )
-    options: dict[str, Any] = {
-        "batch_size": batch_size,
-        "device": device,
-        "limit": limit,
-        "progress": progress,
-    }
+    options: dict[str, Any] = {"batch_size": batch_size, "device": device}
+    options.update(limit=limit, progress=progress)
     out = CorruptionResults(clean=evaluate(model, dataset, **options))
     for name, corruption in zip(names, corruptions, strict=True):
         out.families[name] = str(getattr(corruption, "family", "other"))
