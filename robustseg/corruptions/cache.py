@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from robustseg.attacks.checks import check_sample_ids
 from robustseg.validation import check_int
 
 __all__ = ["CorruptionCache"]
@@ -44,14 +45,6 @@ def _digest(images: Tensor) -> str:
     h.update(repr((tuple(data.shape), str(data.dtype), str(images.device))).encode())
     h.update(data.view(torch.uint8).numpy().tobytes() if data.numel() else b"")
     return h.hexdigest()
-
-
-def _ids(sample_ids: Sequence[int] | Tensor | None) -> tuple[int, ...] | None:
-    if sample_ids is None:
-        return None
-    if isinstance(sample_ids, Tensor):
-        return tuple(int(i) for i in sample_ids.reshape(-1).tolist())
-    return tuple(int(i) for i in sample_ids)
 
 
 class CorruptionCache:
@@ -100,11 +93,12 @@ class CorruptionCache:
             sample_ids: the batch's sample ids (or ``None``).
             corrupt: computes the corrupted batch on a miss.
         """
+        ids = check_sample_ids(sample_ids, images.shape[0])
         key = (
             json.dumps(corruption, sort_keys=True, default=str),
             severity,
             seed,
-            _ids(sample_ids),
+            None if ids is None else tuple(ids),
             _digest(images),
         )
         kept = self._entries.get(key)
