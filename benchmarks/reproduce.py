@@ -287,10 +287,17 @@ def measured_on(path: Path) -> str:
         return "not recorded"
     if not isinstance(machine, dict) or not machine:
         return "not recorded"
+    where, commit = machine_parts(machine)
+    return f"{where}, commit {commit or 'not recorded'}"
+
+
+def machine_parts(machine: dict[str, Any]) -> tuple[str, str | None]:
+    """``("PROCESSOR, N cores, T torch threads", commit or None)`` of a results file's
+    ``machine`` record (``machine_info()``)."""
     cpu = machine.get("cpu_model") or machine.get("processor") or "processor not recorded"
-    commit = machine.get("commit") or "not recorded"
     threads = machine.get("torch_threads", "?")
-    return f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads, commit {commit}"
+    where = f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads"
+    return where, machine.get("commit") or None
 
 
 def seed_spread(runs: list[list[float | None]]) -> float | None:

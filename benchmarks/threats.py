@@ -434,11 +434,8 @@ def _measured_line(setting: str, data: dict[str, Any]) -> str:
     """Where a setting no reproduce spec reruns was measured, from its results' machine."""
     nearest = reproduce.load_spec(REPRODUCE["synthetic"])
     machine = data.get("machine") or {}
-    commit = machine.get("commit")
+    cpu, commit = reproduce.machine_parts(machine) if machine else ("processor not recorded", None)
     where = f"commit `{commit}`" if commit else "commit not recorded"
-    cpu = machine.get("cpu_model") or "processor not recorded"
-    if machine:
-        cpu += f" ({machine.get('cpu_count')} cores, {machine.get('torch_threads')} torch threads)"
     return (
         f"Measured: {where}, {cpu}, `.venv/bin/python "
         f"benchmarks/threats.py run {setting}`, tolerance: one seed, not measured over seeds "
