@@ -137,7 +137,12 @@ def budget(setting: str, defenses: list[str]) -> None:
             ignore_index=test.ignore_index,
         )  # fmt: skip
         result = evaluate(model, test, attack=attack, batch_size=config.eval_batch_size)
-        done[key] = {"steps": BUDGET_STEPS, "eps": BUDGET_EPS, "miou": result.miou}
+        done[key] = {
+            "steps": BUDGET_STEPS,
+            "eps": BUDGET_EPS,
+            "miou": result.miou,
+            "commit": data.get("machine", {}).get("commit"),  # of the models attacked
+        }
         print(f"== {key}: sea x{BUDGET_STEPS} at {BUDGET_EPS:g}: {result.miou:.3f}", flush=True)
         atomic_write_json(BUDGET_FILE, done)
 
@@ -169,38 +174,104 @@ def _sea_weaker(run_dir: Path, cells: list[dict[str, Any]]) -> tuple[int, int, f
 
 
 # ---------------------------------------------------------------------------- results
-def collect() -> dict[str, Any]:
-    """Every cell of every run, in one JSON-able dict (docs/study-hidden/sea.json)."""
-    runs = []
-    seconds = 0.0
-    weaker: dict[str, list[float]] = {}
+def _measure_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """One bench directory's source record (setting, seed, machine, compute seconds, how
+    often ``sea`` was weaker than PGD per image) and its per-defense runs."""
+    data = json.loads((run_dir / "results.json").read_text())
+    setting = run_dir.name.rsplit("-seed", 1)[0]
+    seed = data["config"]["seed"]
+    weaker, images, excess = _sea_weaker(run_dir, data["cells"])
+    machine = data.get("machine", {})
+    source = {
+        "setting": setting,
+        "seed": seed,
+        "commit": machine.get("commit"),
+        "cpu_model": machine.get("cpu_model"),
+        "seconds": sum(t["seconds"] for t in data["trainings"])
+        + sum(c["seconds"] for c in data["cells"]),
+        "sea_weaker": {"images": images, "weaker": weaker, "max_excess": excess},
+    }
+    by_defense: dict[str, dict[str, float]] = {}
+    for cell in data["cells"]:
+        by_defense.setdefault(cell["defense"], {})[f"{cell['attack']}@{cell['eps']:g}"] = cell[
+            "miou"
+        ]
+    runs = [
+        {"setting": setting, "seed": seed, "defense": defense, "miou": miou}
+        for defense, miou in sorted(by_defense.items())
+    ]
+    return source, runs
+
+
+def _committed_sources(committed: dict[str, Any]) -> list[dict[str, Any]]:
+    """The source records of a committed sea.json; one written before they were recorded
+    gives one per (setting, seed) with its commit, timings and counts unknown (None)."""
+    if "sources" in committed:
+        return list(committed["sources"])
+    keys = sorted({(r["setting"], r["seed"]) for r in committed["runs"]})
+    unknown = {"commit": None, "cpu_model": None, "seconds": None, "sea_weaker": None}
+    return [{"setting": setting, "seed": seed, **unknown} for setting, seed in keys]
+
+
+def collect(committed: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every cell of every run under ROOT, merged over ``committed`` (the published
+    docs/study-hidden/sea.json): a (setting, seed) measured here replaces the committed
+    one, the others are kept, so that a partial rerun updates only what it reran."""
+    committed = committed or {"runs": []}
+    sources = {(s["setting"], s["seed"]): s for s in _committed_sources(committed)}
+    runs = {(r["setting"], r["seed"], r["defense"]): r for r in committed["runs"]}
     for path in sorted(ROOT.glob("*/results.json")):
-        data = json.loads(path.read_text())
-        setting = path.parent.name.rsplit("-seed", 1)[0]
-        counts = weaker.setdefault(setting, [0, 0, 0.0])
-        found = _sea_weaker(path.parent, data["cells"])
-        counts[:] = [counts[0] + found[0], counts[1] + found[1], max(counts[2], found[2])]
-        seconds += sum(t["seconds"] for t in data["trainings"])
-        seconds += sum(c["seconds"] for c in data["cells"])
-        by_defense: dict[str, dict[str, float]] = {}
-        for cell in data["cells"]:
-            by_defense.setdefault(cell["defense"], {})[f"{cell['attack']}@{cell['eps']:g}"] = cell[
-                "miou"
-            ]
-        for defense, miou in sorted(by_defense.items()):
-            seed = data["config"]["seed"]
-            runs.append({"setting": setting, "seed": seed, "defense": defense, "miou": miou})
+        source, measured = _measure_run(path.parent)
+        key = (source["setting"], source["seed"])
+        sources[key] = source
+        runs = {k: r for k, r in runs.items() if k[:2] != key}
+        runs.update({(*key, r["defense"]): r for r in measured})
+    budget = {**committed.get("budget", {}), **_local_budget()}
+    # A budget check belongs to the seed-0 models it attacked: dropped once they are retrained.
+    budget = {
+        key: check
+        for key, check in budget.items()
+        if (source := sources.get((key.split("/", 1)[0], 0))) is not None
+        and check.get("commit") == source["commit"]
+    }
+    ordered = [sources[k] for k in sorted(sources)]
     return {
-        "compute_seconds": seconds,
+        "compute_seconds": sum(s["seconds"] or 0.0 for s in ordered),
         "robust_eps": list(ROBUST_EPS),
         "sea_steps": SEA_STEPS,
-        "runs": runs,
-        "sea_weaker_than_pgd": {
-            k: {"images": int(v[1]), "weaker": int(v[0]), "max_excess": v[2]}
-            for k, v in weaker.items()
-        },
-        "budget": json.loads(BUDGET_FILE.read_text()) if BUDGET_FILE.exists() else {},
+        "sources": ordered,
+        "runs": [runs[k] for k in sorted(runs)],
+        "sea_weaker_than_pgd": _weaker_by_setting(ordered, committed),
+        "budget": budget,
     }
+
+
+def _local_budget() -> dict[str, Any]:
+    return json.loads(BUDGET_FILE.read_text()) if BUDGET_FILE.exists() else {}
+
+
+def _weaker_by_setting(
+    sources: list[dict[str, Any]], committed: dict[str, Any]
+) -> dict[str, dict[str, Any]]:
+    """Per setting, the sea-weaker-than-PGD counts summed over its sources; a setting whose
+    sources all predate per-source counts keeps the committed file's total."""
+    totals: dict[str, dict[str, Any]] = {}
+    for setting in sorted({s["setting"] for s in sources}):
+        mine = [s["sea_weaker"] for s in sources if s["setting"] == setting]
+        if not any(mine):
+            legacy = committed.get("sea_weaker_than_pgd", {}).get(setting)
+            if legacy is not None:
+                totals[setting] = legacy
+            continue
+        known = [c for c in mine if c]
+        totals[setting] = {
+            "images": sum(c["images"] for c in known),
+            "weaker": sum(c["weaker"] for c in known),
+            "max_excess": max(c["max_excess"] for c in known),
+            "runs_counted": len(known),
+            "runs": len(mine),
+        }
+    return totals
 
 
 def _mean_sd(values: list[float]) -> tuple[float, float]:
@@ -245,21 +316,43 @@ def render_tables(summary: dict[str, Any]) -> str:
             gap = [p - w for p, w in zip(pgd, worst, strict=True)]
             row += [_fmt(pgd), f"**{_fmt(worst)}**", _fmt(gap)]
             lines.append("| " + " | ".join(row) + " |")
-        share = summary["sea_weaker_than_pgd"].get(setting)
-        if share and share["images"]:
-            lines.append(
-                f"\nPer image, `sea` ({summary['sea_steps']} per loss) left a higher mIoU than "
-                f"PGD-10 on {share['weaker']} of {share['images']} (image, defense, eps) pairs "
-                f"({share['weaker'] / share['images']:.0%}; by at most {share['max_excess']:.3f}): "
-                "the worst case of both is the robust number."
-            )
+        lines += _footer(summary, setting)
     lines += _budget_table(summary)
     minutes = summary["compute_seconds"] / 60
+    untimed = sum(s["seconds"] is None for s in summary.get("sources", []))
+    note = f" ({untimed} runs of the earlier results file not timed)" if untimed else ""
     lines.append(
         f"\nSEA ran {summary['sea_steps']} iterations per loss. Total measured compute "
-        f"(training + evaluation): {minutes:.0f} min."
+        f"(training + evaluation): {minutes:.0f} min{note}."
     )
     return "\n".join(lines).strip() + "\n"
+
+
+def _footer(summary: dict[str, Any], setting: str) -> list[str]:
+    """Under a setting's table: where its runs were measured, and how often ``sea`` was
+    weaker than PGD-10 per image."""
+    lines = []
+    sources = [s for s in summary.get("sources", []) if s["setting"] == setting]
+    if sources:
+        where = "; ".join(
+            f"seed {s['seed']} at `{s['commit']}` ({s['cpu_model']})"
+            if s["commit"]
+            else f"seed {s['seed']} from the earlier results file (commit not recorded)"
+            for s in sources
+        )
+        lines.append(f"\nRuns: {where}.")
+    share = summary["sea_weaker_than_pgd"].get(setting)
+    if share and share["images"]:
+        counted, runs = share.get("runs_counted", 0), share.get("runs", 0)
+        over = f" (over the {counted} of {runs} runs that recorded it)" if counted < runs else ""
+        lines.append(
+            f"\nPer image, `sea` ({summary['sea_steps']} per loss) left a higher mIoU than "
+            f"PGD-10 on {share['weaker']} of {share['images']} (image, defense, eps) pairs "
+            f"({share['weaker'] / share['images']:.0%}; by at most {share['max_excess']:.3f})"
+            f"{over}: "
+            "the worst case of both is the robust number."
+        )
+    return lines
 
 
 def _budget_table(summary: dict[str, Any]) -> list[str]:
@@ -297,11 +390,14 @@ def report() -> None:
     """Write docs/study-hidden/sea.json and the tables into docs/study-hidden.md."""
     from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
 
+    from robustseg._atomic import atomic_write_text
+
     if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
         sys.exit(f"no runs under {ROOT}: run the study first (the committed results stay)")
-    summary = collect()
+    published = DOCS / "sea.json"
+    summary = collect(json.loads(published.read_text()) if published.exists() else None)
     DOCS.mkdir(parents=True, exist_ok=True)
-    (DOCS / "sea.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    atomic_write_text(published, json.dumps(summary, indent=1, sort_keys=True) + "\n")
     tables = render_tables(summary)
     replace_block(Path("docs/study-hidden.md"), BEGIN, END, tables)
     print(tables)
