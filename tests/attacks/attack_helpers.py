@@ -18,7 +18,6 @@ __all__ = [
     "NUM_CLASSES",
     "WIDTH",
     "TinySeg",
-    "cli_exit_code",
     "create_attack",
     "make_batch",
     "make_tiny",
@@ -56,14 +55,3 @@ def require_advlib() -> ModuleType:
             raise RuntimeError("adv-lib is not installed, but CI is set (.ci/setup installs it)")
         pytest.skip("adv-lib is not installed (pip install 'robustseg[advlib]')")
     return importlib.import_module("adv_lib")
-
-
-def cli_exit_code(argv: list[str]) -> int:
-    """The CLI's exit status (``main`` returns on success and exits otherwise)."""
-    from robustseg.cli.app import main
-
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from attack_helpers import cli_exit_code
+from cli_exit import cli_exit_code as run
 from PIL import Image
 
 FRESH = [
@@ -21,10 +21,6 @@ FRESH = [
     "--batch-size", "2",
     "--no-progress",
 ]  # fmt: skip
-
-
-def run(args: list[str]) -> int:
-    return cli_exit_code(args)
 
 
 def test_fresh_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from attack_helpers import cli_exit_code
+from cli_exit import cli_exit_code as run
 from PIL import Image
 
 from robustseg.attacks.fitted_files import load_fitted
@@ -27,10 +27,6 @@ BASE = [
     "--fit-images", "4",
     "--no-progress",
 ]  # fmt: skip
-
-
-def run(args: list[str]) -> int:
-    return cli_exit_code(args)
 
 
 def _summary(out: Path) -> dict:

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_exit import cli_exit_code as run
 from PIL import Image
 
 from robustseg.certify import certified_scores, certify
-from robustseg.cli.app import main
 from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, save_model
 from robustseg.registry import DATASETS
@@ -21,14 +21,6 @@ from robustseg.visualize import _GAP, ABSTAIN_COLOUR, FREE_COLOUR, PALETTE, cert
 
 DATA = {"image_size": 32, "num_items": 4}
 SETTINGS = ["--n0", "4", "--n", "32", "--alpha", "0.01", "--sigma", "0.25"]
-
-
-def run(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 @pytest.fixture(scope="module")

@@ -9,22 +9,14 @@ from pathlib import Path
 
 import onnx
 import pytest
+from cli_exit import cli_exit_code as run
 
 from robustseg._digest import file_sha256
-from robustseg.cli.app import main
 from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, save_model
 from robustseg.rundir.store import BenchStore
 
 DATA = {"image_size": 32, "num_items": 4}
-
-
-def run(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 @pytest.fixture(scope="module")

@@ -6,18 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
+from cli_exit import cli_exit_code as run
 
-from robustseg.cli.app import main
 from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, save_model
-
-
-def run(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 @pytest.fixture

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from cli_exit import cli_exit_code as run
 
-from robustseg.cli.app import main
 from robustseg.datasets.checkpoint_data import training_data_metadata
 from robustseg.engine import build_model, load_model, read_metadata, save_model
 
@@ -25,14 +25,6 @@ TRAIN = [
     "--batch-size", "2",
     "--no-progress",
 ]  # fmt: skip
-
-
-def run(args: list[str]) -> int:
-    try:
-        main(args)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def test_train_then_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
