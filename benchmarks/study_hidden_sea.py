@@ -21,6 +21,10 @@ schedule); the bench's ``worst-case`` row is per image the worst of the two. Set
 ``budget`` attacks the seed-0 models of a setting with ``sea`` at 100 iterations per loss
 at eps 0.01: how much the reduced budget of the grid leaves on the table.
 
+``report`` merges what was run here into the published docs/study-hidden/sea.json: each
+(setting, seed) run here replaces the published one, the others stay, and every table
+says under it at which commit and on which processor each of its seeds was measured.
+
 Run from the repository root, after benchmarks/pretrain.py (the fine-tuning settings start
 from its model). Outputs: ``robustseg-runs/study-hidden-sea/<setting>-seed<k>/`` (bench
 directories), ``docs/study-hidden/sea.json`` and the tables in docs/study-hidden.md.
