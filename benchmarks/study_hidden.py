@@ -15,14 +15,11 @@ Stages, each a real bench run whose cache makes every training happen once:
 4. ``report``: docs/study-hidden/results.json (every cell of every run), the tables of
    docs/study-hidden.md (derived from that file only; a test re-derives them) and the plots.
 
-``recheck DATASET [--seeds K] [--model deeplabv3] [--all-rows]`` retrains the headline rows
-(the baselines, the centre and the chosen default; with ``--all-rows`` every published row)
-with the code as it is now, into ``robustseg-runs/study-hidden-recheck/``, and prints each of
-their cells against the published one (the study's own runs untouched).
+``recheck ...``: benchmarks/study_hidden_recheck.py ``run`` (the published rows retrained with
+the code as it is now, against the published cells).
 
     .venv/bin/python benchmarks/study_hidden.py all          # every stage, then the report
     .venv/bin/python benchmarks/study_hidden.py report       # tables + plots from results
-    .venv/bin/python benchmarks/study_hidden.py recheck synthetic   # the headline rows, now
 
 Run from the repository root. Outputs: ``robustseg-runs/study-hidden/<run>/`` (bench
 directories), ``docs/study-hidden/`` (results.json, plots) and the tables in
@@ -164,62 +161,6 @@ def deeplab(seeds: tuple[int, ...] = DEEPLAB_SEEDS, *, baselines_only: bool = Fa
                 defenses=[specs[label] for label in chosen],
             )
         )
-
-
-#: The headline rows a recheck retrains: the baselines, the centre and the chosen default.
-RECHECK_ROWS = (*BASELINES, "hidden-at", "hidden-at[detach]")
-RECHECK_ROOT = Path("robustseg-runs/study-hidden-recheck")
-
-
-def recheck(
-    dataset: str, seed: int = 0, *, model: str = "segformer", all_rows: bool = False
-) -> int:
-    """Retrain published rows of ``dataset`` / ``model`` at ``seed`` with the code as it is
-    now, into their own directory, and print every cell of theirs (per attack and eps, and
-    the robust score) against the published one in docs/study-hidden/results.json.
-
-    The rows are the headline ones (:data:`RECHECK_ROWS`) that were published for that model
-    and seed, or with ``all_rows`` every published row (the whole seed-0 sweep). Returns how
-    many cells differ by more than the spread the seed-0 tables claim (0.007)."""
-    published = _table_from(json.loads((DOCS / "results.json").read_text()))
-    rows = sorted(
-        (label for ds, mdl, s, label in published if (ds, mdl, s) == (dataset, model, seed)),
-        key=_order,
-    )
-    rows = [label for label in rows if all_rows or label in RECHECK_ROWS]
-    if not rows:
-        sys.exit(f"{DOCS / 'results.json'} publishes no {model} rows for {dataset} at seed {seed}")
-    specs = _specs_by_label(dataset)
-    out = RECHECK_ROOT / f"{dataset}-{model}-seed{seed}"
-    overrides: dict[str, Any] = {"seed": seed, "out": str(out)}
-    if model != "segformer":
-        overrides["models"] = [MODELS[model]]
-    _bench(_stage1_config(dataset).with_overrides(**overrides, defenses=[specs[r] for r in rows]))
-    data = json.loads((out / "results.json").read_text())
-    measured: dict[str, dict[tuple[str, float], float]] = defaultdict(dict)
-    for cell in data["cells"]:
-        measured[cell["defense"]][(cell["attack"], cell["eps"])] = cell["miou"]
-    machine = data.get("machine", {})
-    print(f"\nrecheck {dataset} {model}, seed {seed}: commit {machine.get('commit')}, "
-          f"{machine.get('cpu_model')}; published -> measured (difference)")  # fmt: skip
-    beyond = total = 0
-    robust_rows = []
-    for label in rows:
-        old, new = published[(dataset, model, seed, label)], measured[label]
-        pairs = [(f"{a} {e:g}", old[(a, e)], new.get((a, e), math.nan)) for a, e in sorted(old)]
-        pairs.append(("robust", robust_score(old), robust_score(new)))
-        total += len(pairs)
-        beyond += sum(not abs(now - before) <= SEED0_SPREAD for _, before, now in pairs)
-        shown = [p for p in pairs if p[0].startswith(WORST) or p[0] == "robust"]
-        print(f"{label}: " + ", ".join(f"{n} {b:.3f}->{m:.3f} ({m - b:+.3f})" for n, b, m in shown))
-        robust_rows.append(f"| `{label}` | {pairs[-1][1]:.3f} | {pairs[-1][2]:.3f} |")
-    print("\n| defense | robust published | robust now |\n|---|---:|---:|", *robust_rows, sep="\n")
-    print(f"recheck {dataset} {model}: {total - beyond} of {total} cells within {SEED0_SPREAD:g}")
-    return beyond
-
-
-#: The seed spread the seed-0 tables of docs/study-hidden.md tell the reader to assume.
-SEED0_SPREAD = 0.007
 
 
 # ---------------------------------------------------------------------------- results
@@ -549,14 +490,15 @@ def _lambda_of(label: str, distance: str) -> float | None:
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["recheck"]:  # the same as study_hidden_recheck.py run
+        import study_hidden_recheck
+
+        study_hidden_recheck.main(["run", *sys.argv[2:]])
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("stage", choices=["sweep", "seeds", "deeplab", "report", "all", "recheck"])
+    parser.add_argument("stage", choices=["sweep", "seeds", "deeplab", "report", "all"])
     parser.add_argument("dataset", nargs="?", choices=DATASETS)
     parser.add_argument("--baselines-only", action="store_true", help="deeplab: only the baselines")
-    parser.add_argument("--model", choices=list(MODELS), default="segformer", help="recheck: model")
-    parser.add_argument(
-        "--all-rows", action="store_true", help="recheck: every published row, not the headline"
-    )
     parser.add_argument(
         "--seeds",
         default=None,
@@ -564,7 +506,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     chosen = None if args.seeds is None else tuple(int(s) for s in args.seeds.split(","))
-    if args.stage in ("sweep", "seeds", "recheck") and args.dataset is None:
+    if args.stage in ("sweep", "seeds") and args.dataset is None:
         parser.error(f"`{args.stage}` needs a dataset: {', '.join(DATASETS)}")
     if args.stage == "sweep":
         sweep(args.dataset)
@@ -574,9 +516,6 @@ def main() -> None:
         deeplab(chosen or DEEPLAB_SEEDS, baselines_only=args.baselines_only)
     elif args.stage == "report":
         report()
-    elif args.stage == "recheck":
-        for seed in chosen or (0,):
-            recheck(args.dataset, seed, model=args.model, all_rows=args.all_rows)
     else:
         sweep("camvid")
         seeds("camvid")
