@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -68,3 +69,33 @@ def test_hidden_at_defaults_are_the_setting_the_study_chose(summary: dict) -> No
     assert params["lam"] == chosen["args"]["lam"]
     assert params["base"] == chosen["args"]["base"]
     assert params["detach_clean"] == chosen["args"]["detach_clean"]
+
+
+def _recheck() -> ModuleType:
+    sys.path.insert(0, str(ROOT / "benchmarks"))  # it imports study_hidden
+    try:
+        path = ROOT / "benchmarks" / "study_hidden_recheck.py"
+        spec = importlib.util.spec_from_file_location("study_hidden_recheck", path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return module
+
+
+def test_recheck_tables_are_derived_from_the_recheck_file(summary: dict) -> None:
+    recheck = _recheck()
+    measured = json.loads((ROOT / "docs" / "study-hidden" / "recheck.json").read_text())
+    text = (ROOT / "docs" / "study-hidden.md").read_text(encoding="utf-8")
+    assert recheck.BEGIN in text and recheck.END in text, "the recheck block is gone"
+    block = text.split(recheck.BEGIN, 1)[1].split(recheck.END, 1)[0]
+    assert block.strip() == recheck.render_tables(measured, summary).strip(), (
+        "docs/study-hidden.md is stale: run .venv/bin/python benchmarks/study_hidden_recheck.py "
+        "report"
+    )
+    # Every rechecked row is a published one, and every published seed-0 row was rechecked.
+    published = {(r["dataset"], r["model"], r["seed"], r["defense"]) for r in summary["runs"]}
+    for run in measured["runs"]:
+        key = (run["dataset"], run["model"], run["seed"])
+        assert {(*key, label) for label in run["rows"]} == {p for p in published if p[:3] == key}
