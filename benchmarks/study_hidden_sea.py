@@ -339,7 +339,7 @@ def _footer(summary: dict[str, Any], setting: str) -> list[str]:
     sources = [s for s in summary.get("sources", []) if s["setting"] == setting]
     if sources:
         where = "; ".join(
-            f"seed {s['seed']} at `{s['commit']}` ({s['cpu_model']})"
+            f"seed {s['seed']} at `{s['commit']}` ({s['cpu_model'] or 'processor not recorded'})"
             if s["commit"]
             else f"seed {s['seed']} from the earlier results file (commit not recorded)"
             for s in sources
