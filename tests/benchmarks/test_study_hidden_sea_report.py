@@ -4,33 +4,18 @@ that were retrained."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
 import pytest
+from benchmark_scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _script() -> ModuleType:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        path = ROOT / "benchmarks" / "study_hidden_sea.py"
-        spec = importlib.util.spec_from_file_location("study_hidden_sea_under_test", path)
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return module
-
-
-sea = _script()
+sea = load_script("study_hidden_sea", "study_hidden_sea_under_test")
 #: (attack, eps) of every cell a run has: clean, then PGD, SEA and the worst case per eps.
 CELLS = [(sea.PGD, 0.0), *((a, e) for e in sea.ROBUST_EPS for a in (sea.PGD, sea.SEA, sea.WORST))]
 LEGACY_MIOU = {f"{attack}@{eps:g}": 0.9 for attack, eps in CELLS}

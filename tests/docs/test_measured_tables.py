@@ -4,27 +4,13 @@ hand-edited numbers), and those files must cover the protocols the docs describe
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import pytest
+from benchmark_scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _script(name: str) -> ModuleType:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return module
 
 
 def _block(doc: str, begin: str, end: str) -> str:
@@ -41,7 +27,7 @@ def _block(doc: str, begin: str, end: str) -> str:
     ],
 )
 def test_doc_tables_are_derived_from_the_results_file(script: str, results: str, doc: str) -> None:
-    module = _script(script)
+    module = load_script(script)
     summary = json.loads((ROOT / "docs" / results).read_text())
     assert _block(doc, module.BEGIN, module.END) == module.render_tables(summary).strip(), (
         f"docs/{doc} is stale: run .venv/bin/python benchmarks/{script}.py report"
@@ -49,7 +35,7 @@ def test_doc_tables_are_derived_from_the_results_file(script: str, results: str,
 
 
 def test_sea_results_cover_the_protocol() -> None:
-    study = _script("study_hidden_sea")
+    study = load_script("study_hidden_sea")
     summary = json.loads((ROOT / "docs" / "study-hidden" / "sea.json").read_text())
     for setting in (
         "camvid-segformer",
@@ -74,7 +60,7 @@ def test_sea_results_cover_the_protocol() -> None:
 
 
 def test_threat_results_cover_the_protocol() -> None:
-    threats = _script("threats")
+    threats = load_script("threats")
     summary = json.loads((ROOT / "docs" / "threats" / "results.json").read_text())
     assert set(threats.SETTINGS) <= set(summary)  # seed 0 of each, other seeds by tag
     for setting in threats.SETTINGS:

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+from benchmark_scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -71,21 +71,8 @@ def test_hidden_at_defaults_are_the_setting_the_study_chose(summary: dict) -> No
     assert params["detach_clean"] == chosen["args"]["detach_clean"]
 
 
-def _recheck() -> ModuleType:
-    sys.path.insert(0, str(ROOT / "benchmarks"))  # it imports study_hidden
-    try:
-        path = ROOT / "benchmarks" / "study_hidden_recheck.py"
-        spec = importlib.util.spec_from_file_location("study_hidden_recheck", path)
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return module
-
-
 def test_recheck_tables_are_derived_from_the_recheck_file(summary: dict) -> None:
-    recheck = _recheck()
+    recheck = load_script("study_hidden_recheck")
     measured = json.loads((ROOT / "docs" / "study-hidden" / "recheck.json").read_text())
     text = (ROOT / "docs" / "study-hidden.md").read_text(encoding="utf-8")
     assert recheck.BEGIN in text and recheck.END in text, "the recheck block is gone"
