@@ -27,14 +27,3 @@ def tiny_config(out: Path, **changes: object) -> BenchConfig:
         eval_batch_size=6,
     )
     return replace(base, **changes)  # type: ignore[arg-type]
-
-
-def exit_code(argv: list[str]) -> int:
-    """The CLI's exit status (``main`` returns on success and exits otherwise)."""
-    from robustseg.cli.app import main
-
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0

@@ -6,7 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-from bench_helpers import exit_code, tiny_config
+from bench_helpers import tiny_config
+from cli_exit import cli_exit_code as exit_code
 
 from robustseg.bench import identity as identity_module
 from robustseg.bench import run_bench

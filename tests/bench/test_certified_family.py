@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from bench_helpers import exit_code, tiny_config
+from bench_helpers import tiny_config
+from cli_exit import cli_exit_code as exit_code
 
 from robustseg._atomic import json_ready
 from robustseg._provenance import stable_hash

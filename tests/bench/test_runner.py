@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from bench_helpers import exit_code, tiny_config
+from bench_helpers import tiny_config
+from cli_exit import cli_exit_code as exit_code
 from rich.console import Console
 
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from bench_helpers import exit_code, tiny_config
+from bench_helpers import tiny_config
+from cli_exit import cli_exit_code as exit_code
 from PIL import Image
 from rich.console import Console
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_exit import cli_exit_code as exit_code
 from safetensors.torch import load_file, save_file
 
 from robustseg import ATTACKS, MODELS
@@ -276,16 +277,6 @@ def test_a_damaged_cache_entry_is_computed_again(
 # --------------------------------------------------------------------------- files of the user
 def tiny() -> torch.nn.Module:
     return build_model("segformer", variant="tiny", num_classes=2, seed=0).eval()
-
-
-def exit_code(argv: list[str]) -> int:
-    from robustseg.cli.app import main
-
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def test_a_damaged_checkpoint_given_by_the_user_is_refused_by_name(

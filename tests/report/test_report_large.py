@@ -14,10 +14,10 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from cli_exit import cli_exit_code as _exit_code
 from report_factory import component, make_results
 from rich.console import Console
 
-from robustseg.cli import main
 from robustseg.errors import UnknownNameError
 from robustseg.report import markdown, matrix_markdown, print_matrices, print_results
 from robustseg.report.overview import (
@@ -141,14 +141,6 @@ def test_a_part_holds_the_same_values_and_unknown_labels_are_named() -> None:
     assert "m1 / pgd: mIoU" in text and "m0 /" not in text and "fgsm:" not in text
     with pytest.raises(UnknownNameError, match="Did you mean 'hidden-at"):
         select(results, defenses=["hidden-at"])
-
-
-def _exit_code(argv: list[str]) -> int:
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 def test_show_cli_summary_all_and_filters(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
