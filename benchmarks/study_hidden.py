@@ -260,15 +260,20 @@ def chosen_default() -> dict[str, Any] | None:
     }
 
 
+def cells_from(miou: dict[str, float]) -> dict[tuple[str, float], float]:
+    """``{"attack@eps": mIoU}`` (the results files' form) as ``{(attack, eps): mIoU}``."""
+    cells = {}
+    for key, value in miou.items():
+        attack, eps = key.rsplit("@", 1)
+        cells[(attack, float(eps))] = value
+    return cells
+
+
 def _table_from(summary: dict[str, Any]) -> dict[Key, dict[tuple[str, float], float]]:
-    table: dict[Key, dict[tuple[str, float], float]] = {}
-    for run in summary["runs"]:
-        cells = {}
-        for key, value in run["miou"].items():
-            attack, eps = key.rsplit("@", 1)
-            cells[(attack, float(eps))] = value
-        table[(run["dataset"], run["model"], run["seed"], run["defense"])] = cells
-    return table
+    return {
+        (run["dataset"], run["model"], run["seed"], run["defense"]): cells_from(run["miou"])
+        for run in summary["runs"]
+    }
 
 
 def _order(label: str) -> tuple[int, int, str]:

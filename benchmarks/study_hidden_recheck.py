@@ -67,15 +67,17 @@ def run(dataset: str, seed: int = 0, *, model: str = "segformer", all_rows: bool
     overrides: dict[str, Any] = {"seed": seed, "out": str(out)}
     if model != "segformer":
         overrides["models"] = [study.MODELS[model]]
-    config = study._stage1_config(dataset).with_overrides(**overrides)
-    study._bench(config.with_overrides(defenses=[specs[label] for label in rows]))
+    overrides["defenses"] = [specs[label] for label in rows]
+    study._bench(study._stage1_config(dataset).with_overrides(**overrides))
     measured = _run_record(out)
     published = _published()
     print(f"\nrecheck {dataset} {model}, seed {seed}: commit {measured['commit']}, "
           f"{measured['cpu_model']}; published -> measured (difference)")  # fmt: skip
     beyond = total = 0
     for label in rows:
-        pairs = _pairs(published[(dataset, model, seed, label)], _cells(measured["rows"][label]))
+        pairs = _pairs(
+            published[(dataset, model, seed, label)], study.cells_from(measured["rows"][label])
+        )
         total += len(pairs)
         beyond += sum(not abs(now - before) <= SEED0_SPREAD for _, before, now in pairs)
         shown = [p for p in pairs if p[0].startswith(study.WORST) or p[0] == "robust"]
@@ -88,10 +90,6 @@ def _pairs(old: Cells, new: Cells) -> list[tuple[str, float, float]]:
     """(cell name, published, now) for every published cell, then the robust score."""
     pairs = [(f"{a} {e:g}", old[(a, e)], new.get((a, e), math.nan)) for a, e in sorted(old)]
     return [*pairs, ("robust", study.robust_score(old), study.robust_score(new))]
-
-
-def _cells(miou: dict[str, float]) -> Cells:
-    return {(key.rsplit("@", 1)[0], float(key.rsplit("@", 1)[1])): v for key, v in miou.items()}
 
 
 def _run_record(run_dir: Path) -> dict[str, Any]:
@@ -140,7 +138,7 @@ def render_tables(recheck: dict[str, Any], published: dict[str, Any]) -> str:
         beyond = total = 0
         largest = 0.0
         for label in sorted(run["rows"], key=study._order):
-            old, new = table[(*key, label)], _cells(run["rows"][label])
+            old, new = table[(*key, label)], study.cells_from(run["rows"][label])
             pairs = _pairs(old, new)
             total += len(pairs)
             beyond += sum(not abs(b - a) <= recheck["spread_claimed"] for _, a, b in pairs)
