@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
+
+from robustseg._atomic import atomic_write_text
 
 
 def replace_block(doc: Path, begin: str, end: str, content: str) -> bool:
-    """Put ``content`` between the lines ``begin`` and ``end`` of ``doc``.
+    """Put ``content`` between the lines ``begin`` and ``end`` of ``doc`` (atomically).
 
     Returns:
         Whether the markers were there (the file is left alone when they are not).
@@ -16,5 +20,20 @@ def replace_block(doc: Path, begin: str, end: str, content: str) -> bool:
         return False
     head, rest = text.split(begin, 1)
     tail = rest.split(end, 1)[1]
-    doc.write_text(f"{head}{begin}\n\n{content}\n{end}{tail}", encoding="utf-8")
+    atomic_write_text(doc, f"{head}{begin}\n\n{content}\n{end}{tail}")
     return True
+
+
+def publish(
+    summary: dict[str, Any], results: Path, tables: str, doc: Path, markers: tuple[str, str]
+) -> None:
+    """Write a study's ``summary`` to ``results`` and its ``tables`` into ``doc``, and print them.
+
+    Both files are written atomically, the JSON with sorted keys (a rerun that measured the
+    same numbers leaves it byte for byte unchanged); ``markers`` are the ``(begin, end)``
+    lines around the generated block of ``doc``.
+    """
+    results.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(results, json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    replace_block(doc, *markers, tables)
+    print(tables)

@@ -370,17 +370,14 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/results.json, the tables in docs/study-hidden.md, the plots."""
-    from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
+    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
 
     if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
         sys.exit(f"no runs under {ROOT}: run the study first (the committed results stay)")
     summary = collect()
-    DOCS.mkdir(parents=True, exist_ok=True)
-    (DOCS / "results.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     tables = render_tables(summary)
-    replace_block(Path("docs/study-hidden.md"), BEGIN, END, tables)
+    publish(summary, DOCS / "results.json", tables, Path("docs/study-hidden.md"), (BEGIN, END))
     _plots(_table_from(summary))
-    print(tables)
 
 
 def _plots(table: dict[Key, dict[tuple[str, float], float]]) -> None:

@@ -170,17 +170,13 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/recheck.json and the recheck tables of docs/study-hidden.md."""
-    from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
-
-    from robustseg._atomic import atomic_write_text
+    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
 
     if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
         sys.exit(f"no runs under {ROOT}: run a recheck first (the committed results stay)")
     recheck = collect(json.loads(RESULTS.read_text()) if RESULTS.exists() else None)
-    atomic_write_text(RESULTS, json.dumps(recheck, indent=1, sort_keys=True) + "\n")
     tables = render_tables(recheck, json.loads((study.DOCS / "results.json").read_text()))
-    replace_block(Path("docs/study-hidden.md"), BEGIN, END, tables)
-    print(tables)
+    publish(recheck, RESULTS, tables, Path("docs/study-hidden.md"), (BEGIN, END))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -392,19 +392,13 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/sea.json and the tables into docs/study-hidden.md."""
-    from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
-
-    from robustseg._atomic import atomic_write_text
+    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
 
     if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
         sys.exit(f"no runs under {ROOT}: run the study first (the committed results stay)")
     published = DOCS / "sea.json"
     summary = collect(json.loads(published.read_text()) if published.exists() else None)
-    DOCS.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(published, json.dumps(summary, indent=1, sort_keys=True) + "\n")
-    tables = render_tables(summary)
-    replace_block(Path("docs/study-hidden.md"), BEGIN, END, tables)
-    print(tables)
+    publish(summary, published, render_tables(summary), Path("docs/study-hidden.md"), (BEGIN, END))
 
 
 def main() -> None:

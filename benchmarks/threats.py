@@ -483,7 +483,7 @@ def report() -> None:
     """Write docs/threats/results.json and the tables into docs/results.md: the runs under
     robustseg-runs/threats/, and for the settings and seeds without one there, the
     committed measurements."""
-    from _doc_blocks import replace_block  # benchmarks/ is on sys.path as a script
+    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
 
     measured = collect()
     if not measured:  # never overwrite the committed results with none
@@ -495,11 +495,7 @@ def report() -> None:
         print(f"kept from {committed} (no run under {OUT}): {', '.join(kept)}")
     summary.update(measured)
     summary = {tag: summary[tag] for tag in sorted(summary)}
-    DOCS.mkdir(parents=True, exist_ok=True)
-    (DOCS / "results.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
-    tables = render_tables(summary)
-    replace_block(Path("docs/results.md"), BEGIN, END, tables)
-    print(tables)
+    publish(summary, committed, render_tables(summary), Path("docs/results.md"), (BEGIN, END))
 
 
 def main() -> None:

@@ -120,3 +120,46 @@ def test_merging_again_changes_nothing(local_root: Path) -> None:
     _write_run(local_root, "camvid-segformer", 2, "abc1234", shift=0.05)
     once = sea.collect(_legacy({"camvid-segformer": [0, 1, 2]}))
     assert sea.collect(json.loads(json.dumps(once))) == once
+
+
+def test_report_writes_the_results_and_only_the_generated_block(
+    local_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sea, "DOCS", tmp_path / "docs" / "study-hidden")
+    monkeypatch.chdir(tmp_path)
+    doc = tmp_path / "docs" / "study-hidden.md"
+    doc.parent.mkdir()
+    doc.write_text(f"# Study\nhand-written\n{sea.BEGIN}\nstale table\n{sea.END}\nafter\n")
+    sea.DOCS.mkdir()
+    (sea.DOCS / "sea.json").write_text(json.dumps(_legacy({"camvid-segformer": [0, 1]})))
+    _write_run(local_root, "camvid-segformer", 1, "abc1234", shift=0.0)
+
+    sea.report()
+    published = json.loads((sea.DOCS / "sea.json").read_text())
+    sources = {(s["seed"], s["commit"]) for s in published["sources"]}
+    assert sources == {(0, None), (1, "abc1234")}
+    text = doc.read_text()
+    assert text.startswith(f"# Study\nhand-written\n{sea.BEGIN}\n\n")
+    assert text.endswith(f"\n{sea.END}\nafter\n")
+    assert "stale table" not in text and sea.render_tables(published) in text
+
+    before = (doc.read_bytes(), (sea.DOCS / "sea.json").read_bytes())
+    sea.report()  # the same runs again: both files byte for byte the same
+    assert (doc.read_bytes(), (sea.DOCS / "sea.json").read_bytes()) == before
+
+
+def test_report_without_runs_keeps_the_published_results(
+    local_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sea, "DOCS", tmp_path / "docs")
+    with pytest.raises(SystemExit, match="no runs under"):
+        sea.report()
+    assert not (tmp_path / "docs").exists()
+
+
+def test_a_doc_without_the_markers_is_left_alone(tmp_path: Path) -> None:
+    blocks = load_script("_doc_blocks", "doc_blocks_under_test")
+    doc = tmp_path / "page.md"
+    doc.write_text("no markers here\n")
+    assert not blocks.replace_block(doc, "<!-- begin -->", "<!-- end -->", "table")
+    assert doc.read_text() == "no markers here\n"
