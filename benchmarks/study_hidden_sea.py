@@ -324,7 +324,8 @@ def render_tables(summary: dict[str, Any]) -> str:
     lines += _budget_table(summary)
     minutes = summary["compute_seconds"] / 60
     untimed = sum(s["seconds"] is None for s in summary.get("sources", []))
-    note = f" ({untimed} runs of the earlier results file not timed)" if untimed else ""
+    runs = "run" if untimed == 1 else "runs"
+    note = f" ({untimed} {runs} of the earlier results file not timed)" if untimed else ""
     lines.append(
         f"\nSEA ran {summary['sea_steps']} iterations per loss. Total measured compute "
         f"(training + evaluation): {minutes:.0f} min{note}."

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from benchmark_scripts import load_script
+from benchmark_scripts import BENCHMARKS, load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -71,6 +71,7 @@ def _legacy(settings: dict[str, list[int]]) -> dict[str, Any]:
 
 @pytest.fixture
 def local_root(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # as when run: report imports its siblings
     monkeypatch.setattr(sea, "ROOT", tmp_path / "runs")
     monkeypatch.setattr(sea, "BUDGET_FILE", tmp_path / "runs" / "budget.json")
     return tmp_path / "runs"
