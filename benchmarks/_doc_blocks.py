@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
-from robustseg._atomic import atomic_write_text
+from robustseg._atomic import atomic_write_text, json_text
 
 
 def replace_block(doc: Path, begin: str, end: str, content: str) -> bool:
@@ -29,11 +28,11 @@ def publish(
 ) -> None:
     """Write a study's ``summary`` to ``results`` and its ``tables`` into ``doc``, and print them.
 
-    Both files are written atomically, the JSON with sorted keys (a rerun that measured the
-    same numbers leaves it byte for byte unchanged); ``markers`` are the ``(begin, end)``
-    lines around the generated block of ``doc``.
+    Both files are written atomically, the JSON as robustseg writes results (sorted keys, so
+    a rerun that measured the same numbers leaves it byte for byte unchanged); ``markers``
+    are the ``(begin, end)`` lines around the generated block of ``doc``.
     """
     results.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(results, json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    atomic_write_text(results, json_text(summary, indent=1) + "\n")
     replace_block(doc, *markers, tables)
     print(tables)
