@@ -328,7 +328,12 @@ def bench_trained_stop(
     model, metadata = load_model(checkpoint, map_location=device)
     model.eval()
     if data_spec is None:  # the data the checkpoint records
-        data = checkpoint_data(metadata, split="test").dataset
+        data = checkpoint_data(
+            metadata,
+            split="test",
+            source=f"--stop-checkpoint {checkpoint}",
+            dataset_option="--stop-data",
+        ).dataset
     else:
         spec = dict(data_spec)
         data = DATASETS.create(spec.pop("name"), split="test", **spec)

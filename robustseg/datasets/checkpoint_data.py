@@ -103,6 +103,7 @@ def checkpoint_data(
     overrides: Mapping[str, Any] | None = None,
     default: str | None = None,
     source: str = "The checkpoint",
+    dataset_option: str = "--dataset",
 ) -> CheckpointData:
     """Build ``split`` of the dataset to evaluate a checkpoint on.
 
@@ -117,6 +118,7 @@ def checkpoint_data(
         overrides: dataset arguments that replace recorded ones (e.g. ``image_size``).
         default: the dataset when neither ``dataset`` nor the metadata names one.
         source: how errors name the checkpoint (e.g. ``"Checkpoint 'run/best.safetensors'"``).
+        dataset_option: the caller's option that names a dataset, for the error's hint.
 
     Returns:
         The :class:`CheckpointData`.
@@ -130,7 +132,7 @@ def checkpoint_data(
     if not name:
         raise ConfigError(
             f"{source} does not say which dataset it was trained on",
-            hint="name the dataset (--dataset on the command line)",
+            hint=f"name the dataset ({dataset_option} on the command line)",
         )
     kwargs: dict[str, Any] = {}
     if name == trained.get("dataset"):

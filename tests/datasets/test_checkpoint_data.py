@@ -48,6 +48,10 @@ def test_fresh_model_takes_the_default_else_refuses() -> None:
     assert data.name == "synthetic-indoor" and data.kwargs == {"num_items": 2}
     with pytest.raises(ConfigError, match="Checkpoint 'x' does not say which dataset"):
         checkpoint_data({"model": {}}, split="test", source="Checkpoint 'x'")
+    # The hint names the caller's own option (benchmarks/attacks.py: --stop-data).
+    with pytest.raises(ConfigError) as refused:
+        checkpoint_data({}, split="test", dataset_option="--stop-data")
+    assert "--stop-data on the command line" in str(refused.value.hint)
 
 
 def test_empty_split_and_wrong_class_count_are_refused() -> None:
