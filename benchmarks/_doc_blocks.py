@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,16 @@ def replace_block(doc: Path, begin: str, end: str, content: str) -> bool:
     tail = rest.split(end, 1)[1]
     atomic_write_text(doc, f"{head}{begin}\n\n{content}\n{end}{tail}")
     return True
+
+
+def require_runs(root: Path, first: str) -> None:
+    """Exit with a message unless some run under ``root`` has a ``results.json``.
+
+    A report with no runs must never overwrite the committed results with nothing;
+    ``first`` says what to run first (e.g. ``"run the study first"``).
+    """
+    if not any(root.glob("*/results.json")):
+        sys.exit(f"no runs under {root}: {first} (the committed results stay)")
 
 
 def publish(

@@ -370,10 +370,9 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/results.json, the tables in docs/study-hidden.md, the plots."""
-    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
+    from _doc_blocks import publish, require_runs  # benchmarks/ is on sys.path as a script
 
-    if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
-        sys.exit(f"no runs under {ROOT}: run the study first (the committed results stay)")
+    require_runs(ROOT, "run the study first")
     summary = collect()
     tables = render_tables(summary)
     publish(summary, DOCS / "results.json", tables, Path("docs/study-hidden.md"), (BEGIN, END))

@@ -170,10 +170,9 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/recheck.json and the recheck tables of docs/study-hidden.md."""
-    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
+    from _doc_blocks import publish, require_runs  # benchmarks/ is on sys.path as a script
 
-    if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
-        sys.exit(f"no runs under {ROOT}: run a recheck first (the committed results stay)")
+    require_runs(ROOT, "run a recheck first")
     recheck = collect(json.loads(RESULTS.read_text()) if RESULTS.exists() else None)
     tables = render_tables(recheck, json.loads((study.DOCS / "results.json").read_text()))
     publish(recheck, RESULTS, tables, Path("docs/study-hidden.md"), (BEGIN, END))

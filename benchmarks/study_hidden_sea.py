@@ -393,10 +393,9 @@ BEGIN, END = (
 
 def report() -> None:
     """Write docs/study-hidden/sea.json and the tables into docs/study-hidden.md."""
-    from _doc_blocks import publish  # benchmarks/ is on sys.path as a script
+    from _doc_blocks import publish, require_runs  # benchmarks/ is on sys.path as a script
 
-    if not any(ROOT.glob("*/results.json")):  # never overwrite the committed results with none
-        sys.exit(f"no runs under {ROOT}: run the study first (the committed results stay)")
+    require_runs(ROOT, "run the study first")
     published = DOCS / "sea.json"
     summary = collect(json.loads(published.read_text()) if published.exists() else None)
     publish(summary, published, render_tables(summary), Path("docs/study-hidden.md"), (BEGIN, END))
