@@ -17,7 +17,7 @@ robustness inside a fixed ``eps`` ball. The adapter
 - refuses models with fewer classes than the entry (in its norm) supports
   (:data:`ENTRIES`), checked at the first forward of a call: ALMA prox's DLR loss takes
   the top 3 logits (4 when targeted); in L2, PDGD, PDPGD and DAG were measured to fool
-  nothing on 2 classes (``benchmarks/advlib_classes.py``);
+  little or nothing on 2 classes, far less than L2 ``pgd`` (``benchmarks/advlib_classes.py``);
 - passes ignored pixels (``ignore_index``) to adv-lib as its ``masks`` and relabels them
   ``num_classes`` (adv-lib's own convention for void pixels);
 - maps robustseg's ``steps`` to the function's ``num_steps`` / ``max_iter`` and its
@@ -81,9 +81,10 @@ ASMA_DEFAULT_TARGET = "obstacle-to-free"
 _TWO = "a one-class model has nothing to misclassify"
 # Why the L2 runs are refused on 2 classes (measured by benchmarks/advlib_classes.py).
 _L2_TWO = (
-    "in L2 it was measured to fool nothing on 2 classes: its minimal-norm point flips 99 % "
-    "of the pixels (on 2 classes, every pixel to the other class), far outside the eps "
-    "ball, and shrunk onto the ball it keeps too little of the attack"
+    "in L2 it was measured to fool little or nothing on 2 classes, far less than L2 pgd: "
+    "its minimal-norm point flips 99 % of the pixels (on 2 classes, every pixel to the "
+    "other class), far outside the eps ball, and shrunk onto the ball it keeps too little "
+    "of the attack"
 )
 
 

@@ -170,7 +170,7 @@ def test_class_counts_refused_at_the_first_forward() -> None:
 @pytest.mark.parametrize("targeted", [False, True])
 @pytest.mark.parametrize("name", ["advlib:pdgd", "advlib:dag", "advlib:pdpgd"])
 def test_l2_runs_refused_on_two_classes(name: str, targeted: bool) -> None:
-    """In L2 these fool nothing on 2 classes (benchmarks/advlib_classes.py): one clear
+    """In L2 these fool little or nothing on 2 classes (benchmarks/advlib_classes.py): one clear
     refusal naming the entry, the norm, the class count and the reason; 3 classes run."""
     images, labels = make_batch(2)
     target = {"target": "obstacle-to-free"} if targeted else {}
@@ -180,9 +180,10 @@ def test_l2_runs_refused_on_two_classes(name: str, targeted: bool) -> None:
     mode = "targeted" if targeted else "untargeted"
     assert info.value.message == (
         f"Expected a model with at least 3 classes for the {mode} L2 attack '{name}', but the "
-        "model predicts 2: in L2 it was measured to fool nothing on 2 classes: its minimal-norm "
-        "point flips 99 % of the pixels (on 2 classes, every pixel to the other class), far "
-        "outside the eps ball, and shrunk onto the ball it keeps too little of the attack"
+        "model predicts 2: in L2 it was measured to fool little or nothing on 2 classes, far "
+        "less than L2 pgd: its minimal-norm point flips 99 % of the pixels (on 2 classes, "
+        "every pixel to the other class), far outside the eps ball, and shrunk onto the ball "
+        "it keeps too little of the attack"
     )
     adv = attack(make_tiny(), images, labels)  # 3 classes: accepted (no refusal)
     assert adv.shape == images.shape and float(_distance(adv, images, "l2").max()) <= 0.5 + TOL
