@@ -292,9 +292,12 @@ def measured_on(path: Path) -> str:
 
 
 def machine_parts(machine: dict[str, Any]) -> tuple[str, str | None]:
-    """``("PROCESSOR, N cores, T torch threads", commit or None)`` of a results file's
-    ``machine`` record (``machine_info()``)."""
+    """``("PROCESSOR (GENERATION, ISA), N cores, T torch threads", commit or None)`` of a
+    results file's ``machine`` record (``machine_info()``; older records name no generation
+    or instruction set)."""
     cpu = machine.get("cpu_model") or machine.get("processor") or "processor not recorded"
+    if detail := [machine[k] for k in ("cpu_family", "cpu_capability") if machine.get(k)]:
+        cpu = f"{cpu} ({', '.join(detail)})"
     threads = machine.get("torch_threads", "?")
     where = f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads"
     return where, machine.get("commit") or None

@@ -18,6 +18,8 @@ from typing import Any
 from robustseg._atomic import json_ready
 
 __all__ = [
+    "cpu_capability",
+    "cpu_family",
     "cpu_model",
     "defining_files",
     "is_release",
@@ -58,8 +60,10 @@ def machine_info() -> dict[str, Any]:
     """The machine and the checkout a result was measured on (for reports, never for hashes).
 
     ``cpu_model`` is the processor's name (float kernels, so the last digits of a result,
-    differ between processors); ``commit`` the git commit robustseg runs from (``+dirty``
-    with uncommitted changes to tracked files; ``None`` outside a git checkout).
+    differ between processors); ``cpu_family`` its generation where the name does not tell
+    it (one name, e.g. "AMD EPYC", covers several); ``cpu_capability`` the instruction set
+    torch's CPU kernels dispatch to; ``commit`` the git commit robustseg runs from
+    (``+dirty`` with uncommitted changes to tracked files; ``None`` outside a git checkout).
     """
     import os
 
@@ -70,6 +74,8 @@ def machine_info() -> dict[str, Any]:
         "platform": platform.platform(),
         "processor": platform.machine(),
         "cpu_model": cpu_model(),
+        "cpu_family": cpu_family(),
+        "cpu_capability": cpu_capability(),
         "commit": source_commit(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
@@ -80,17 +86,44 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
-def cpu_model() -> str:
-    """The processor's model name (Linux: ``/proc/cpuinfo``), else the platform's word for it."""
+def _cpuinfo() -> dict[str, str]:
+    """``/proc/cpuinfo``'s fields, the first value of each key (the first processor's);
+    empty where there is no such file."""
+    fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
             for line in handle:
                 key, _, value = line.partition(":")
-                if key.strip() in ("model name", "Model", "Hardware") and value.strip():
-                    return value.strip()
+                if value.strip():
+                    fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
+    return fields
+
+
+def cpu_model() -> str:
+    """The processor's model name (Linux: ``/proc/cpuinfo``), else the platform's word for it."""
+    fields = _cpuinfo()
+    for key in ("model name", "Model", "Hardware"):
+        if fields.get(key):
+            return fields[key]
     return platform.processor() or platform.machine()
+
+
+def cpu_family() -> str | None:
+    """The x86 processor's generation as ``/proc/cpuinfo`` numbers it (``"family 26 model
+    2"``); ``None`` where it does not (other architectures, other systems)."""
+    fields = _cpuinfo()
+    family, model = fields.get("cpu family"), fields.get("model")
+    return f"family {family} model {model}" if family and model else None
+
+
+def cpu_capability() -> str:
+    """The instruction set torch's CPU kernels dispatch to (``"AVX512"``, ``"AVX2"``,
+    ``"DEFAULT"``, ...): two processors that differ in it round differently."""
+    import torch
+
+    return str(torch.backends.cpu.get_cpu_capability())
 
 
 @functools.lru_cache(maxsize=1)

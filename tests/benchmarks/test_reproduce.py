@@ -157,3 +157,16 @@ def test_rerun_compares_every_cell(tmp_path: Path, capsys: pytest.CaptureFixture
     assert len(ranges) == 3, out
     assert abs(float(spread.group(1)) - max(b - a for a, b in ranges) / 2) <= 0.0011, out
     assert re.search(r"reproduce tiny: \d of 3 cells within tolerance\n$", out)
+
+
+def test_machine_parts_names_the_generation_and_instruction_set() -> None:
+    """One model name covers several processor generations: the record says which."""
+    machine = {"cpu_model": "AMD EPYC", "cpu_family": "family 26 model 2",
+               "cpu_capability": "AVX512", "cpu_count": 2, "torch_threads": 1,
+               "commit": "abc1234"}  # fmt: skip
+    assert reproduce.machine_parts(machine) == (
+        "AMD EPYC (family 26 model 2, AVX512), 2 cores, 1 torch threads",
+        "abc1234",
+    )
+    older = {"cpu_model": "AMD EPYC", "cpu_count": 2, "torch_threads": 1}  # before the fields
+    assert reproduce.machine_parts(older) == ("AMD EPYC, 2 cores, 1 torch threads", None)

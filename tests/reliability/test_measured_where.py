@@ -9,7 +9,13 @@ from pathlib import Path
 import pytest
 
 from robustseg import _provenance
-from robustseg._provenance import cpu_model, machine_info, source_commit
+from robustseg._provenance import (
+    cpu_capability,
+    cpu_family,
+    cpu_model,
+    machine_info,
+    source_commit,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -18,6 +24,28 @@ def test_machine_info_names_the_processor_and_the_commit() -> None:
     info = machine_info()
     assert info["cpu_model"] == cpu_model() and info["cpu_model"]
     assert info["commit"] == source_commit()
+    assert info["cpu_family"] == cpu_family() and info["cpu_capability"] == cpu_capability()
+
+
+def test_cpu_family_reads_proc_cpuinfo() -> None:
+    """The generation of the first processor: one model name covers several generations."""
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.is_file():
+        pytest.skip("no /proc/cpuinfo on this system")
+    text = cpuinfo.read_text()
+    family = re.search(r"^cpu family\s*:\s*(\S+)", text, flags=re.MULTILINE)
+    model = re.search(r"^model\s*:\s*(\S+)", text, flags=re.MULTILINE)
+    if not (family and model):
+        assert cpu_family() is None  # not an x86 /proc/cpuinfo
+    else:
+        assert cpu_family() == f"family {family.group(1)} model {model.group(1)}"
+
+
+def test_cpu_capability_is_torchs_dispatch_level() -> None:
+    import torch
+
+    capability = cpu_capability()
+    assert capability and capability == torch.backends.cpu.get_cpu_capability()
 
 
 def test_cpu_model_reads_proc_cpuinfo() -> None:
