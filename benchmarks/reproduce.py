@@ -7,8 +7,11 @@ one owner of the published numbers: parsed here, never copied), how to find each
 and map its rows (defenses) and columns onto results cells, the documented ``commands``, the
 ``results`` file the last one writes (bench results.json; ``reader = "threats"``: the JSON of
 benchmarks/threats.py), ``seed_override`` (appended to each command for another seed, and
-where that seed's results land), the ``tolerance`` (absolute mIoU: the claimed seed spread),
-and the ``commit`` and ``processor`` the table was measured at.
+where that seed's results land), the ``tolerance`` (absolute: the claimed seed spread; a
+``row_tolerance`` table gives rows that spread more their own), and the ``commit`` and
+``processor`` the table was measured at. A column maps to ``clean``, ``FAMILY@COLUMN`` (an
+eps) or ``certified@SIGMA@RADIUS@FIELD`` (a field of the bench's certified record, e.g.
+``certified_miou``); a list of them maps a cell that shows several numbers joined by " / ".
 
 Per cell it prints the published number, the measured one (``--seeds K``: the mean over
 seeds published .. published + K - 1, each in its own out dir, and the spread min..max) and
@@ -47,6 +50,7 @@ _SPEC_KEYS: dict[str, tuple[Any, Any]] = {
     "results": (str, _MISSING), "reader": (str, "bench"), "seed": (int, _MISSING),
     "seed_override": (dict, None), "tolerance": (float | int, _MISSING),
     "tolerance_note": (str, _MISSING), "commit": (str, _MISSING), "processor": (str, _MISSING),
+    "row_tolerance": (dict, {}),
 }  # fmt: skip
 _TABLE_KEYS: dict[str, tuple[Any, Any]] = {
     "header": (str, None), "heading": (str, None), "index": (int, 0), "model": (str, ""),
@@ -58,8 +62,9 @@ _OVERRIDE_KEYS: dict[str, Any] = {"append": (list, _MISSING), "results": (str, _
 @dataclass(frozen=True)
 class TableSpec:
     """Where a table is (``header`` row, or ``heading`` and ``index``), how its cells map to
-    results: ``model``, ``attack``, ``family`` (of eps columns), ``columns`` (header -> ``clean``
-    or ``FAMILY@COLUMN`` where it is neither), ``rows`` (shown name -> defense label)."""
+    results: ``model``, ``attack``, ``family`` (of eps columns), ``columns`` (header -> a key,
+    or a list of keys for a cell of numbers joined by " / ", where the header is neither
+    ``clean`` nor an eps), ``rows`` (shown name -> defense label)."""
 
     header: str | None
     heading: str | None
@@ -67,7 +72,7 @@ class TableSpec:
     model: str
     attack: str
     family: str
-    columns: dict[str, str]
+    columns: dict[str, str | list[str]]
     rows: dict[str, str]
 
 
@@ -88,6 +93,11 @@ class Spec:
     tolerance_note: str
     commit: str
     processor: str
+    row_tolerance: dict[str, float]
+
+    def tolerance_of(self, row: str) -> float:
+        """The tolerance of a row: its own in ``row_tolerance``, else ``tolerance``."""
+        return float(self.row_tolerance.get(row, self.tolerance))
 
 
 def known_names(specs: Path = SPECS) -> list[str]:
@@ -142,6 +152,9 @@ def load_spec(name: str, specs: Path = SPECS) -> Spec:
         if fields["reader"] == "bench" and not (table.model and table.attack):
             raise ConfigError(f"{path} [[table]] {i}: a bench table needs `model` and `attack`")
     fields["table"] = tuple(tables)
+    for row, value in fields["row_tolerance"].items():
+        if not isinstance(value, float | int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"{path} [row_tolerance]: {row!r} = {value!r} is not a tolerance")
     if (override := fields["seed_override"]) is not None:
         _fields(override, _OVERRIDE_KEYS, f"{path} [seed_override]")
         if len(override["append"]) != len(fields["commands"]):
@@ -152,9 +165,12 @@ def load_spec(name: str, specs: Path = SPECS) -> Spec:
 def doc_line(spec: Spec) -> str:
     """The line right below the table in its document, naming the spec's facts."""
     commit = "commit unknown" if spec.commit == "unknown" else f"commit `{spec.commit}`"
+    rows = ", ".join(f"{row} ±{value:g}" for row, value in spec.row_tolerance.items())
     return (
         f"Reproduce: `.venv/bin/python benchmarks/reproduce.py {spec.name}` ({commit}, "
-        f"processor {spec.processor}, tolerance ±{spec.tolerance:g} = {spec.tolerance_note})."
+        f"processor {spec.processor}, tolerance ±{spec.tolerance:g}"
+        + (f" ({rows})" if rows else "")
+        + f" = {spec.tolerance_note})."
     )
 
 
@@ -224,15 +240,54 @@ class Cell:
     key: str
 
 
-def column_key(spec: TableSpec, column: str, where: str) -> str:
-    """The results cell of a column: ``columns`` of the spec, else ``clean`` or an eps."""
-    if column in spec.columns or column == "clean":
-        return spec.columns.get(column, column)
+def column_keys(spec: TableSpec, column: str, where: str) -> list[str]:
+    """The results cells of a column, one per number its cells show: ``columns`` of the
+    spec, else ``clean`` or an eps."""
+    if column in spec.columns:
+        keys = spec.columns[column]
+        keys = [keys] if isinstance(keys, str) else keys
+        if not keys or not all(isinstance(k, str) for k in keys):
+            raise ConfigError(f"{where}: column {column!r} maps to {keys!r}, not keys")
+        for key in keys:
+            if key.startswith("certified@"):
+                _certified_key(key, f"{where}, column {column!r}")
+        return keys
+    if column == "clean":
+        return [column]
     try:
-        return f"{spec.family}@{float(column):g}"
+        return [f"{spec.family}@{float(column):g}"]
     except ValueError:
         hint = f"map it in the table's `columns`: {column!r} = 'FAMILY@KEY'"
         raise ConfigError(f"{where}: column {column!r} maps to no cell", hint=hint) from None
+
+
+def _certified_key(key: str, where: str) -> tuple[float, float, str]:
+    """``(sigma, radius, field)`` of a ``certified@SIGMA@RADIUS@FIELD`` key, or a ConfigError."""
+    import dataclasses
+
+    from robustseg.rundir.records import CertifiedCell
+
+    fields = {f.name for f in dataclasses.fields(CertifiedCell)}
+    _, sigma, radius, field = [*key.split("@"), "", "", ""][:4]
+    try:
+        if key.count("@") != 3 or field not in fields:
+            raise ValueError
+        return float(sigma), float(radius), field
+    except ValueError:
+        raise ConfigError(f"{where}: {key!r} is not certified@SIGMA@RADIUS@FIELD",
+                          hint=f"FIELD: one of {sorted(fields)}") from None  # fmt: skip
+
+
+def _numbers(text: str, count: int, where: str) -> list[float]:
+    """The ``count`` numbers of a cell ("0.5", "**0.5**", "0.5 / 0.4"), or a ConfigError."""
+    parts = [p.strip("* ") for p in text.split(" / ")]
+    try:
+        if len(parts) != count:
+            raise ValueError
+        return [float(p) for p in parts]
+    except ValueError:
+        what = "one number" if count == 1 else f"{count} numbers joined by ' / '"
+        raise ConfigError(f"{where}: {text!r} is not {what}") from None
 
 
 def published_cells(spec: Spec, root: Path = ROOT) -> list[Cell]:
@@ -244,7 +299,7 @@ def published_cells(spec: Spec, root: Path = ROOT) -> list[Cell]:
     for n, table_spec in enumerate(spec.table):
         where = f"{spec.document} (spec {spec.path.name}, table {n})"
         table = find_table(tables, table_spec, where)
-        keys = [column_key(table_spec, c, where) for c in table.header[1:]]
+        keys = [column_keys(table_spec, c, where) for c in table.header[1:]]
         title = table_spec.heading or table.header[0]
         for row in table.rows:
             label = row[0].strip("`* ")
@@ -252,19 +307,18 @@ def published_cells(spec: Spec, root: Path = ROOT) -> list[Cell]:
             if len(row) != len(table.header):
                 raise ConfigError(f"{where}: row {label!r} has {len(row)} cells, not "
                                   f"{len(table.header)}")  # fmt: skip
-            for column, key, text in zip(table.header[1:], keys, row[1:], strict=True):
-                try:
-                    value = float(text.strip("* "))
-                except ValueError:
-                    raise ConfigError(f"{where}, row {label!r}, column {column!r}: {text!r} "
-                                      "is not one number") from None  # fmt: skip
-                cells.append(Cell(title, label, column, value, table_spec.model, defense,
-                                  table_spec.attack, key))  # fmt: skip
+            for column, parts, text in zip(table.header[1:], keys, row[1:], strict=True):
+                values = _numbers(text, len(parts), f"{where}, row {label!r}, column {column!r}")
+                for n, (key, value) in enumerate(zip(parts, values, strict=True)):
+                    shown = column if len(parts) == 1 else f"{column} #{n + 1}"
+                    cells.append(Cell(title, label, shown, value, table_spec.model, defense,
+                                      table_spec.attack, key))  # fmt: skip
     return cells
 
 
 def bench_values(path: Path, cells: list[Cell]) -> list[float | None]:
-    """The measured mIoU of each cell in a bench results.json (``None``: missing)."""
+    """The measured value of each cell in a bench results.json (``None``: missing): the mIoU
+    of ``clean`` and ``FAMILY@COLUMN``, the field of ``certified@SIGMA@RADIUS@FIELD``."""
     from robustseg.rundir.results import BenchResults
 
     results, values = BenchResults.load(path), []
@@ -272,6 +326,12 @@ def bench_values(path: Path, cells: list[Cell]) -> list[float | None]:
         model, defense, (family, _, column) = cell.model, cell.defense, cell.key.partition("@")
         if cell.key == "clean":
             found = results.clean_cell(model, defense)
+        elif family == "certified":
+            sigma, radius, field = _certified_key(cell.key, str(path))
+            record = results.certified_cell(model, defense, float(sigma), float(radius))
+            value = None if record is None else getattr(record, field)
+            values.append(None if value is None else float(value))
+            continue
         else:
             found = results.family_cell(model, defense, cell.attack, family, float(column))
         values.append(None if found is None else float(found.miou))
@@ -394,7 +454,7 @@ def print_comparison(spec: Spec, cells: list[Cell], runs: list[list[float | None
         shown = "-" if mean is None else f"{mean:.3f}"
         if mean is not None and len(values) > 1:
             shown += f" ({min(found):.3f}..{max(found):.3f})"
-        ok = mean is not None and abs(mean - cell.published) <= spec.tolerance + 1e-9
+        ok = mean is not None and abs(mean - cell.published) <= spec.tolerance_of(cell.row) + 1e-9
         within += ok
         print(_row(cell.row, cell.column, f"{cell.published:.3f}", shown, "yes" if ok else "no"))
     return within

@@ -48,7 +48,10 @@ def test_dry_run_parses_the_published_table(name: str, capsys: pytest.CaptureFix
     for cell in cells:
         family, _, column = cell.key.partition("@")
         assert cell.key == "clean" or (family and column), cell
-        if spec.reader == "bench":
+        if spec.reader == "bench" and family == "certified":
+            sigma, radius, field = column.split("@")
+            assert float(sigma) > 0 and float(radius) >= 0 and field, cell
+        elif spec.reader == "bench":
             assert cell.model and cell.attack and (cell.key == "clean" or float(column) > 0)
 
 
@@ -170,3 +173,62 @@ def test_machine_parts_names_the_generation_and_instruction_set() -> None:
     )
     older = {"cpu_model": "AMD EPYC", "cpu_count": 2, "torch_threads": 1}  # before the fields
     assert reproduce.machine_parts(older) == ("AMD EPYC, 2 cores, 1 torch threads", None)
+
+
+def _certified_args(root: Path) -> list[str]:
+    return ["tiny-certified", "--specs", str(FIXTURE / "specs"), "--root", str(root)]
+
+
+def test_cells_of_several_numbers_map_to_one_key_each(capsys: pytest.CaptureFixture) -> None:
+    """A cell "0.438 / 0.416" is two published numbers, each with its own results key."""
+    spec = reproduce.load_spec("tiny-certified", FIXTURE / "specs")
+    cells = reproduce.published_cells(spec, FIXTURE)
+    none = [(c.column, c.published, c.key) for c in cells if c.row == "none"]
+    assert none == [
+        ("clean", 0.566, "clean"),
+        ("PGD-L2 eps 0.25", 0.398, "lp@0.25"),
+        ("certified mIoU R=0 / 0.1 #1", 0.438, "certified@0.25@0@certified_miou"),
+        ("certified mIoU R=0 / 0.1 #2", 0.416, "certified@0.25@0.1@certified_miou"),
+        ("abstain R=0.1", 0.9, "certified@0.25@0.1@abstain_rate"),
+    ]
+    assert {c.defense for c in cells} == {"none", "gaussian"}
+    assert spec.tolerance_of("none") == 0.7 and spec.tolerance_of("gaussian (sigma 0.25)") == 0.05
+    assert "tolerance ±0.05 (none ±0.7) = " in reproduce.doc_line(spec)
+
+
+def test_certified_cells_that_do_not_parse(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    table = (FIXTURE / "certified_table.md").read_text()
+    (tmp_path / "certified_table.md").write_text(table.replace("0.438 / 0.416", "0.438"))
+    assert reproduce.main([*_certified_args(tmp_path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "row 'none', column 'certified mIoU R=0 / 0.1': '0.438' is not 2 numbers" in err
+    specs = tmp_path / "specs"
+    specs.mkdir()
+    spec = (FIXTURE / "specs" / "tiny-certified.toml").read_text()
+    (specs / "tiny-certified.toml").write_text(spec.replace("@0.1@abstain_rate", "@0.1@abstain"))
+    args = ["tiny-certified", "--specs", str(specs), "--root", str(FIXTURE), "--dry-run"]
+    assert reproduce.main(args) == 2
+    err = capsys.readouterr().err
+    assert "'certified@0.25@0.1@abstain' is not certified@SIGMA@RADIUS@FIELD" in err
+    assert "abstain_rate" in err  # the hint lists the fields
+    (specs / "tiny-certified.toml").write_text(spec.replace("none = 0.7", "none = -1"))
+    assert reproduce.main(args) == 2
+    assert "[row_tolerance]: 'none' = -1 is not a tolerance" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_rerun_compares_certified_cells(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """A real tiny certified bench: every number of a two-number cell compared, the
+    certified fields read from the results, a row's own tolerance applied."""
+    for name in ("certified_bench.toml", "certified_table.md"):
+        shutil.copy(FIXTURE / name, tmp_path / name)
+    assert reproduce.main(_certified_args(tmp_path)) == 1
+    out = capsys.readouterr().out
+    assert out.rstrip().endswith("reproduce tiny-certified: 9 of 10 cells within tolerance"), out
+    assert re.search(r"^none +abstain R=0\.1 +0\.900 +0\.\d{3} +yes$", out, re.M), out
+    assert re.search(r"^gaussian \(sigma 0\.25\) +abstain R=0\.1 +0\.900 +0\.\d{3} +no$", out, re.M)
+    results = json.loads((tmp_path / "runs" / "tiny-certified" / "results.json").read_text())
+    record = next(c for c in results["certified"]
+                  if c["defense"] == "none" and c["radius"] == 0.1)  # fmt: skip
+    shown = re.search(r"^none +certified mIoU R=0 / 0\.1 #2 +0\.416 +(\S+) +yes$", out, re.M)
+    assert shown is not None and float(shown.group(1)) == round(record["certified_miou"], 3), out
