@@ -268,11 +268,11 @@ def _certified_key(key: str, where: str) -> tuple[float, float, str]:
     from robustseg.rundir.records import CertifiedCell
 
     fields = {f.name for f in dataclasses.fields(CertifiedCell)}
-    _, sigma, radius, field = [*key.split("@"), "", "", ""][:4]
+    parts = key.split("@")
     try:
-        if key.count("@") != 3 or field not in fields:
+        if len(parts) != 4 or parts[3] not in fields:
             raise ValueError
-        return float(sigma), float(radius), field
+        return float(parts[1]), float(parts[2]), parts[3]
     except ValueError:
         raise ConfigError(f"{where}: {key!r} is not certified@SIGMA@RADIUS@FIELD",
                           hint=f"FIELD: one of {sorted(fields)}") from None  # fmt: skip
@@ -309,8 +309,8 @@ def published_cells(spec: Spec, root: Path = ROOT) -> list[Cell]:
                                   f"{len(table.header)}")  # fmt: skip
             for column, parts, text in zip(table.header[1:], keys, row[1:], strict=True):
                 values = _numbers(text, len(parts), f"{where}, row {label!r}, column {column!r}")
-                for n, (key, value) in enumerate(zip(parts, values, strict=True)):
-                    shown = column if len(parts) == 1 else f"{column} #{n + 1}"
+                for i, (key, value) in enumerate(zip(parts, values, strict=True)):
+                    shown = column if len(parts) == 1 else f"{column} #{i + 1}"
                     cells.append(Cell(title, label, shown, value, table_spec.model, defense,
                                       table_spec.attack, key))  # fmt: skip
     return cells
@@ -324,17 +324,18 @@ def bench_values(path: Path, cells: list[Cell]) -> list[float | None]:
     results, values = BenchResults.load(path), []
     for cell in cells:
         model, defense, (family, _, column) = cell.model, cell.defense, cell.key.partition("@")
-        if cell.key == "clean":
-            found = results.clean_cell(model, defense)
-        elif family == "certified":
+        if family == "certified":
             sigma, radius, field = _certified_key(cell.key, str(path))
-            record = results.certified_cell(model, defense, float(sigma), float(radius))
+            record = results.certified_cell(model, defense, sigma, radius)
             value = None if record is None else getattr(record, field)
-            values.append(None if value is None else float(value))
-            continue
         else:
-            found = results.family_cell(model, defense, cell.attack, family, float(column))
-        values.append(None if found is None else float(found.miou))
+            found = (
+                results.clean_cell(model, defense)
+                if cell.key == "clean"
+                else results.family_cell(model, defense, cell.attack, family, float(column))
+            )
+            value = None if found is None else found.miou
+        values.append(None if value is None else float(value))
     return values
 
 

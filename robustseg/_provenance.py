@@ -86,9 +86,10 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
+@functools.lru_cache(maxsize=1)
 def _cpuinfo() -> dict[str, str]:
     """``/proc/cpuinfo``'s fields, the first value of each key (the first processor's);
-    empty where there is no such file."""
+    empty where there is no such file. Read once per process (callers must not mutate it)."""
     fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
