@@ -461,6 +461,26 @@ def print_comparison(spec: Spec, cells: list[Cell], runs: list[list[float | None
     return within
 
 
+def print_spreads(spec: Spec, cells: list[Cell], runs: list[list[float | None]]) -> None:
+    """The seeds' spread against the tolerance the table claims: over the cells of the rows
+    without a tolerance of their own, then over each row with one (nothing with one seed)."""
+    own = [row for row in spec.row_tolerance if any(c.row == row for c in cells)]
+    groups = [(None, [i for i, c in enumerate(cells) if c.row not in own])]
+    groups += [(row, [i for i, c in enumerate(cells) if c.row == row]) for row in own]
+    for row, indices in groups:
+        spread = seed_spread([[run[i] for i in indices] for run in runs]) if indices else None
+        if spread is None:
+            continue
+        if row is None:
+            where = f"all cells but those of {', '.join(own)}" if own else "all cells"
+            print(f"measured seed spread: {spread:.3f} (the largest distance of one seed from "
+                  f"the {len(runs)}-seed mean over {where}); the table claims "
+                  f"{spec.tolerance:g}")  # fmt: skip
+        else:
+            print(f"measured seed spread of {row}: {spread:.3f}; the table claims "
+                  f"{spec.tolerance_of(row):g}")  # fmt: skip
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -497,11 +517,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"Error: `{exc.cmd}` exited with status {exc.returncode}", file=sys.stderr)
         return 1
     within = print_comparison(spec, cells, runs)
-    spread = seed_spread(runs)
-    if spread is not None:
-        print(f"measured seed spread: {spread:.3f} (the largest distance of one seed from "
-              f"the {len(runs)}-seed mean over all cells); the table claims "
-              f"{spec.tolerance:g}")  # fmt: skip
+    print_spreads(spec, cells, runs)
     print(f"reproduce {spec.name}: {within} of {len(cells)} cells within tolerance")
     return 0 if within == len(cells) else 1
 

@@ -196,6 +196,24 @@ def test_cells_of_several_numbers_map_to_one_key_each(capsys: pytest.CaptureFixt
     assert "tolerance ±0.05 (none ±0.7) = " in reproduce.doc_line(spec)
 
 
+def test_spreads_are_measured_per_tolerance(capsys: pytest.CaptureFixture) -> None:
+    """A row with a tolerance of its own gets its own spread line, and is left out of the
+    spread compared with the table's tolerance."""
+    spec = reproduce.load_spec("tiny-certified", FIXTURE / "specs")
+    cells = reproduce.published_cells(spec, FIXTURE)
+    # seed 0 the published numbers; seed 1 moves none's cells by 0.4, the other row's by 0.02
+    moved = [c.published + (0.4 if c.row == "none" else 0.02) for c in cells]
+    reproduce.print_spreads(spec, cells, [[c.published for c in cells], moved])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [
+        "measured seed spread: 0.010 (the largest distance of one seed from the 2-seed mean "
+        "over all cells but those of none); the table claims 0.05",
+        "measured seed spread of none: 0.200; the table claims 0.7",
+    ]
+    reproduce.print_spreads(spec, cells, [moved])  # one seed: no spread to measure
+    assert capsys.readouterr().out == ""
+
+
 def test_certified_cells_that_do_not_parse(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     table = (FIXTURE / "certified_table.md").read_text()
     (tmp_path / "certified_table.md").write_text(table.replace("0.438 / 0.416", "0.438"))
