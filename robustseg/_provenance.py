@@ -25,6 +25,7 @@ __all__ = [
     "is_release",
     "library_versions",
     "machine_info",
+    "machine_summary",
     "path_digest",
     "source_commit",
     "source_digest",
@@ -84,6 +85,18 @@ def machine_info() -> dict[str, Any]:
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
     return info
+
+
+def machine_summary(machine: dict[str, Any]) -> str:
+    """One line of a :func:`machine_info` record: ``"PROCESSOR (GENERATION, ISA), N cores,
+    T torch threads"`` and the GPU where there is one (older records name no generation or
+    instruction set; the commit is left to the caller)."""
+    cpu = machine.get("cpu_model") or machine.get("processor") or "processor not recorded"
+    if detail := [machine[k] for k in ("cpu_family", "cpu_capability") if machine.get(k)]:
+        cpu = f"{cpu} ({', '.join(detail)})"
+    threads = machine.get("torch_threads", "?")
+    line = f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads"
+    return f"{line}, {machine['gpu']}" if machine.get("gpu") else line
 
 
 @functools.lru_cache(maxsize=1)

@@ -6,12 +6,15 @@ from the matrices themselves. A cell record carrying ``"dataset_level": {"miou",
 "chosen"}`` (an attack of several runs, such as ``sea``) gives ``dataset_level_miou``.
 Each family's summary rows (``worst-case``, ``worst-case:patch``, ``worst-case:corruption``,
 ``mean-corruption``) are computed here from the cached cells (see
-:mod:`robustseg.rundir.results`).
+:mod:`robustseg.rundir.results`). ``machine`` is this process's; ``computed_on`` counts the
+machines the trainings' and cells' records name (the processes that computed them).
 """
 
 from __future__ import annotations
 
+import json
 import time
+from collections.abc import Iterable
 from dataclasses import fields
 from typing import Any
 
@@ -39,7 +42,7 @@ from robustseg.rundir.records import (
 from robustseg.rundir.results import BenchResults
 from robustseg.rundir.store import BenchStore
 
-__all__ = ["assemble"]
+__all__ = ["assemble", "computed_on"]
 
 
 def assemble(
@@ -67,6 +70,7 @@ def assemble(
         machine=machine_info(),
         threats=_threats(prep),
     )
+    computed: list[tuple[str, Any]] = []  # ("trainings" | "cells", the record's machine)
     for model_spec, defense_spec in prep.trainings():
         train_hash = prep.keys.train_hash(model_spec, defense_spec)
         record = store.training_record(train_hash)
@@ -74,6 +78,7 @@ def assemble(
             continue
         names = {f.name for f in fields(TrainingRecord)}
         results.trainings.append(TrainingRecord(**{k: record[k] for k in names if k in record}))
+        computed.append(("trainings", record.get("machine")))
         cells: dict[tuple[str, str, float], Cell] = {}
         labels = (model_spec, defense_spec, train_hash)
         for cell in prep.cell_plan():
@@ -81,6 +86,7 @@ def assemble(
             cached = store.cell(cell_hash)
             if cached is None:
                 continue
+            computed.append(("cells", cached[0].get("machine")))
             if cell.family == CERTIFIED:  # its own records, one per radius
                 from robustseg.bench.certified_cells import certified_records
 
@@ -91,9 +97,23 @@ def assemble(
         results.cells += _summaries(prep, cells, labels)
     results.cells += _mean_corruption(results, config.severities)
     results.missing = _missing(results)
+    results.computed_on = computed_on(computed)
     results.seconds = {"total": time.perf_counter() - started, **seconds}
     results.sanity = run_sanity_checks(results)
     return results
+
+
+def computed_on(units: Iterable[tuple[str, Any]]) -> list[dict[str, Any]]:
+    """``[{"machine": ..., "trainings": n, "cells": m}]``: how many of ``units`` (``(kind,
+    machine)``, kind ``"trainings"`` or ``"cells"``) each distinct machine computed, in order
+    of first appearance; a machine that is not a dict (not recorded) counts as ``None``."""
+    entries: dict[str, dict[str, Any]] = {}
+    for kind, machine in units:
+        machine = machine if isinstance(machine, dict) else None
+        key = json.dumps(machine, sort_keys=True, default=str)
+        entry = entries.setdefault(key, {"machine": machine, "trainings": 0, "cells": 0})
+        entry[kind] += 1
+    return list(entries.values())
 
 
 def _threats(prep: PreparedGrid) -> dict[str, list[str]]:

@@ -25,6 +25,7 @@ from typing import Any
 
 import jinja2
 
+from robustseg._provenance import machine_summary
 from robustseg._version import __version__
 from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, key_values, matrix_table
@@ -271,6 +272,21 @@ def _config_rows(results: BenchResults) -> list[tuple[str, str]]:
     return key_values(rows)
 
 
+def _computed_on_rows(results: BenchResults) -> list[tuple[str, str]]:
+    """``(what, where)`` per machine that computed trainings or cells, when one is not the
+    machine that assembled the results (nothing for a plain run on one machine)."""
+    if all(entry["machine"] == results.machine for entry in results.computed_on):
+        return []
+    rows = []
+    for entry in results.computed_on:
+        machine = entry["machine"]
+        where = "not recorded" if machine is None else machine_summary(machine)
+        commit = None if machine is None else machine.get("commit")
+        what = f"{entry['trainings']} trainings, {entry['cells']} cells"
+        rows.append((what, where + (f", commit {commit}" if commit else "")))
+    return rows
+
+
 def _timing_rows(results: BenchResults) -> list[tuple[str, str]]:
     rows = [
         (f"{key}, this call (s)", f"{value:.1f}")
@@ -301,6 +317,7 @@ def _run(results: BenchResults) -> dict[str, Any]:
         "config": _config_rows(results),
         "versions": key_values(sorted(results.versions.items())) or [("–", "–")],
         "machine": key_values(results.machine.items()) or [("–", "not recorded")],
+        "computed_on": _computed_on_rows(results),
         "timings": _timing_rows(results),
         "trainings": trainings,
         "sources": model_sources(results),

@@ -112,4 +112,4 @@ def _kept(key: str, models: set[str], defenses: set[str]) -> bool:
 
 
 #: The fields a part shares with the whole result.
-_COPIED = ("config_hash", "versions", "machine", "seconds", "sanity")
+_COPIED = ("config_hash", "versions", "machine", "computed_on", "seconds", "sanity")

@@ -46,7 +46,7 @@ SCHEMA = "robustseg.bench/3"
 #: The severities of a config that does not name them.
 _DEFAULT_SEVERITIES = (1, 2, 3, 4, 5)
 #: The fields of results.json that differ between two runs of the same grid.
-_RUN_FIELDS = ("seconds", "machine")
+_RUN_FIELDS = ("seconds", "machine", "computed_on")
 
 
 @dataclass
@@ -65,6 +65,12 @@ class BenchResults:
             report shows a failed check as a warning.
         certified: the certified records (config key ``certify``), one per training, sigma
             and radius.
+        machine: the machine that assembled these results.
+        computed_on: the machines that computed the trainings and cells, in grid order of
+            first appearance: ``{"machine": dict | None, "trainings": int, "cells": int}``
+            each (``None``: records written before they named their machine). One entry
+            equal to ``machine`` for a plain run; shards, workers, a resumed run or a cache
+            from another host can give others.
     """
 
     config: dict[str, Any]
@@ -74,6 +80,7 @@ class BenchResults:
     missing: list[str] = field(default_factory=list)
     versions: dict[str, Any] = field(default_factory=dict)
     machine: dict[str, Any] = field(default_factory=dict)
+    computed_on: list[dict[str, Any]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     sanity: list[SanityFinding] = field(default_factory=list)
     diagnostics: list[dict[str, Any]] = field(default_factory=list)
@@ -219,6 +226,7 @@ class BenchResults:
             "missing": self.missing,
             "versions": self.versions,
             "machine": self.machine,
+            "computed_on": [dict(entry) for entry in self.computed_on],
             "seconds": self.seconds,
             "trainings": [t.to_dict() for t in self.trainings],
             "cells": [c.to_dict() for c in self.cells],
@@ -234,7 +242,8 @@ class BenchResults:
 
     def content(self) -> dict[str, Any]:
         """:meth:`to_dict` without what changes from run to run of the same grid (the
-        ``seconds`` and the ``machine``): what a rerun compares to know nothing changed."""
+        ``seconds``, the ``machine`` and ``computed_on``): what a rerun compares to know
+        nothing changed."""
         return run_independent(self.to_dict())
 
     @classmethod
@@ -264,6 +273,7 @@ class BenchResults:
                 missing=list(data["missing"]),
                 versions=data["versions"],
                 machine=data["machine"],
+                computed_on=[dict(entry) for entry in data.get("computed_on", [])],
                 seconds=data["seconds"],
                 sanity=[SanityFinding(**s) for s in data["sanity"]],
                 diagnostics=[dict(d) for d in data["diagnostics"]],
@@ -296,7 +306,7 @@ class BenchResults:
 
 def run_independent(document: dict[str, Any]) -> dict[str, Any]:
     """A results.json document without the fields that differ between two runs of the same
-    grid (``seconds``, ``machine``)."""
+    grid (``seconds``, ``machine``, ``computed_on``)."""
     return {k: v for k, v in document.items() if k not in _RUN_FIELDS}
 
 

@@ -5,7 +5,10 @@ a cell is either absent or complete; a run killed at any point resumes from the 
 Every record carries its own digest and the digests of its files (:mod:`robustseg._digest`),
 checked where the cache is read: a cell or training whose files are missing, damaged,
 edited or were written before digests were recorded counts as not cached, with one warning
-per file, and is computed again.
+per file, and is computed again. Every training and cell record names the machine of the
+process that computed it (``machine``, :func:`~robustseg._provenance.machine_info`): with
+shards, workers, a resumed run or a cache copied between hosts, that is not the machine
+that assembles the results.
 The hashes cover everything that determines a result (see :mod:`robustseg.bench.identity`:
 the resolved data, model, defense, training settings, seed, attack, library versions and
 source), so identical work is never redone and different work is never mixed.
@@ -34,6 +37,7 @@ from robustseg._digest import (
     unsigned,
     warn_once,
 )
+from robustseg._provenance import machine_info
 from robustseg.errors import CheckpointError, ConfigError
 from robustseg.rundir.layout import RunDir
 from robustseg.rundir.results import BenchResults, run_independent
@@ -199,8 +203,10 @@ class BenchStore(RunDir):
 
     def finish_training(self, train_hash: str, record: dict[str, Any]) -> None:
         """Mark a training finished (after its checkpoint is written), with the record's
-        digest."""
-        atomic_write_json(self.training_done(train_hash), sign(record))
+        digest and, unless the record names one, this process's machine."""
+        atomic_write_json(
+            self.training_done(train_hash), sign({"machine": machine_info(), **record})
+        )
 
     # ------------------------------------------------------------------ cells
     def cell(self, cell_hash: str) -> tuple[dict[str, Any], np.ndarray] | None:
@@ -277,7 +283,8 @@ class BenchStore(RunDir):
     ) -> None:
         """Store a cell: the matrices first, then the record that marks it complete, which
         records the digests of the matrices and of ``files`` (the cell's images, already
-        written into the cells folder) and its own.
+        written into the cells folder) and its own; unless the record names a ``machine``,
+        this process's.
 
         Raises:
             ValueError: a file of ``files`` is not in the cells folder.
@@ -291,7 +298,8 @@ class BenchStore(RunDir):
             if file.parent != self.cells:
                 raise ValueError(f"Expected a file in {self.cells}, but got {file}")
             digests[file.name] = file_sha256(file)
-        atomic_write_json(self.cell_json(cell_hash), sign({**record, FILES_KEY: digests}))
+        signed = sign({"machine": machine_info(), **record, FILES_KEY: digests})
+        atomic_write_json(self.cell_json(cell_hash), signed)
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:

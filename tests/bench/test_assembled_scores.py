@@ -13,6 +13,7 @@ from bench_helpers import tiny_config
 
 from robustseg._digest import sign
 from robustseg.bench import BenchConfig, run_bench
+from robustseg.bench.assemble import computed_on
 from robustseg.metrics import mean_image_miou, scores_from_confusion
 from robustseg.rundir.records import WORST_CASE
 from robustseg.rundir.results import SCHEMA, BenchResults
@@ -74,3 +75,29 @@ def test_a_cell_record_with_a_dataset_level_worst_case_fills_it(
     assert again.miou == cell.miou  # the per-image number is untouched
     others = [c for c in merged.cells if c.key != again.key]
     assert all(c.dataset_level_miou is None for c in others)
+
+
+def test_computed_on_counts_each_machine_once_in_order_of_first_appearance() -> None:
+    here, there = {"cpu_model": "A", "torch_threads": 1}, {"cpu_model": "B", "torch_threads": 2}
+    units = [("trainings", here), ("cells", here), ("cells", dict(there)), ("trainings", None),
+             ("cells", there), ("cells", "not a record")]  # fmt: skip
+    assert computed_on(units) == [
+        {"machine": here, "trainings": 1, "cells": 1},
+        {"machine": there, "trainings": 0, "cells": 2},
+        {"machine": None, "trainings": 1, "cells": 1},
+    ]
+    assert computed_on([]) == []
+
+
+@pytest.mark.slow
+def test_a_plain_run_was_computed_where_it_was_assembled(
+    finished: tuple[BenchConfig, BenchResults],
+) -> None:
+    config, results = finished
+    cache = config.out / "cache"
+    files = [*(cache / "cells").glob("*.json"), *(cache / "train").glob("*/done.json")]
+    records = [json.loads(p.read_text()) for p in files]
+    assert records and all(r["machine"] == results.machine for r in records)
+    cells = len(records) - len(results.trainings)
+    assert results.computed_on == [{"machine": results.machine, "trainings": 2, "cells": cells}]
+    assert BenchResults.load(config.out).computed_on == results.computed_on

@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
+from robustseg._provenance import machine_info
 from robustseg.bench import BenchConfig, ComponentSpec, run_bench
 from robustseg.bench.cache_format import open_cache
 from robustseg.bench.claims import ClaimBoard, process_alive
@@ -106,6 +108,11 @@ def test_two_worker_processes_compute_each_unit_once(
     assert_each_unit_once(out, {"wa", "wb"})
     assert list((out / "cache" / "claims").glob("*.claim")) == []  # all released
     assert_same_as_reference(out, reference)
+    # the workers' records name their own thread count, not the merging process's
+    threads = int(os.environ.get("OMP_NUM_THREADS") or max(1, torch.get_num_threads() // 2))
+    computed = BenchResults.load(out).computed_on
+    assert [e["machine"]["torch_threads"] for e in computed] == [threads]
+    assert (computed[0]["trainings"], computed[0]["cells"]) == (N_TRAININGS, N_CELLS)
 
 
 def test_the_gallery_cell_waits_for_a_clean_cell_another_worker_computes(tmp_path: Path) -> None:
@@ -201,7 +208,7 @@ def test_killed_worker_is_taken_over_and_nothing_is_lost(
 
 
 def test_shards_split_the_trainings_and_merge_assembles(
-    tmp_path: Path, reference: BenchResults
+    tmp_path: Path, reference: BenchResults, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out = tmp_path / "out"
     first = run_worker(grid(out), shard=(0, 2), worker="s0")
@@ -209,10 +216,20 @@ def test_shards_split_the_trainings_and_merge_assembles(
     partial = run_bench(grid(out), progress=False, merge=True)
     assert partial.missing and not partial.complete  # merge computes nothing
     assert len(unit_log(out)) == 1 + N_CELLS // 2
-    second = run_worker(grid(out), shard=(1, 2), worker="s1")
+    # the second shard on another host: its records name that host, not the merging one
+    other_host = {**machine_info(), "cpu_model": "another processor", "torch_threads": 7}
+    with monkeypatch.context() as patch:
+        patch.setattr("robustseg.rundir.store.machine_info", lambda: other_host)
+        second = run_worker(grid(out), shard=(1, 2), worker="s1")
     assert second.trained != first.trained and len(second.cells) == N_CELLS // 2
     assert_each_unit_once(out, {"s0", "s1"})
     assert_same_as_reference(out, reference)
+    merged = BenchResults.load(out)
+    assert merged.machine == machine_info()
+    assert merged.computed_on == [
+        {"machine": machine_info(), "trainings": 1, "cells": N_CELLS // 2},
+        {"machine": other_host, "trainings": 1, "cells": N_CELLS // 2},
+    ]
 
 
 @pytest.mark.parametrize("value", ["2/2", "-1/2", "a/b", "1", "1/0", "", "0/2/3"])

@@ -332,3 +332,23 @@ def test_main_eps_and_worst_first_selection() -> None:
     chosen = select_worst(eye, adv, 5)
     assert [i for i, _, _ in chosen] == [2, 1, 0]
     assert chosen[0][1:] == (1.0, 0.0)
+
+
+def test_the_machines_that_computed_the_cells_are_shown_where_they_differ(tmp_path: Path) -> None:
+    """A merged run names its shards' machines beside the one that assembled it."""
+    results = _results()
+    shard = {"cpu_model": "AMD EPYC", "cpu_family": "family 26 model 2", "cpu_count": 2,
+             "torch_threads": 1, "commit": "abc1234"}  # fmt: skip
+    results.computed_on = [{"machine": results.machine, "trainings": 1, "cells": 4}]
+    assert "Computed on" not in _render(tmp_path / "plain", results)[0]  # nothing to add
+    results.computed_on = [
+        {"machine": shard, "trainings": 2, "cells": 12},
+        {"machine": None, "trainings": 0, "cells": 3},
+    ]
+    text, page = _render(tmp_path / "merged", results)
+    assert "Computed on" in text
+    kv = {row[0]["text"]: row[1]["text"] for t in page.tables_of("kv") for row in t["rows"]}
+    assert kv["2 trainings, 12 cells"] == (
+        "AMD EPYC (family 26 model 2), 2 cores, 1 torch threads, commit abc1234"
+    )
+    assert kv["0 trainings, 3 cells"] == "not recorded"
