@@ -8,7 +8,8 @@ and map its rows (defenses) and columns onto results cells, the documented ``com
 ``results`` file the last one writes (bench results.json; ``reader = "threats"``: the JSON of
 benchmarks/threats.py), ``seed_override`` (appended to each command for another seed, and
 where that seed's results land), the ``tolerance`` (absolute: the claimed seed spread; a
-``row_tolerance`` table gives rows that spread more their own), and the ``commit`` and
+``column_tolerance`` table gives columns, by header, their own, and a ``row_tolerance``
+table rows that spread more theirs, over all their cells), and the ``commit`` and
 ``processor`` the table was measured at. A column maps to ``clean``, ``FAMILY@COLUMN`` (an
 eps) or ``certified@SIGMA@RADIUS@FIELD`` (a field of the bench's certified record, e.g.
 ``certified_miou``); a list of them maps a cell that shows several numbers joined by " / ".
@@ -16,7 +17,8 @@ eps) or ``certified@SIGMA@RADIUS@FIELD`` (a field of the bench's certified recor
 Per cell it prints the published number, the measured one (``--seeds K``: the mean over
 seeds published .. published + K - 1, each in its own out dir, and the spread min..max) and
 whether it lies within the tolerance, then ``reproduce NAME: K of N cells within
-tolerance``; exit status 0 when all are, 1 otherwise or when a command fails, 2 for bad
+tolerance`` (with several seeds, before it, the spread they measured per tolerance); exit
+status 0 when all are, 1 otherwise or when a command fails, 2 for bad
 input. Commands run through the shell from the repository root, this interpreter's bin
 directory first on PATH. ``--dry-run`` parses and prints, running nothing; ``--reuse`` skips
 a seed whose results exist (without, the bench's cache makes a rerun cheap anyway).
@@ -37,6 +39,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from robustseg._provenance import machine_summary
 from robustseg.errors import ConfigError
 
 sys.path.insert(0, str(Path(__file__).parent))  # threats.py, beside this script
@@ -50,7 +53,7 @@ _SPEC_KEYS: dict[str, tuple[Any, Any]] = {
     "results": (str, _MISSING), "reader": (str, "bench"), "seed": (int, _MISSING),
     "seed_override": (dict, None), "tolerance": (float | int, _MISSING),
     "tolerance_note": (str, _MISSING), "commit": (str, _MISSING), "processor": (str, _MISSING),
-    "row_tolerance": (dict, {}),
+    "row_tolerance": (dict, {}), "column_tolerance": (dict, {}),
 }  # fmt: skip
 _TABLE_KEYS: dict[str, tuple[Any, Any]] = {
     "header": (str, None), "heading": (str, None), "index": (int, 0), "model": (str, ""),
@@ -94,10 +97,14 @@ class Spec:
     commit: str
     processor: str
     row_tolerance: dict[str, float]
+    column_tolerance: dict[str, float]
 
-    def tolerance_of(self, row: str) -> float:
-        """The tolerance of a row: its own in ``row_tolerance``, else ``tolerance``."""
-        return float(self.row_tolerance.get(row, self.tolerance))
+    def tolerance_of(self, row: str, column: str | None = None) -> float:
+        """The tolerance of a cell: its row's own in ``row_tolerance``, else its column's in
+        ``column_tolerance`` (``column``: the table's header), else ``tolerance``."""
+        if row in self.row_tolerance:
+            return float(self.row_tolerance[row])
+        return float(self.column_tolerance.get(column or "", self.tolerance))
 
 
 def known_names(specs: Path = SPECS) -> list[str]:
@@ -152,9 +159,10 @@ def load_spec(name: str, specs: Path = SPECS) -> Spec:
         if fields["reader"] == "bench" and not (table.model and table.attack):
             raise ConfigError(f"{path} [[table]] {i}: a bench table needs `model` and `attack`")
     fields["table"] = tuple(tables)
-    for row, value in fields["row_tolerance"].items():
-        if not isinstance(value, float | int) or isinstance(value, bool) or value < 0:
-            raise ConfigError(f"{path} [row_tolerance]: {row!r} = {value!r} is not a tolerance")
+    for kind in ("row_tolerance", "column_tolerance"):
+        for where, value in fields[kind].items():
+            if not isinstance(value, float | int) or isinstance(value, bool) or value < 0:
+                raise ConfigError(f"{path} [{kind}]: {where!r} = {value!r} is not a tolerance")
     if (override := fields["seed_override"]) is not None:
         _fields(override, _OVERRIDE_KEYS, f"{path} [seed_override]")
         if len(override["append"]) != len(fields["commands"]):
@@ -165,7 +173,8 @@ def load_spec(name: str, specs: Path = SPECS) -> Spec:
 def doc_line(spec: Spec) -> str:
     """The line right below the table in its document, naming the spec's facts."""
     commit = "commit unknown" if spec.commit == "unknown" else f"commit `{spec.commit}`"
-    rows = ", ".join(f"{row} ±{value:g}" for row, value in spec.row_tolerance.items())
+    own = {**spec.column_tolerance, **spec.row_tolerance}
+    rows = ", ".join(f"{name} ±{value:g}" for name, value in own.items())
     return (
         f"Reproduce: `.venv/bin/python benchmarks/reproduce.py {spec.name}` ({commit}, "
         f"processor {spec.processor}, tolerance ±{spec.tolerance:g}"
@@ -238,6 +247,7 @@ class Cell:
     defense: str
     attack: str
     key: str
+    header: str = ""  # the table's column header (``column`` adds " #2" to a cell's 2nd number)
 
 
 def column_keys(spec: TableSpec, column: str, where: str) -> list[str]:
@@ -312,7 +322,10 @@ def published_cells(spec: Spec, root: Path = ROOT) -> list[Cell]:
                 for i, (key, value) in enumerate(zip(parts, values, strict=True)):
                     shown = column if len(parts) == 1 else f"{column} #{i + 1}"
                     cells.append(Cell(title, label, shown, value, table_spec.model, defense,
-                                      table_spec.attack, key))  # fmt: skip
+                                      table_spec.attack, key, column))  # fmt: skip
+    if unknown := sorted(set(spec.column_tolerance) - {c.header for c in cells}):
+        raise ConfigError(f"{spec.path} [column_tolerance]: {unknown} name no column of the "
+                          f"tables in {spec.document}")  # fmt: skip
     return cells
 
 
@@ -340,28 +353,32 @@ def bench_values(path: Path, cells: list[Cell]) -> list[float | None]:
 
 
 def measured_on(path: Path) -> str:
-    """Where a results file (bench or threats.py JSON) was measured: processor, commit,
-    torch threads."""
+    """Where a results file (bench or threats.py JSON) was measured: processor, torch
+    threads, commit; for a bench, of the machines that computed its trainings and cells
+    (``computed_on``, with their counts when there are several), not the one that merged."""
     try:
-        machine = json.loads(path.read_text(encoding="utf-8")).get("machine", {})
+        data = json.loads(path.read_text(encoding="utf-8"))
+        machines = data.get("computed_on") or [{"machine": data.get("machine")}]
     except (OSError, ValueError, AttributeError):
         return "not recorded"
-    if not isinstance(machine, dict) or not machine:
-        return "not recorded"
-    where, commit = machine_parts(machine)
-    return f"{where}, commit {commit or 'not recorded'}"
+    parts = []
+    for entry in machines:
+        machine = entry.get("machine") if isinstance(entry, dict) else None
+        if isinstance(machine, dict) and machine:
+            where, commit = machine_parts(machine)
+            part = f"{where}, commit {commit or 'not recorded'}"
+        else:
+            part = "not recorded"
+        if len(machines) > 1:
+            part += f" ({entry.get('trainings', 0)} trainings, {entry.get('cells', 0)} cells)"
+        parts.append(part)
+    return "; ".join(parts)
 
 
 def machine_parts(machine: dict[str, Any]) -> tuple[str, str | None]:
     """``("PROCESSOR (GENERATION, ISA), N cores, T torch threads", commit or None)`` of a
-    results file's ``machine`` record (``machine_info()``; older records name no generation
-    or instruction set)."""
-    cpu = machine.get("cpu_model") or machine.get("processor") or "processor not recorded"
-    if detail := [machine[k] for k in ("cpu_family", "cpu_capability") if machine.get(k)]:
-        cpu = f"{cpu} ({', '.join(detail)})"
-    threads = machine.get("torch_threads", "?")
-    where = f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads"
-    return where, machine.get("commit") or None
+    results file's ``machine`` record (``machine_info()``; see ``machine_summary``)."""
+    return machine_summary(machine), machine.get("commit") or None
 
 
 def seed_spread(runs: list[list[float | None]]) -> float | None:
@@ -455,30 +472,43 @@ def print_comparison(spec: Spec, cells: list[Cell], runs: list[list[float | None
         shown = "-" if mean is None else f"{mean:.3f}"
         if mean is not None and len(values) > 1:
             shown += f" ({min(found):.3f}..{max(found):.3f})"
-        ok = mean is not None and abs(mean - cell.published) <= spec.tolerance_of(cell.row) + 1e-9
+        tolerance = spec.tolerance_of(cell.row, cell.header)
+        ok = mean is not None and abs(mean - cell.published) <= tolerance + 1e-9
         within += ok
         print(_row(cell.row, cell.column, f"{cell.published:.3f}", shown, "yes" if ok else "no"))
     return within
 
 
+def tolerance_groups(spec: Spec, cells: list[Cell]) -> dict[str | None, tuple[float, list[int]]]:
+    """The cells (indices) of each tolerance the table claims: ``None`` for those with the
+    table's own, a row's name for a row with its own, ``column 'HEADER'`` for a column's."""
+    groups: dict[str | None, tuple[float, list[int]]] = {}
+    for i, cell in enumerate(cells):
+        name = None
+        if cell.row in spec.row_tolerance:
+            name = cell.row
+        elif cell.header in spec.column_tolerance:
+            name = f"column {cell.header!r}"
+        groups.setdefault(name, (spec.tolerance_of(cell.row, cell.header), []))[1].append(i)
+    return groups
+
+
 def print_spreads(spec: Spec, cells: list[Cell], runs: list[list[float | None]]) -> None:
-    """The seeds' spread against the tolerance the table claims: over the cells of the rows
-    without a tolerance of their own, then over each row with one (nothing with one seed)."""
-    own = [row for row in spec.row_tolerance if any(c.row == row for c in cells)]
-    groups = [(None, [i for i, c in enumerate(cells) if c.row not in own])]
-    groups += [(row, [i for i, c in enumerate(cells) if c.row == row]) for row in own]
-    for row, indices in groups:
-        spread = seed_spread([[run[i] for i in indices] for run in runs]) if indices else None
+    """The seeds' spread against the tolerance the table claims, one line per tolerance
+    (nothing with one seed)."""
+    groups = tolerance_groups(spec, cells)
+    for name, (tolerance, indices) in sorted(groups.items(), key=lambda g: g[0] is not None):
+        spread = seed_spread([[run[i] for i in indices] for run in runs])
         if spread is None:
             continue
-        if row is None:
-            where = f"all cells but those of {', '.join(own)}" if own else "all cells"
+        if name is None:
+            where = "the cells without their own" if len(groups) > 1 else "all cells"
             print(f"measured seed spread: {spread:.3f} (the largest distance of one seed from "
                   f"the {len(runs)}-seed mean over {where}); the table claims "
-                  f"{spec.tolerance:g}")  # fmt: skip
+                  f"{tolerance:g}")  # fmt: skip
         else:
-            print(f"measured seed spread of {row}: {spread:.3f}; the table claims "
-                  f"{spec.tolerance_of(row):g}")  # fmt: skip
+            print(f"measured seed spread of {name}: {spread:.3f}; the table claims "
+                  f"{tolerance:g}")  # fmt: skip
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:

@@ -207,11 +207,45 @@ def test_spreads_are_measured_per_tolerance(capsys: pytest.CaptureFixture) -> No
     lines = capsys.readouterr().out.splitlines()
     assert lines == [
         "measured seed spread: 0.010 (the largest distance of one seed from the 2-seed mean "
-        "over all cells but those of none); the table claims 0.05",
+        "over the cells without their own); the table claims 0.05",
         "measured seed spread of none: 0.200; the table claims 0.7",
     ]
     reproduce.print_spreads(spec, cells, [moved])  # one seed: no spread to measure
     assert capsys.readouterr().out == ""
+
+
+def test_a_column_tolerance_applies_to_the_rows_without_their_own(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """[column_tolerance] names a header: its cells (every number of a several-number cell)
+    get that tolerance, except in a row with its own; a header of no table is refused."""
+    spec_text = (FIXTURE / "specs" / "tiny-certified.toml").read_text()
+    column = '[column_tolerance]\n"certified mIoU R=0 / 0.1" = 0.01\n\n[row_tolerance]'
+    (tmp_path / "tiny-certified.toml").write_text(spec_text.replace("[row_tolerance]", column))
+    spec = reproduce.load_spec("tiny-certified", tmp_path)
+    cells = reproduce.published_cells(spec, FIXTURE)
+    tolerances = {(c.row, c.column): spec.tolerance_of(c.row, c.header) for c in cells}
+    gaussian = "gaussian (sigma 0.25)"
+    assert tolerances[(gaussian, "certified mIoU R=0 / 0.1 #1")] == 0.01
+    assert tolerances[(gaussian, "certified mIoU R=0 / 0.1 #2")] == 0.01
+    assert tolerances[(gaussian, "clean")] == 0.05  # the table's
+    assert tolerances[("none", "certified mIoU R=0 / 0.1 #2")] == 0.7  # the row's own
+    assert "tolerance ±0.05 (certified mIoU R=0 / 0.1 ±0.01, none ±0.7) = " in (
+        reproduce.doc_line(spec)
+    )
+    # seed 1 moves every cell by 0.04: the table's and the row's tolerance hold it, the column's
+    moved = [c.published + 0.04 for c in cells]
+    reproduce.print_spreads(spec, cells, [[c.published for c in cells], moved])
+    out = capsys.readouterr().out
+    assert "measured seed spread of column 'certified mIoU R=0 / 0.1': 0.020; the table " \
+        "claims 0.01" in out  # fmt: skip
+    assert reproduce.print_comparison(spec, cells, [moved]) == len(cells) - 2
+    capsys.readouterr()
+    bad = column.replace("certified mIoU R=0 / 0.1", "no such column")
+    (tmp_path / "tiny-certified.toml").write_text(spec_text.replace("[row_tolerance]", bad))
+    args = ["tiny-certified", "--specs", str(tmp_path), "--root", str(FIXTURE), "--dry-run"]
+    assert reproduce.main(args) == 2
+    assert "[column_tolerance]: ['no such column'] name no column" in capsys.readouterr().err
 
 
 def test_certified_cells_that_do_not_parse(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -250,3 +284,21 @@ def test_rerun_compares_certified_cells(tmp_path: Path, capsys: pytest.CaptureFi
                   if c["defense"] == "none" and c["radius"] == 0.1)  # fmt: skip
     shown = re.search(r"^none +certified mIoU R=0 / 0\.1 #2 +0\.416 +(\S+) +yes$", out, re.M)
     assert shown is not None and float(shown.group(1)) == round(record["certified_miou"], 3), out
+
+
+def test_measured_on_names_the_machines_that_computed_the_cells(tmp_path: Path) -> None:
+    """A merged bench names the machines of its shards, not the one that merged them."""
+    merger = {"cpu_model": "merger", "cpu_count": 2, "torch_threads": 2, "commit": "aaa1111"}
+    shard = {**merger, "cpu_model": "shard", "torch_threads": 1, "commit": "bbb2222"}
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"machine": merger}))  # a threats.py file, or an older bench
+    assert reproduce.measured_on(path) == "merger, 2 cores, 2 torch threads, commit aaa1111"
+    one = {"machine": shard, "trainings": 2, "cells": 8}
+    path.write_text(json.dumps({"machine": merger, "computed_on": [one]}))
+    assert reproduce.measured_on(path) == "shard, 2 cores, 1 torch threads, commit bbb2222"
+    older = {"machine": None, "trainings": 1, "cells": 3}
+    path.write_text(json.dumps({"machine": merger, "computed_on": [one, older]}))
+    assert reproduce.measured_on(path) == (
+        "shard, 2 cores, 1 torch threads, commit bbb2222 (2 trainings, 8 cells); "
+        "not recorded (1 trainings, 3 cells)"
+    )
