@@ -173,12 +173,12 @@ def load_spec(name: str, specs: Path = SPECS) -> Spec:
 def doc_line(spec: Spec) -> str:
     """The line right below the table in its document, naming the spec's facts."""
     commit = "commit unknown" if spec.commit == "unknown" else f"commit `{spec.commit}`"
-    own = {**spec.column_tolerance, **spec.row_tolerance}
-    rows = ", ".join(f"{name} ±{value:g}" for name, value in own.items())
+    own = {**spec.column_tolerance, **spec.row_tolerance}  # columns first, then rows
+    named = ", ".join(f"{name} ±{value:g}" for name, value in own.items())
     return (
         f"Reproduce: `.venv/bin/python benchmarks/reproduce.py {spec.name}` ({commit}, "
         f"processor {spec.processor}, tolerance ±{spec.tolerance:g}"
-        + (f" ({rows})" if rows else "")
+        + (f" ({named})" if named else "")
         + f" = {spec.tolerance_note})."
     )
 
