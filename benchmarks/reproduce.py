@@ -1,6 +1,6 @@
 """Rerun a published table from its documented commands and compare it, cell by cell.
 
-    .venv/bin/python benchmarks/reproduce.py NAME [--seeds K] [--reuse] [--dry-run]
+    .venv/bin/python benchmarks/reproduce.py NAME [--seeds K] [--from-seed S] [--reuse] [--dry-run]
 
 NAME is a spec, ``benchmarks/reproduce/NAME.toml``: the ``document`` holding the table (the
 one owner of the published numbers: parsed here, never copied), how to find each ``table``
@@ -15,7 +15,8 @@ eps) or ``certified@SIGMA@RADIUS@FIELD`` (a field of the bench's certified recor
 ``certified_miou``); a list of them maps a cell that shows several numbers joined by " / ".
 
 Per cell it prints the published number, the measured one (``--seeds K``: the mean over
-seeds published .. published + K - 1, each in its own out dir, and the spread min..max) and
+seeds published .. published + K - 1, each in its own out dir, and the spread min..max;
+``--from-seed S`` starts at seed S instead, e.g. one seed the table did not average) and
 whether it lies within the tolerance, then ``reproduce NAME: K of N cells within
 tolerance`` (with several seeds, before it, the spread they measured per tolerance); exit
 status 0 when all are, 1 otherwise or when a command fails, 2 for bad
@@ -412,16 +413,23 @@ def threat_values(path: Path, cells: list[Cell]) -> list[float | None]:
     return values
 
 
-def seed_plan(spec: Spec, seeds: int) -> list[tuple[int, list[str], str]]:
-    """``(seed, commands, results)`` per seed: the published as documented, others overridden."""
+def seed_plan(spec: Spec, seeds: int, first: int | None = None) -> list[tuple[int, list[str], str]]:
+    """``(seed, commands, results)`` for the ``seeds`` seeds from ``first`` (default: the
+    published one): the published seed as documented, others overridden."""
     if seeds < 1:
         raise ConfigError(f"--seeds {seeds}: give at least 1")
-    plan, override = [(spec.seed, list(spec.commands), spec.results)], spec.seed_override
-    if seeds > 1 and override is None:
-        raise ConfigError(f"--seeds {seeds}: {spec.path} has no [seed_override], so its "
-                          "commands measure one seed only", hint="drop --seeds")  # fmt: skip
-    for seed in range(spec.seed + 1, spec.seed + seeds):
-        assert override is not None  # checked above
+    first = spec.seed if first is None else first
+    if first < 0:
+        raise ConfigError(f"--from-seed {first}: give a seed >= 0")
+    plan, override = [], spec.seed_override
+    for seed in range(first, first + seeds):
+        if seed == spec.seed:
+            plan.append((seed, list(spec.commands), spec.results))
+            continue
+        if override is None:
+            raise ConfigError(f"seed {seed}: {spec.path} has no [seed_override], so its "
+                              "commands measure the published seed only",
+                              hint="drop --seeds and --from-seed")  # fmt: skip
         added = [str(a).format(seed=seed) for a in override["append"]]
         commands = [f"{c} {a}".rstrip() for c, a in zip(spec.commands, added, strict=True)]
         plan.append((seed, commands, override["results"].format(seed=seed)))
@@ -516,6 +524,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("name", help=f"the table: one of {', '.join(known_names())}")
     parser.add_argument("--seeds", type=int, default=1, help="rerun with K seeds (default 1)")
+    parser.add_argument("--from-seed", type=int, default=None, help="the first seed (default: "
+                        "the published one; another checks the table out of sample)")  # fmt: skip
     parser.add_argument("--reuse", action="store_true", help="skip the commands of a seed whose "
                         "results exist (the bench's cache makes a rerun cheap anyway)")  # fmt: skip
     parser.add_argument("--dry-run", action="store_true", help="parse and print, run nothing")
@@ -529,7 +539,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         spec = load_spec(args.name, args.specs)
-        cells, plan = published_cells(spec, args.root), seed_plan(spec, args.seeds)
+        cells, plan = published_cells(spec, args.root), seed_plan(spec, args.seeds, args.from_seed)
         if args.dry_run:
             print_dry_run(spec, cells, plan)
             return 0

@@ -117,6 +117,19 @@ def test_seeds_go_to_their_own_out_dirs(capsys: pytest.CaptureFixture) -> None:
         assert f"seed {seed}: writes robustseg-runs/default-seed{seed}/results.json" in out
 
 
+def test_from_seed_reruns_seeds_the_table_did_not_average(capsys: pytest.CaptureFixture) -> None:
+    """--from-seed S: seeds S .. S + K - 1, each overridden like any seed but the published."""
+    assert reproduce.main(["default", "--from-seed", "4", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "seed 4: writes robustseg-runs/default-seed4/results.json" in out
+    assert "--seed 4 --out robustseg-runs/default-seed4" in out and "seed 0:" not in out
+    assert reproduce.main(["default", "--from-seed", "0", "--seeds", "2", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "seed 0: writes robustseg-runs/default/results.json" in out and "seed 1:" in out
+    assert reproduce.main(["default", "--from-seed", "-1", "--dry-run"]) == 2
+    assert "--from-seed -1: give a seed >= 0" in capsys.readouterr().err
+
+
 def test_bad_spec_names_the_file_and_key(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     text = (FIXTURE / "specs" / "tiny.toml").read_text()
     (tmp_path / "typo.toml").write_text(text.replace("tolerance =", "tolerence ="))
