@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from robustseg._provenance import machine_summary
+from robustseg._provenance import machine_line, machine_summary
 from robustseg.errors import ConfigError
 
 sys.path.insert(0, str(Path(__file__).parent))  # threats.py, beside this script
@@ -365,11 +365,7 @@ def measured_on(path: Path) -> str:
     parts = []
     for entry in machines:
         machine = entry.get("machine") if isinstance(entry, dict) else None
-        if isinstance(machine, dict) and machine:
-            where, commit = machine_parts(machine)
-            part = f"{where}, commit {commit or 'not recorded'}"
-        else:
-            part = "not recorded"
+        part = machine_line(machine if isinstance(machine, dict) else None)
         if len(machines) > 1:
             part += f" ({entry.get('trainings', 0)} trainings, {entry.get('cells', 0)} cells)"
         parts.append(part)

@@ -25,6 +25,7 @@ __all__ = [
     "is_release",
     "library_versions",
     "machine_info",
+    "machine_line",
     "machine_summary",
     "path_digest",
     "source_commit",
@@ -97,6 +98,14 @@ def machine_summary(machine: dict[str, Any]) -> str:
     threads = machine.get("torch_threads", "?")
     line = f"{cpu}, {machine.get('cpu_count', '?')} cores, {threads} torch threads"
     return f"{line}, {machine['gpu']}" if machine.get("gpu") else line
+
+
+def machine_line(machine: dict[str, Any] | None) -> str:
+    """:func:`machine_summary` and the record's commit (``"..., commit abc1234"``, ``commit
+    not recorded`` without one); ``"not recorded"`` for no record (``None`` or empty)."""
+    if not machine:
+        return "not recorded"
+    return f"{machine_summary(machine)}, commit {machine.get('commit') or 'not recorded'}"
 
 
 @functools.lru_cache(maxsize=1)

@@ -25,7 +25,7 @@ from typing import Any
 
 import jinja2
 
-from robustseg._provenance import machine_summary
+from robustseg._provenance import machine_line
 from robustseg._version import __version__
 from robustseg.report import plots
 from robustseg.report._tables import MatrixTable, key_values, matrix_table
@@ -277,14 +277,10 @@ def _computed_on_rows(results: BenchResults) -> list[tuple[str, str]]:
     machine that assembled the results (nothing for a plain run on one machine)."""
     if all(entry["machine"] == results.machine for entry in results.computed_on):
         return []
-    rows = []
-    for entry in results.computed_on:
-        machine = entry["machine"]
-        where = "not recorded" if machine is None else machine_summary(machine)
-        commit = None if machine is None else machine.get("commit")
-        what = f"{entry['trainings']} trainings, {entry['cells']} cells"
-        rows.append((what, where + (f", commit {commit}" if commit else "")))
-    return rows
+    return [
+        (f"{entry['trainings']} trainings, {entry['cells']} cells", machine_line(entry["machine"]))
+        for entry in results.computed_on
+    ]
 
 
 def _timing_rows(results: BenchResults) -> list[tuple[str, str]]:
